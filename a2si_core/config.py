@@ -1,0 +1,223 @@
+"""Typed configuration for A2SI: one dataclass per component, two presets, eight variants.
+
+Every size, threshold and schedule constant the model uses lives here; no module hard-codes
+them inside ``forward``. ``make_config(preset, variant)`` is the one way to build a config.
+
+Presets
+- ``paper``: the baseline's sizes (2D3D-MATR / the A2SI paper): 480x640 grayscale input,
+  24x32 coarse grid (plus 12x16 and 6x8), d=256, KPFCNN with 4 stages at 2.5/5/10/20 cm.
+- ``live``: lighter, chosen for ~100 ms CPU latency on a 2-core machine: 240x320 input,
+  narrower backbones, fewer points. See docs/model.md for the measured figures.
+
+Variants (paper Table 2): which of Phase / RAI / Tri-stage / Top-k are on.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+
+@dataclass
+class ImageBackboneConfig:
+    in_channels: int = 1                      # 1: grayscale (baseline), 3: RGB
+    stem_channels: int = 128                  # 7x7 stride-2 stem width
+    stage_channels: tuple[int, ...] = (128, 256, 512)  # ResNet stages at 1/2, 1/4, 1/8
+    blocks_per_stage: int = 2                 # BasicBlocks per stage (ResNet-18 style)
+    num_groups: int = 32                      # GroupNorm groups (channels must divide)
+    coarse_channels: int = 256                # output width of the 1/8 (coarse) map
+    fine_channels: int = 128                  # output width of the fine map
+    fine_stride: int = 1                      # fine map stride w.r.t. the network input
+
+
+@dataclass
+class PhaseConfig:
+    enabled: bool = True                      # paper's "Phase" column (eqs. 1-4)
+    adaptor_channels: int = 64                # width of the three-layer CNN adaptor
+
+
+@dataclass
+class PointBackboneConfig:
+    input_voxel: float = 0.025                # metres; stage-1 grid (clouds are voxelised to it)
+    num_stages: int = 4                       # KPFCNN encoder stages, voxel doubles per stage
+    stage_channels: tuple[int, ...] = (128, 256, 512, 1024)
+    kernel_points: int = 15                   # KPConv kernel points
+    radius_factor: float = 2.5                # KPConv radius = factor x voxel of the stage
+    sigma_factor: float = 2.0                 # kernel influence = factor x voxel of the stage
+    neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)  # max neighbours per stage (nearest kept)
+    num_groups: int = 32                      # GroupNorm groups
+    max_points: int = 30000                   # cloud is randomly thinned above this (after voxelising)
+    coarse_channels: int = 256                # superpoint feature width (to the interaction)
+    fine_channels: int = 128                  # fine point feature width
+    fine_stage: int = 0                       # pyramid level of the fine points (0 = input voxel)
+    patch_max_points: int = 128               # points kept per superpoint patch (nearest first)
+    patch_min_points: int = 5                 # patches with fewer points are masked out
+
+
+@dataclass
+class InteractionConfig:
+    kind: Literal["rai", "transformer"] = "rai"   # RAI (A2SI) or [self, cross] x n (M1 baseline)
+    d_model: int = 256
+    num_heads: int = 4
+    ffn_dim: int = 512
+    num_blocks: int = 3                       # n attention layers / [self, cross] blocks
+    dropout: float = 0.0
+    pos_freqs: int = 10                       # Fourier frequencies of positional encodings
+    image_levels: tuple[tuple[int, int], ...] = ((24, 32), (12, 16), (6, 8))  # coarse patch grids
+
+
+@dataclass
+class AgentConfig:
+    selection: Literal["fixed", "topk", "tri_stage"] = "tri_stage"
+    num_agents: int = 12                      # k selected agents (paper: 12)
+    pool_size: int = 48                       # redundant query pool (paper: "redundant"; ours 4k)
+    num_layers: int = 3                       # n attention layers aggregating queries (paper: 3)
+    soft_mask_beta: float = 0.3               # soft mask beta + (1-beta) a
+    entropy_weight: float = 0.01              # mu
+    tau_init: float = 20.0                    # alpha = 1 - exp(-epoch / tau)
+    tau_decay: float = 0.9                    # tau *= decay every tau_decay_every epochs
+    tau_decay_every: int = 10
+    tau_min: float = 5.0
+    warmup_epochs: int = 15                   # Stage I only for these epochs
+    stage2_every: int = 5                     # afterwards, every n-th epoch is Stage II
+
+
+@dataclass
+class MatchingConfig:
+    coarse_topk: int = 3                      # mutual top-k patch matches (7-Scenes 3, RGB-D v2 5)
+    coarse_max_distance: float = 0.75         # sqrt(2-2cos) threshold (7-Scenes 0.75, RGB-D v2 0.85)
+    coarse_fallback: int = 96                 # if too few survive, keep this many best
+    fine_topk: int = 1                        # mutual top-k pixel-point matches per patch pair
+    fine_min_similarity: float = 0.75         # cosine threshold for fine matches
+    fine_pixel_stride: int = 2                # pixels sampled inside an image patch
+
+
+@dataclass
+class PnPConfig:
+    method: Literal["p3p", "usac_magsac"] = "p3p"
+    iterations: int = 50000
+    reprojection_error: float = 8.0           # pixels, at the network's input resolution
+    confidence: float = 0.99
+    min_correspondences: int = 6              # fewer -> "not registered"
+    min_inliers: int = 6                      # fewer PnP inliers -> "not registered"
+
+
+@dataclass
+class ModelConfig:
+    preset: str = "paper"
+    variant: str = "M8"
+    image_size: tuple[int, int] = (480, 640)  # (H, W) the network sees; inputs are resized
+    image: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    phase: PhaseConfig = field(default_factory=PhaseConfig)
+    point: PointBackboneConfig = field(default_factory=PointBackboneConfig)
+    interaction: InteractionConfig = field(default_factory=InteractionConfig)
+    agents: AgentConfig = field(default_factory=AgentConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    pnp: PnPConfig = field(default_factory=PnPConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        """Inverse of ``to_dict``; unknown keys are an error naming the key."""
+        subs = {f.name: f.type for f in dataclasses.fields(cls)}
+        kwargs = {}
+        for key, value in data.items():
+            if key not in subs:
+                raise ValueError(f"unknown config key '{key}'")
+            sub_cls = _SUBCONFIGS.get(key)
+            if sub_cls is not None:
+                known = {f.name for f in dataclasses.fields(sub_cls)}
+                extra = set(value) - known
+                if extra:
+                    raise ValueError(f"unknown config key(s) in '{key}': {sorted(extra)}")
+                value = sub_cls(**{k: _tuplify(v) for k, v in value.items()})
+            kwargs[key] = _tuplify(value)
+        return cls(**kwargs)
+
+    def diff(self, other: "ModelConfig") -> list[str]:
+        """Human-readable list of 'section.key: a != b' differences."""
+        return _diff(self.to_dict(), other.to_dict(), "")
+
+
+_SUBCONFIGS = {"image": ImageBackboneConfig, "phase": PhaseConfig, "point": PointBackboneConfig,
+               "interaction": InteractionConfig, "agents": AgentConfig,
+               "matching": MatchingConfig, "pnp": PnPConfig}
+
+
+def _tuplify(value):
+    if isinstance(value, list):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+def _diff(a, b, prefix) -> list[str]:
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        name = f"{prefix}{key}"
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += _diff(va, vb, name + ".")
+        elif _tuplify(va) != _tuplify(vb):
+            out.append(f"{name}: {va!r} != {vb!r}")
+    return out
+
+
+def _paper() -> ModelConfig:
+    return ModelConfig(preset="paper")
+
+
+def _live() -> ModelConfig:
+    return ModelConfig(
+        preset="live",
+        image_size=(240, 320),
+        image=ImageBackboneConfig(stem_channels=32, stage_channels=(32, 64, 128), num_groups=8,
+                                  coarse_channels=128, fine_channels=64, fine_stride=2),
+        phase=PhaseConfig(adaptor_channels=32),
+        point=PointBackboneConfig(input_voxel=0.05, num_stages=3, stage_channels=(32, 64, 128),
+                                  neighbor_limits=(24, 24, 24), num_groups=8, max_points=8000,
+                                  coarse_channels=128, fine_channels=64, patch_max_points=64),
+        interaction=InteractionConfig(d_model=128, num_heads=4, ffn_dim=256,
+                                      image_levels=((12, 16), (6, 8))),
+        matching=MatchingConfig(fine_pixel_stride=1),
+        pnp=PnPConfig(iterations=5000, reprojection_error=4.0),
+    )
+
+
+PRESETS = {"paper": _paper, "live": _live}
+
+# name -> (phase, rai, tri_stage, topk), exactly the columns of the paper's Table 2.
+VARIANTS: dict[str, tuple[bool, bool, bool, bool]] = {
+    "M1": (False, False, False, False),
+    "M2": (True, False, False, False),
+    "M3": (False, True, False, False),
+    "M4": (False, True, False, True),
+    "M5": (False, True, True, False),
+    "M6": (True, True, False, False),
+    "M7": (True, True, False, True),
+    "M8": (True, True, True, False),
+}
+
+
+def apply_variant(cfg: ModelConfig, variant: str) -> ModelConfig:
+    """Set the Phase / RAI / agent-selection flags of a paper variant (returns a copy).
+
+    RAI without Tri-stage or Top-k uses ``fixed`` agents: 12 learnable queries, no pool.
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant '{variant}', expected one of {sorted(VARIANTS)}")
+    phase, rai, tri, topk = VARIANTS[variant]
+    cfg = dataclasses.replace(cfg, variant=variant)
+    cfg.phase = dataclasses.replace(cfg.phase, enabled=phase)
+    cfg.interaction = dataclasses.replace(cfg.interaction, kind="rai" if rai else "transformer")
+    selection = "tri_stage" if tri else "topk" if topk else "fixed"
+    cfg.agents = dataclasses.replace(cfg.agents, selection=selection)
+    return cfg
+
+
+def make_config(preset: str = "live", variant: str = "M8") -> ModelConfig:
+    """The config of a named preset with a paper variant's flags."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset '{preset}', expected one of {sorted(PRESETS)}")
+    return apply_variant(PRESETS[preset](), variant)
