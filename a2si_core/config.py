@@ -27,6 +27,7 @@ class ImageBackboneConfig:
     num_groups: int = 32                      # GroupNorm groups (channels must divide)
     coarse_channels: int = 256                # output width of the 1/8 (coarse) map
     fine_channels: int = 128                  # output width of the fine map
+    fpn_channels: int = 128                   # FPN top-down width below 1/8 (1x1-projected to fine_channels)
     fine_stride: int = 1                      # fine map stride w.r.t. the network input
 
 
@@ -34,6 +35,7 @@ class ImageBackboneConfig:
 class PhaseConfig:
     enabled: bool = True                      # paper's "Phase" column (eqs. 1-4)
     adaptor_channels: int = 64                # width of the three-layer CNN adaptor
+    num_groups: int = 8                       # GroupNorm groups in the adaptor (must divide its widths)
 
 
 @dataclass
@@ -42,11 +44,13 @@ class PointBackboneConfig:
     num_stages: int = 4                       # KPFCNN encoder stages, voxel doubles per stage
     stage_channels: tuple[int, ...] = (128, 256, 512, 1024)
     kernel_points: int = 15                   # KPConv kernel points
+    kernel_extent: float = 0.66               # mean kernel-point distance from the centre, x KPConv radius
     radius_factor: float = 2.5                # KPConv radius = factor x voxel of the stage
     sigma_factor: float = 2.0                 # kernel influence = factor x voxel of the stage
     neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)  # max neighbours per stage (nearest kept)
     num_groups: int = 32                      # GroupNorm groups
     max_points: int = 30000                   # cloud is randomly thinned above this (after voxelising)
+    thinning_seed: int = 0                    # fixed RNG seed of that thinning: inference stays repeatable
     coarse_channels: int = 256                # superpoint feature width (to the interaction)
     fine_channels: int = 128                  # fine point feature width
     fine_stage: int = 0                       # pyramid level of the fine points (0 = input voxel)
@@ -89,7 +93,8 @@ class MatchingConfig:
     coarse_fallback: int = 96                 # if too few survive, keep this many best
     fine_topk: int = 1                        # mutual top-k pixel-point matches per patch pair
     fine_min_similarity: float = 0.75         # cosine threshold for fine matches
-    fine_pixel_stride: int = 2                # pixels sampled inside an image patch
+    fine_pixel_stride: int = 2                # fine-map cells sampled inside an image patch (every n-th)
+    fine_batch: int = 64                      # coarse pairs matched together at the fine level (memory only)
 
 
 @dataclass
@@ -172,8 +177,9 @@ def _live() -> ModelConfig:
     return ModelConfig(
         preset="live",
         image_size=(240, 320),
-        image=ImageBackboneConfig(stem_channels=32, stage_channels=(32, 64, 128), num_groups=8,
-                                  coarse_channels=128, fine_channels=64, fine_stride=2),
+        image=ImageBackboneConfig(stem_channels=16, stage_channels=(16, 64, 128), blocks_per_stage=1,
+                                  num_groups=8, coarse_channels=128, fine_channels=64,
+                                  fpn_channels=32, fine_stride=2),
         phase=PhaseConfig(adaptor_channels=32),
         point=PointBackboneConfig(input_voxel=0.05, num_stages=3, stage_channels=(32, 64, 128),
                                   neighbor_limits=(24, 24, 24), num_groups=8, max_points=8000,

@@ -1,0 +1,171 @@
+"""Point-cloud fragments fused from consecutive depth frames, image/fragment overlap, pairs.
+
+Protocol (the paper's, after 2D3D-MATR):
+- A sequence's selected frames are cut, in order, into windows of ``fragment_frames`` (25)
+  consecutive frames; an incomplete last window is dropped. Each window's depth maps are
+  back-projected, moved into one frame with the GT poses, fused and voxelised
+  (``voxel_size`` 2.5 cm: one point per occupied voxel, the centroid of its points).
+- Reference frame of a fragment: the camera frame of its *anchor*, the middle frame of the
+  window (position ``fragment_frames // 2``, i.e. the 13th of 25). ``T_world_from_fragment`` is
+  that frame's ``T_world_from_cam``. (The middle rather than the first frame keeps the pair of
+  an image with its own window from having an exactly identity ground truth.)
+- Images are the frames at positions 0, ``image_stride``, 2 ``image_stride``, ... of the
+  selected frames (default stride 25: one image per fragment window, at its first frame).
+- Overlap of an image with a fragment: the fraction of the image's valid depth pixels
+  (sampled every ``pixel_stride`` pixels, depth <= ``max_depth``) whose back-projected point,
+  moved by the GT poses, has a fragment point within ``overlap_radius`` (3.75 cm, the GT
+  correspondence threshold). It is the share of what the camera sees that the cloud covers,
+  in [0, 1]; the depth is used only to build the dataset, never by the model.
+- Pairs: every (image, fragment) of the same sequence with overlap >= ``min_overlap``
+  (0.3 on RGB-D Scenes v2, 0.5 on 7-Scenes). The ground truth of a pair is
+  ``T_cam_from_cloud = inv(T_world_from_cam(image)) @ T_world_from_fragment``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from a2si_core.data.readers import Frame, Sequence
+from a2si_core.geometry import backproject_depth, invert_transform, transform_points
+
+FRAGMENT_FRAMES = 25
+VOXEL_SIZE = 0.025
+OVERLAP_RADIUS = 0.0375
+MAX_DEPTH = 6.0                     # metres; the baseline's depth limit
+MIN_OVERLAP = {"7scenes": 0.5, "rgbdv2": 0.3}
+
+
+@dataclass
+class Fragment:
+    """A fused cloud: ``points`` (N,3) float32 in the anchor camera frame."""
+    scene: str
+    seq: str
+    start: int                      # first frame index of the window
+    end: int                        # last frame index of the window (inclusive)
+    anchor: int                     # frame index whose camera frame the points are in
+    T_world_from_fragment: np.ndarray
+    points: np.ndarray
+
+    @property
+    def name(self) -> str:
+        return f"{self.seq}/frag-{self.start:06d}-{self.end:06d}"
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N,3) -> (M,3) float32, one point (the centroid) per occupied voxel (open3d)."""
+    if voxel_size <= 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    points = np.ascontiguousarray(points, dtype=np.float32)
+    if len(points) == 0:
+        return points.reshape(0, 3)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points))
+    return cloud.voxel_down_sample(voxel_size).point.positions.numpy().astype(np.float32)
+
+
+def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
+                     ) -> list[list[Frame]]:
+    """Consecutive complete windows of ``fragment_frames`` frames (an incomplete tail is dropped)."""
+    if fragment_frames < 1:
+        raise ValueError(f"fragment_frames must be >= 1, got {fragment_frames}")
+    n = len(frames) // fragment_frames
+    return [frames[i * fragment_frames:(i + 1) * fragment_frames] for i in range(n)]
+
+
+def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
+                  max_depth: float = MAX_DEPTH, pixel_stride: int = 1) -> Fragment:
+    """Fuse the depth of ``frames`` into one voxelised cloud in the middle frame's camera frame."""
+    if not frames:
+        raise ValueError("fuse_fragment needs at least one frame")
+    anchor = frames[len(frames) // 2]
+    T_frag_from_world = invert_transform(anchor.T_world_from_cam)
+    parts = []
+    for f in frames:
+        pts, _ = backproject_depth(f.load_depth(max_depth=max_depth), f.K, stride=pixel_stride)
+        # voxelising each frame first bounds memory; the second pass merges the frames
+        pts = voxel_downsample(pts, voxel_size)
+        parts.append(transform_points(T_frag_from_world @ f.T_world_from_cam, pts))
+    points = voxel_downsample(np.concatenate(parts, axis=0), voxel_size)
+    return Fragment(anchor.scene, anchor.seq, frames[0].index, frames[-1].index, anchor.index,
+                    anchor.T_world_from_cam.copy(), points)
+
+
+def image_points_world(frame: Frame, depth: np.ndarray | None = None, pixel_stride: int = 4,
+                       max_depth: float = MAX_DEPTH) -> np.ndarray:
+    """The image's valid depth pixels (every ``pixel_stride``) back-projected into the world."""
+    if depth is None:
+        depth = frame.load_depth(max_depth=max_depth)
+    else:
+        depth = np.where(depth <= max_depth, depth, 0.0)
+    pts, _ = backproject_depth(depth, frame.K, stride=pixel_stride)
+    return transform_points(frame.T_world_from_cam, pts)
+
+
+class FragmentIndex:
+    """A fragment's points in world coordinates with a KD-tree, for overlap queries."""
+
+    def __init__(self, fragment: Fragment):
+        self.fragment = fragment
+        self.points_world = transform_points(fragment.T_world_from_fragment,
+                                             fragment.points.astype(np.float64))
+        self.tree = cKDTree(self.points_world) if len(self.points_world) else None
+        if len(self.points_world):
+            self.lo, self.hi = self.points_world.min(0), self.points_world.max(0)
+
+    def overlap(self, image_world: np.ndarray, radius: float = OVERLAP_RADIUS) -> float:
+        """Fraction of ``image_world`` (P,3) points with a fragment point within ``radius``."""
+        if len(image_world) == 0 or self.tree is None:
+            return 0.0
+        near_box = np.all((image_world >= self.lo - radius) & (image_world <= self.hi + radius), 1)
+        if not near_box.any():
+            return 0.0
+        dist, _ = self.tree.query(image_world[near_box], k=1, distance_upper_bound=radius)
+        return float(np.count_nonzero(np.isfinite(dist))) / len(image_world)
+
+
+def image_fragment_overlap(frame: Frame, fragment: Fragment, depth: np.ndarray | None = None,
+                           radius: float = OVERLAP_RADIUS, pixel_stride: int = 4,
+                           max_depth: float = MAX_DEPTH) -> float:
+    """Overlap of one image (its GT depth and pose) with one fragment; see the module docstring."""
+    return FragmentIndex(fragment).overlap(
+        image_points_world(frame, depth, pixel_stride, max_depth), radius)
+
+
+def image_frames(frames: list[Frame], image_stride: int = FRAGMENT_FRAMES) -> list[Frame]:
+    """Frames at positions 0, stride, 2*stride, ... of the selection."""
+    if image_stride < 1:
+        raise ValueError(f"image_stride must be >= 1, got {image_stride}")
+    return frames[::image_stride]
+
+
+def select_pairs(images: list[Frame], fragments: list[Fragment], min_overlap: float,
+                 radius: float = OVERLAP_RADIUS, pixel_stride: int = 4,
+                 max_depth: float = MAX_DEPTH) -> list[dict]:
+    """All (image, fragment) pairs with overlap >= ``min_overlap``.
+
+    Returns dicts {image: Frame, fragment: int (index into ``fragments``), overlap: float,
+    T_cam_from_cloud: (4,4)} ordered by image then fragment.
+    """
+    if not 0.0 <= min_overlap <= 1.0:
+        raise ValueError(f"min_overlap must lie in [0, 1], got {min_overlap}")
+    indices = [FragmentIndex(f) for f in fragments]
+    pairs = []
+    for frame in images:
+        world = image_points_world(frame, None, pixel_stride, max_depth)
+        T_cam_from_world = invert_transform(frame.T_world_from_cam)
+        for j, idx in enumerate(indices):
+            ov = idx.overlap(world, radius)
+            if ov >= min_overlap:
+                pairs.append({"image": frame, "fragment": j, "overlap": ov,
+                              "T_cam_from_cloud": T_cam_from_world @ idx.fragment.T_world_from_fragment})
+    return pairs
+
+
+def sequence_fragments(seq: Sequence, fragment_frames: int = FRAGMENT_FRAMES,
+                       voxel_size: float = VOXEL_SIZE, max_depth: float = MAX_DEPTH
+                       ) -> list[Fragment]:
+    """All fragments of a sequence (no caching; ``prepare`` adds the on-disk, resumable one)."""
+    return [fuse_fragment(w, voxel_size, max_depth) for w in fragment_windows(seq.frames,
+                                                                               fragment_frames)]

@@ -1,0 +1,345 @@
+"""Readers for the raw 7-Scenes and RGB-D Scenes v2 layouts (any frame range, partial sequences).
+
+7-Scenes (Microsoft, as downloaded and unzipped)::
+
+    <root>/<scene>/seq-XX/frame-XXXXXX.color.png|jpg   colour, 640x480
+    <root>/<scene>/seq-XX/frame-XXXXXX.depth.png       uint16 millimetres, 0 and 65535 invalid
+    <root>/<scene>/seq-XX/frame-XXXXXX.pose.txt        4x4 camera-to-world (re-orthonormalised here)
+    <root>/<scene>/TrainSplit.txt, TestSplit.txt       optional, lines "sequence1", ...
+    <root>/<scene>/camera-intrinsics.txt               optional 3x3 K (else fx=fy=585, c=(320,240))
+
+    ``root`` may also be a single scene folder (one holding ``seq-XX`` folders).
+
+RGB-D Scenes v2 (University of Washington)::
+
+    <root>/imgs/scene_XX/NNNNN-color.png               colour, 640x480
+    <root>/imgs/scene_XX/NNNNN-depth.png               uint16 in units of 0.1 mm, 0 invalid
+    <root>/pc/XX.pose                                  line i = frame i: "qw qx qy qz tx ty tz"
+                                                       (camera-to-world; frame 0 is identity)
+
+Splits. 7-Scenes: ``test`` = the sequences of ``TestSplit.txt``; the official split has no
+validation part, so ``val`` = the last sequence of ``TrainSplit.txt`` of every scene with at
+least two training sequences and ``train`` = the other training sequences. A scene without
+split files belongs to every split (``all`` sequences). RGB-D v2: scenes 1-8 train, 9-10 val,
+11-14 test (the paper's protocol).
+
+Frame selection. ``frames`` keeps the frames whose index (the number in the file name) is in
+it: a ``range``, any iterable of ints, a ``slice`` or a ``(start, end)`` pair (end exclusive).
+"""
+from __future__ import annotations
+
+import abc
+import re
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import cv2
+import numpy as np
+
+from a2si_core.geometry import make_transform, orthonormalize
+
+DATASETS = ("7scenes", "rgbdv2")
+SPLITS = ("train", "val", "test", "all")
+
+SEVEN_SCENES_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+SEVEN_SCENES_DEPTH_SCALE = 1e-3        # metres per depth unit (millimetres)
+SEVEN_SCENES_INVALID_DEPTH = 65535     # Kinect "no reading" code, besides 0
+RGBDV2_K = np.array([[570.3, 0.0, 320.0], [0.0, 570.3, 240.0], [0.0, 0.0, 1.0]])
+RGBDV2_DEPTH_SCALE = 1e-4              # metres per depth unit (0.1 mm)
+RGBDV2_SPLITS = {"train": range(1, 9), "val": range(9, 11), "test": range(11, 15)}
+
+
+def load_color(path: str | Path) -> np.ndarray:
+    """Colour image file -> HxWx3 uint8 RGB."""
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"cannot read colour image '{path}'")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_depth(path: str | Path, depth_scale: float, invalid_values: tuple[int, ...] = (),
+               max_depth: float | None = None) -> np.ndarray:
+    """uint16 depth PNG -> HxW float32 metres; 0, ``invalid_values`` and beyond ``max_depth`` -> 0."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"cannot read depth image '{path}'")
+    if raw.ndim != 2 or raw.dtype != np.uint16:
+        raise ValueError(f"depth image '{path}' is {raw.dtype} {raw.shape}, expected HxW uint16")
+    depth = raw.astype(np.float32) * np.float32(depth_scale)
+    bad = raw == 0
+    for value in invalid_values:
+        bad |= raw == value
+    if max_depth is not None:
+        bad |= depth > max_depth
+    depth[bad] = 0.0
+    return depth
+
+
+@dataclass
+class Frame:
+    """One RGB-D frame with its ground-truth pose.
+
+    ``T_world_from_cam`` maps this camera's (OpenCV) coordinates to the sequence's world frame;
+    ``depth_scale`` is metres per raw depth unit.
+    """
+    scene: str
+    seq: str
+    index: int
+    color_path: Path
+    depth_path: Path
+    T_world_from_cam: np.ndarray
+    K: np.ndarray
+    depth_scale: float
+    invalid_depth: tuple[int, ...] = ()
+
+    def load_color(self) -> np.ndarray:
+        """HxWx3 uint8 RGB."""
+        return load_color(self.color_path)
+
+    def load_depth(self, max_depth: float | None = None) -> np.ndarray:
+        """HxW float32 metres, 0 = invalid (and beyond ``max_depth`` when given)."""
+        return load_depth(self.depth_path, self.depth_scale, self.invalid_depth, max_depth)
+
+
+@dataclass
+class Sequence:
+    """Consecutive frames sharing one world frame, sorted by index."""
+    scene: str
+    name: str
+    frames: list[Frame] = field(default_factory=list)
+    split: str | None = None            # "train" / "val" / "test"; None = no official split
+
+
+class Reader(abc.ABC):
+    """Common interface: ``sequences()`` yields the selected ``Sequence`` objects."""
+    dataset = ""
+
+    def __init__(self, root: str | Path, split: str = "all", scenes: Iterable[str] | None = None,
+                 frames=None):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise ValueError(f"dataset root '{self.root}' is not a directory")
+        if split not in SPLITS:
+            raise ValueError(f"unknown split '{split}', expected one of {SPLITS}")
+        self.split = split
+        self.scenes = None if scenes is None else set(scenes)
+        self.frame_filter = frame_selector(frames)
+
+    @abc.abstractmethod
+    def sequences(self) -> Iterator[Sequence]:
+        """The selected sequences, frames sorted by index."""
+
+    def _keep_split(self, seq_split: str | None) -> bool:
+        return self.split == "all" or seq_split is None or seq_split == self.split
+
+
+def frame_selector(frames):
+    """Normalise a frame selection to a predicate on frame indices (None keeps all)."""
+    if frames is None:
+        return lambda i: True
+    if isinstance(frames, slice):
+        start = 0 if frames.start is None else frames.start
+        stop = np.inf if frames.stop is None else frames.stop
+        step = 1 if frames.step is None else frames.step
+        return lambda i: start <= i < stop and (i - start) % step == 0
+    if isinstance(frames, tuple) and len(frames) == 2 and all(
+            x is None or isinstance(x, (int, np.integer)) for x in frames):
+        return frame_selector(slice(frames[0], frames[1]))
+    if isinstance(frames, range):
+        return lambda i: i in frames
+    try:
+        keep = {int(i) for i in frames}
+    except TypeError:
+        raise ValueError(f"frames must be a range, slice, (start, end) or ints, got {frames!r}")
+    return lambda i: i in keep
+
+
+def parse_frame_range(text: str) -> slice:
+    """'START:END' (either side may be empty, END exclusive) -> slice, for command lines."""
+    m = re.fullmatch(r"\s*(\d*)\s*:\s*(\d*)\s*", text)
+    if m is None:
+        raise ValueError(f"frame range '{text}' is not START:END (e.g. 0:450)")
+    start = int(m.group(1)) if m.group(1) else None
+    stop = int(m.group(2)) if m.group(2) else None
+    if start is not None and stop is not None and stop <= start:
+        raise ValueError(f"frame range '{text}' is empty")
+    return slice(start, stop)
+
+
+_SEQ_DIR = re.compile(r"seq-(\d+)$")
+_7S_FRAME = re.compile(r"frame-(\d+)\.depth\.png$")
+
+
+class SevenScenesReader(Reader):
+    """7-Scenes: see the module docstring for the layout and the split rule."""
+    dataset = "7scenes"
+
+    def scene_dirs(self) -> list[Path]:
+        if any(_SEQ_DIR.match(p.name) for p in self.root.iterdir() if p.is_dir()):
+            return [self.root]
+        return sorted(p for p in self.root.iterdir()
+                      if p.is_dir() and any(_SEQ_DIR.match(q.name) for q in p.iterdir()))
+
+    @staticmethod
+    def read_split_file(path: Path) -> list[str]:
+        """'sequence3' lines -> ['seq-03']; malformed lines are an error naming the file."""
+        names = []
+        for line in path.read_text().split():
+            m = re.fullmatch(r"sequence(\d+)", line.strip())
+            if m is None:
+                raise ValueError(f"unexpected line '{line}' in {path}")
+            names.append(f"seq-{int(m.group(1)):02d}")
+        return names
+
+    def sequence_splits(self, scene_dir: Path) -> dict[str, str]:
+        train_file, test_file = scene_dir / "TrainSplit.txt", scene_dir / "TestSplit.txt"
+        splits: dict[str, str] = {}
+        if train_file.is_file():
+            train = self.read_split_file(train_file)
+            for name in train:
+                splits[name] = "train"
+            if len(train) >= 2:
+                splits[train[-1]] = "val"
+        if test_file.is_file():
+            for name in self.read_split_file(test_file):
+                splits[name] = "test"
+        return splits
+
+    @staticmethod
+    def intrinsics(scene_dir: Path) -> np.ndarray:
+        path = scene_dir / "camera-intrinsics.txt"
+        if not path.is_file():
+            return SEVEN_SCENES_K.copy()
+        K = np.loadtxt(path, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"{path} holds a {K.shape} matrix, expected 3x3")
+        return K
+
+    @staticmethod
+    def read_pose(path: Path) -> np.ndarray:
+        T = np.loadtxt(path, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"pose file {path} is not a finite 4x4 matrix")
+        return make_transform(orthonormalize(T[:3, :3]), T[:3, 3])
+
+    def sequences(self) -> Iterator[Sequence]:
+        for scene_dir in self.scene_dirs():
+            scene = scene_dir.name
+            if self.scenes is not None and scene not in self.scenes:
+                continue
+            splits = self.sequence_splits(scene_dir)
+            K = self.intrinsics(scene_dir)
+            for seq_dir in sorted(p for p in scene_dir.iterdir() if _SEQ_DIR.match(p.name)):
+                seq_name = f"seq-{int(_SEQ_DIR.match(seq_dir.name).group(1)):02d}"
+                seq_split = splits.get(seq_name) if splits else None
+                if splits and seq_split is None:
+                    warnings.warn(f"{seq_dir} is in neither split file; skipped")
+                    continue
+                if not self._keep_split(seq_split):
+                    continue
+                frames = []
+                for depth_path in sorted(seq_dir.glob("frame-*.depth.png")):
+                    index = int(_7S_FRAME.search(depth_path.name).group(1))
+                    if not self.frame_filter(index):
+                        continue
+                    stem = depth_path.name[: -len(".depth.png")]
+                    color = next((seq_dir / f"{stem}.color.{ext}" for ext in ("png", "jpg")
+                                  if (seq_dir / f"{stem}.color.{ext}").is_file()), None)
+                    pose = seq_dir / f"{stem}.pose.txt"
+                    if color is None or not pose.is_file():
+                        raise ValueError(f"frame {depth_path} lacks its colour image or pose file")
+                    frames.append(Frame(scene, seq_name, index, color, depth_path,
+                                        self.read_pose(pose), K.copy(), SEVEN_SCENES_DEPTH_SCALE,
+                                        (SEVEN_SCENES_INVALID_DEPTH,)))
+                if frames:
+                    yield Sequence(scene, seq_name, frames, seq_split)
+
+
+_V2_SCENE = re.compile(r"scene_(\d+)$")
+_V2_FRAME = re.compile(r"(\d+)-depth\.png$")
+
+
+def quaternion_pose(qw: float, qx: float, qy: float, qz: float, tx: float, ty: float,
+                    tz: float) -> np.ndarray:
+    """(w, x, y, z) quaternion + translation -> 4x4 transform (quaternion normalised first)."""
+    q = np.array([qw, qx, qy, qz], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"degenerate quaternion {q}")
+    w, x, y, z = q / n
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return make_transform(R, [tx, ty, tz])
+
+
+def read_rgbdv2_poses(path: Path) -> list[np.ndarray]:
+    poses = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        values = line.split()
+        if len(values) != 7:
+            raise ValueError(f"{path}:{lineno}: expected 'qw qx qy qz tx ty tz', got '{line}'")
+        poses.append(quaternion_pose(*map(float, values)))
+    return poses
+
+
+class RGBDScenesV2Reader(Reader):
+    """RGB-D Scenes v2: one sequence per scene; see the module docstring for the layout."""
+    dataset = "rgbdv2"
+
+    @staticmethod
+    def scene_split(number: int) -> str | None:
+        return next((name for name, r in RGBDV2_SPLITS.items() if number in r), None)
+
+    def sequences(self) -> Iterator[Sequence]:
+        imgs = self.root / "imgs"
+        if not imgs.is_dir():
+            raise ValueError(f"'{self.root}' has no imgs/ folder (RGB-D Scenes v2 layout)")
+        for scene_dir in sorted(p for p in imgs.iterdir() if p.is_dir()):
+            m = _V2_SCENE.match(scene_dir.name)
+            if m is None:
+                continue
+            number = int(m.group(1))
+            scene = f"scene_{number:02d}"
+            if self.scenes is not None and scene not in self.scenes and scene_dir.name not in self.scenes:
+                continue
+            seq_split = self.scene_split(number)
+            if not self._keep_split(seq_split):
+                continue
+            pose_path = self.root / "pc" / f"{number:02d}.pose"
+            if not pose_path.is_file():
+                warnings.warn(f"{scene_dir} has no pose file {pose_path}; skipped")
+                continue
+            poses = read_rgbdv2_poses(pose_path)
+            frames = []
+            for depth_path in sorted(scene_dir.glob("*-depth.png")):
+                index = int(_V2_FRAME.search(depth_path.name).group(1))
+                if not self.frame_filter(index):
+                    continue
+                if index >= len(poses):
+                    raise ValueError(f"{depth_path}: frame {index} has no line in {pose_path} "
+                                     f"({len(poses)} poses)")
+                color = depth_path.with_name(depth_path.name.replace("-depth.png", "-color.png"))
+                if not color.is_file():
+                    raise ValueError(f"frame {depth_path} lacks its colour image {color.name}")
+                frames.append(Frame(scene, scene, index, color, depth_path, poses[index],
+                                    RGBDV2_K.copy(), RGBDV2_DEPTH_SCALE))
+            if frames:
+                yield Sequence(scene, scene, frames, seq_split)
+
+
+def open_reader(dataset: str, root: str | Path, split: str = "all",
+                scenes: Iterable[str] | None = None, frames=None) -> Reader:
+    """Reader for ``dataset`` ('7scenes' or 'rgbdv2') under ``root``.
+
+    ``split``: 'train' | 'val' | 'test' | 'all'; ``scenes``: scene names to keep (None = all);
+    ``frames``: frame-index selection (range, slice, (start, end) or ints; None = all).
+    """
+    readers = {"7scenes": SevenScenesReader, "rgbdv2": RGBDScenesV2Reader}
+    if dataset not in readers:
+        raise ValueError(f"unknown dataset '{dataset}', expected one of {DATASETS}")
+    return readers[dataset](root, split=split, scenes=scenes, frames=frames)

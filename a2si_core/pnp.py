@@ -1,0 +1,79 @@
+"""PnP-RANSAC through OpenCV: pixel-point correspondences -> ``T_cam_from_cloud``.
+
+Defaults are the baseline's: ``cv2.solvePnPRansac`` with ``SOLVEPNP_P3P`` minimal solver,
+50,000 iterations, 8 px reprojection threshold, confidence 0.99, all correspondences.
+``method="usac_magsac"`` runs OpenCV's USAC framework with MAGSAC++ scoring instead (same
+threshold and confidence), which is less sensitive to the threshold and stops earlier on
+clean data. Too few correspondences or inliers is a normal outcome (``registered=False`` with a
+reason), never an exception.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from a2si_core.config import PnPConfig
+from a2si_core.geometry import is_rigid, make_transform
+
+
+@dataclass
+class PnPResult:
+    registered: bool
+    T_cam_from_cloud: np.ndarray   # (4, 4) float64; identity when not registered
+    inliers: np.ndarray            # (M,) bool
+    reason: str                    # "" when registered
+
+    @property
+    def num_inliers(self) -> int:
+        return int(self.inliers.sum())
+
+
+_FLAGS = {"p3p": cv2.SOLVEPNP_P3P, "usac_magsac": cv2.USAC_MAGSAC}
+
+
+def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPConfig
+              ) -> PnPResult:
+    """Robust camera pose from 2-D/3-D correspondences.
+
+    Args:
+        pixels: (M, 2) float (u, v) in the image K belongs to.
+        points: (M, 3) float, cloud frame.
+        K: (3, 3) intrinsics.
+        cfg: PnPConfig.
+
+    Returns:
+        PnPResult; ``inliers`` has one entry per correspondence.
+    """
+    pixels = np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2)
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if pixels.shape[0] != points.shape[0]:
+        raise ValueError(f"pixels ({pixels.shape[0]}) and points ({points.shape[0]}) differ in count")
+    if cfg.method not in _FLAGS:
+        raise ValueError(f"unknown PnP method '{cfg.method}', expected one of {sorted(_FLAGS)}")
+    count = pixels.shape[0]
+    no_inliers = np.zeros(count, dtype=bool)
+    # P3P needs 4 points (3 + 1 to disambiguate); below the configured minimum it is noise.
+    needed = max(cfg.min_correspondences, 4)
+    if count < needed:
+        return PnPResult(False, np.eye(4), no_inliers,
+                         f"too few correspondences for PnP: {count} < {needed}")
+    try:
+        ok, rvec, tvec, inlier_idx = cv2.solvePnPRansac(
+            points, pixels, np.asarray(K, dtype=np.float64), None,
+            iterationsCount=cfg.iterations, reprojectionError=cfg.reprojection_error,
+            confidence=cfg.confidence, flags=_FLAGS[cfg.method])
+    except cv2.error as exc:   # degenerate samples (e.g. all points collinear)
+        return PnPResult(False, np.eye(4), no_inliers, f"PnP failed: {exc.msg.strip()}")
+    if not ok or inlier_idx is None:
+        return PnPResult(False, np.eye(4), no_inliers, "PnP-RANSAC found no consistent pose")
+    inliers = no_inliers.copy()
+    inliers[inlier_idx.reshape(-1)] = True
+    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    if not is_rigid(T):
+        return PnPResult(False, np.eye(4), inliers, "PnP returned a non-rigid transform")
+    if inliers.sum() < cfg.min_inliers:
+        return PnPResult(False, np.eye(4), inliers,
+                         f"too few PnP inliers: {int(inliers.sum())} < {cfg.min_inliers}")
+    return PnPResult(True, T, inliers, "")

@@ -1,0 +1,135 @@
+"""The inference API: ``Registrar`` turns (image, K, cloud) into ``T_cam_from_cloud``.
+
+    reg = Registrar.from_checkpoint()                  # shipped weights (random + warning if absent)
+    reg = Registrar.from_config(make_config("live", "M8"), device="cpu")
+    res = reg.register(image, K, points)               # RegistrationResult
+
+Stages (``res.timings_ms``): "preprocess" (validation, resize, pyramid), the model's
+"image_backbone", "phase", "point_backbone", "patches", "agents", "interaction", "heads",
+"coarse_matching", "fine_matching", then "pnp" and "total". Pixels come back in the caller's
+image coordinates: the network works at ``cfg.image_size`` with K scaled to it, and PnP runs
+there (its threshold is in network pixels), so only the reported pixels are mapped back.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from a2si_core.checkpoint import load_model
+from a2si_core.config import ModelConfig
+from a2si_core.model.a2si import A2SI, prepare_inputs
+from a2si_core.pnp import solve_pnp
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "a2si_live.pt"
+
+
+@dataclass
+class RegistrationResult:
+    """One registration. M = number of fine correspondences given to PnP."""
+    registered: bool                 # False is a normal outcome; ``reason`` says why
+    T_cam_from_cloud: np.ndarray     # (4, 4) float64; identity unless registered
+    pixels: np.ndarray               # (M, 2) float64 (u, v), original image coordinates
+    points: np.ndarray               # (M, 3) float64, cloud frame
+    scores: np.ndarray               # (M,) float64 match similarity
+    inliers: np.ndarray              # (M,) bool PnP inliers
+    num_inliers: int
+    inlier_ratio: float              # num_inliers / M (0 when M = 0)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    reason: str = ""                 # "" when registered
+    num_invalid_points: int = 0      # NaN/Inf rows removed from the input cloud
+
+
+class Registrar:
+    """A model plus its config on one device; ``register`` is thread-compatible, not reentrant."""
+
+    def __init__(self, model: A2SI, cfg: ModelConfig, device: str | torch.device = "cpu",
+                 metadata: dict | None = None):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.cfg = cfg
+        self.metadata = dict(metadata or {})
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, device: str | torch.device = "cpu",
+                    seed: int = 0) -> "Registrar":
+        """Random weights (seeded, without touching the global RNG): for tests and benchmarks."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = A2SI(cfg)
+        return cls(model, cfg, device, {"weights": "random", "seed": seed})
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike | None = None,
+                        device: str | torch.device = "cpu",
+                        cfg: ModelConfig | None = None) -> "Registrar":
+        """Load a checkpoint; ``path=None`` -> the shipped ``a2si_core/weights/a2si_live.pt``.
+
+        Without a shipped file, falls back to random ``live``/M8 weights (or ``cfg``'s) with a
+        logged warning, so the pipeline still runs. ``cfg``, when given, must agree with the
+        checkpoint's weight-shaping sections (the error lists the differences); its matching
+        and PnP settings override the stored ones.
+        """
+        if path is None:
+            if not DEFAULT_CHECKPOINT.is_file():
+                from a2si_core.config import make_config
+                log.warning("no shipped checkpoint at %s: using RANDOM weights; registrations "
+                            "will be meaningless until a trained checkpoint is given",
+                            DEFAULT_CHECKPOINT)
+                return cls.from_config(cfg or make_config("live", "M8"), device)
+            path = DEFAULT_CHECKPOINT
+        model, ckpt = load_model(path, cfg, device)
+        return cls(model, ckpt.config, device, {**ckpt.metadata, "checkpoint": str(path)})
+
+    # ----------------------------------------------------------------------------------------
+
+    def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray) -> RegistrationResult:
+        """Estimate ``T_cam_from_cloud`` for one image and one cloud.
+
+        Args:
+            image: HxWx3 uint8 RGB or HxW uint8, any size (resized internally, K scaled).
+            K: (3, 3) intrinsics of ``image``.
+            points: (N, 3) float32/float64 cloud; NaN/Inf rows are removed and counted.
+
+        Returns:
+            RegistrationResult.
+
+        Raises:
+            ValueError: empty or all-NaN cloud, wrong shapes or dtypes, singular K, image
+                smaller than the coarse patch grid.
+        """
+        t0 = time.perf_counter()
+        inputs = prepare_inputs(image, K, points, self.cfg)
+        timings = {"preprocess": 1000.0 * (time.perf_counter() - t0)}
+        with torch.no_grad():
+            outputs = self.model(inputs.to(self.device))
+            corr = self.model.match(outputs)
+        timings.update(outputs.timings_ms)
+
+        t1 = time.perf_counter()
+        pixels_net = corr.pixels.double().cpu().numpy()
+        points_m = corr.points.double().cpu().numpy()
+        scores = corr.scores.double().cpu().numpy()
+        pnp = solve_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp)
+        timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
+        timings["total"] = 1000.0 * (time.perf_counter() - t0)
+
+        sx, sy = inputs.scale
+        pixels = np.stack([(pixels_net[:, 0] + 0.5) / sx - 0.5,
+                           (pixels_net[:, 1] + 0.5) / sy - 0.5], axis=1)
+        count = len(pixels)
+        reason = pnp.reason
+        if inputs.num_invalid_points and not pnp.registered:
+            reason += f" ({inputs.num_invalid_points} NaN/Inf points removed)"
+        return RegistrationResult(
+            registered=pnp.registered, T_cam_from_cloud=pnp.T_cam_from_cloud, pixels=pixels,
+            points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
+            inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
+            reason=reason, num_invalid_points=inputs.num_invalid_points)

@@ -1,0 +1,858 @@
+"""``a2si-train``: train A2SI (any preset / variant M1-M8) on real and synthetic pairs.
+
+    a2si-train --run-dir runs/live-m8 --preset live --variant M8 \\
+        --data 7scenes:/work/shared/data/7scenes/redkitchen --frames 0:450 --image-stride 5 \\
+        [--data synthetic:DIR ...] [--val-data 7scenes:ROOT --val-frames 450:600] \\
+        [--epochs 40 --iters-per-epoch 100 --checkpoint-every 50 --set point.max_points=4000]
+
+Re-running the same command resumes from ``RUN_DIR/last.pt`` (model, optimiser, lr schedule,
+RNG states, epoch and iteration), so an interrupted run continues exactly where it stopped.
+Multi-GPU / multi-process: ``torchrun --nproc_per_node N -m a2si_core.train.train ...``
+(NCCL on CUDA, gloo on CPU; each process takes every N-th sample).
+
+One training step (batch size 1, as the baseline):
+    sample (image, depth, K, cloud, T_cam_from_cloud) --augment (rotation about the cloud
+    centre, translation, jitter, thinning)--> prepare_inputs --> A2SI.forward -> ModelOutputs
+    targets from the GT depth + pose (``a2si_core.data.supervision``, outside forward):
+        patch overlaps (image patches x superpoints), GT pixel-point pairs (fine map cells)
+    L_t = coarse circle loss + fine circle loss; Stage II epochs add
+    L_full = reinforce_loss(agents, L_t, alpha) (tri-stage variants only).
+
+The tri-stage schedule (``TriStageSchedule``) is evaluated per epoch: stage, alpha and tau are
+logged and the stage is set on the model before the epoch. Per-step randomness (sample order,
+augmentation, Bernoulli actions, fine-pair sampling) is drawn from generators seeded by
+(seed, epoch, iteration, rank), which is what makes resume bit-exact on the same device.
+
+``a2si-train --export CKPT --out FILE [--half]`` writes a deployable checkpoint (weights +
+config + data/metrics metadata, training state stripped).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import logging
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from a2si_core.checkpoint import load_checkpoint, save_checkpoint
+from a2si_core.config import ModelConfig, make_config
+from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patch_overlaps)
+from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
+from a2si_core.model.a2si import A2SI, ModelOutputs, prepare_inputs
+from a2si_core.model.agents import STAGE_REINFORCE, TriStageSchedule, reinforce_loss
+from a2si_core.train.losses import (LossConfig, coarse_matching_loss, fine_matching_loss,
+                                    sample_pairs, total_loss)
+
+log = logging.getLogger("a2si.train")
+
+TRAIN_STATE_FORMAT = "a2si-train-state/1"
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class AugmentConfig:
+    enabled: bool = True
+    max_rotation_deg: float = 10.4            # about a random axis through the cloud centre
+    translation_std: float = 0.1 / math.sqrt(3.0)  # metres per axis
+    jitter: float = 0.0025                    # metres, uniform +-
+    max_points: int = 30000                   # random thinning of the input cloud
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "live"
+    variant: str = "M8"
+    overrides: list[str] = field(default_factory=list)   # "section.key=value" on the preset
+    epochs: int = 20
+    iters_per_epoch: int = 0                  # 0 = one pass over the training pairs
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95                    # multiplied into lr after every epoch
+    grad_clip: float = 0.0                    # max grad norm, 0 = off (the baseline: off)
+    seed: int = 0
+    checkpoint_every: int = 0                 # also save last.pt every N iterations (0 = epochs only)
+    keep_epoch_checkpoints: bool = True       # epoch_NNN.pt next to last.pt
+    supervision_pixel_stride: int = 2         # pixels (network input) used for patch overlaps
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: list[str] = field(default_factory=list)         # "dataset:root" or manifest paths
+    split: str = "all"
+    frames: str | None = None                 # "START:END" for the real data (END exclusive)
+    image_stride: int = 25
+    val_data: list[str] = field(default_factory=list)
+    val_split: str = "all"
+    val_frames: str | None = None
+    val_image_stride: int = 25
+    val_every: int = 0                        # epochs between validations (0 = never)
+    val_max_pairs: int = 0                    # 0 = all validation pairs
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        d = dict(d)
+        aug = AugmentConfig(**d.pop("augment", {}))
+        loss = LossConfig(**d.pop("loss", {}))
+        known = {f.name for f in dataclasses.fields(cls)}
+        extra = set(d) - known
+        if extra:
+            raise ValueError(f"unknown training config key(s): {sorted(extra)}")
+        return cls(augment=aug, loss=loss, **d)
+
+    def model_config(self) -> ModelConfig:
+        return apply_overrides(make_config(self.preset, self.variant), self.overrides)
+
+
+# Fields that may change between the runs of one run folder without breaking its resume.
+_RESUMABLE_CHANGES = {"epochs", "checkpoint_every", "val_every", "val_max_pairs",
+                      "keep_epoch_checkpoints"}
+
+
+def _parse_value(text: str, current: Any):
+    if isinstance(current, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"expected true/false, got '{text}'")
+        return text.lower() in ("true", "1")
+    if isinstance(current, tuple):
+        if current and isinstance(current[0], tuple):
+            return tuple(tuple(int(x) for x in grp.split("x")) for grp in text.split(","))
+        cast = type(current[0]) if current else float
+        return tuple(cast(x) for x in text.split(","))
+    if isinstance(current, int):
+        return int(text)
+    if isinstance(current, float):
+        return float(text)
+    return text
+
+
+def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
+    """``["image_size=96,128", "point.max_points=2000", "interaction.image_levels=12x16,6x8"]``.
+
+    Values take the type of the field they replace; unknown keys are a ValueError naming them.
+    """
+    data = cfg.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override '{item}' is not key=value")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = data
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"override '{item}': unknown config section '{p}'")
+            node = node[p]
+        leaf = parts[-1]
+        if leaf not in node or isinstance(node[leaf], dict):
+            raise ValueError(f"override '{item}': unknown config key '{key}'")
+        current = node[leaf]
+        if isinstance(current, list):
+            current = tuple(tuple(c) if isinstance(c, list) else c for c in current)
+        try:
+            node[leaf] = _parse_value(text.strip(), current)
+        except ValueError as exc:
+            raise ValueError(f"override '{item}': {exc}") from exc
+    return ModelConfig.from_dict(data)
+
+
+# --------------------------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------------------------
+
+def parse_frames(text: str | None):
+    """'START:END' -> range(START, END) (END exclusive); None -> None."""
+    if text is None:
+        return None
+    try:
+        start, end = (int(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"frames '{text}' is not START:END") from None
+    if end <= start or start < 0:
+        raise ValueError(f"frames '{text}' is an empty or negative range")
+    return range(start, end)
+
+
+def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
+               cache_root: Path | None, progress: bool):
+    """One --data entry -> a PairDataset.
+
+    ``dataset:root`` reads a raw 7scenes / rgbdv2 root (prepared once into ``cache_root``) or
+    a synthetic folder (``synthetic:DIR``, as written by ``a2si-synth``); anything else is a
+    prepared manifest (file or folder).
+    """
+    from a2si_core.data.prepare import PairDataset
+
+    rng = parse_frames(frames)
+    if ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic"):
+        dataset, root = spec.split(":", 1)
+        if dataset == "synthetic":
+            return open_synthetic(root, split, progress)
+        cache = None
+        if cache_root is not None:
+            tag = f"{dataset}-{Path(root).resolve().name}-s{image_stride}-{split}"
+            if rng is not None:
+                tag += f"-f{rng.start}-{rng.stop}"
+            cache = cache_root / tag
+        return PairDataset(root, dataset=dataset, split=split, image_stride=image_stride,
+                           frames=rng, cache_dir=cache, progress=progress)
+    return PairDataset(spec, split=split, frames=rng, progress=progress)
+
+
+def open_synthetic(root: str, split: str, progress: bool):
+    """A folder written by ``a2si-synth`` -> a PairDataset over its pairs."""
+    from a2si_core.data.synthetic import open_synthetic_pairs
+
+    return open_synthetic_pairs(root, split=split, progress=progress)
+
+
+class ConcatPairs:
+    """Several PairDatasets as one index space (no copies)."""
+
+    def __init__(self, parts: list):
+        self.parts = [p for p in parts if len(p)]
+        self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def __getitem__(self, i: int):
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.parts[k][i - int(self.offsets[k])]
+
+
+def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.random.Generator,
+                 cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The baseline's cloud augmentation; returns (points', T_cam_from_cloud') consistent.
+
+    points' = R (p - c) + c + t (+ jitter), c the cloud centre, R a rotation by at most
+    ``max_rotation_deg`` about a random axis, t ~ N(0, translation_std^2) per axis; the GT
+    becomes ``T_cam_from_cloud @ inv(A)`` with A that rigid motion. Then at most
+    ``max_points`` points are kept at random.
+    """
+    points = np.asarray(points, dtype=np.float32)
+    if len(points) > cfg.max_points:
+        points = points[np.sort(rng.choice(len(points), cfg.max_points, replace=False))]
+    if not cfg.enabled:
+        return points, T_cam_from_cloud
+    axis = rng.normal(size=3)
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    angle = np.radians(rng.uniform(0.0, cfg.max_rotation_deg))
+    R, _ = cv2.Rodrigues(axis * angle)
+    c = points.astype(np.float64).mean(axis=0)
+    t = rng.normal(0.0, cfg.translation_std, size=3)
+    A = make_transform(R, c - R @ c + t)
+    out = transform_points(A, points.astype(np.float64))
+    out += rng.uniform(-cfg.jitter, cfg.jitter, size=out.shape)
+    return out.astype(np.float32), T_cam_from_cloud @ invert_transform(A)
+
+
+# --------------------------------------------------------------------------------------------
+# Supervision targets (GT depth + pose, never inside forward)
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Targets:
+    """Supervision of one pair at the network input resolution.
+
+    overlaps: (M, N_c) float32 GT overlap of every image patch with every superpoint.
+    pcd_valid: (N_c,) bool, superpoints with a usable patch.
+    fine_pixel_index: (F,) long into the flattened fine map; fine_point_index: (F,) long
+    into the fine points; fine_pix_uv (F,2), fine_pix_xyz (F,3), fine_pcd_uv (F,2),
+    fine_pcd_xyz (F,3) float32 (camera frame, network pixels).
+    """
+    overlaps: torch.Tensor
+    pcd_valid: torch.Tensor
+    fine_pixel_index: torch.Tensor
+    fine_point_index: torch.Tensor
+    fine_pix_uv: torch.Tensor
+    fine_pix_xyz: torch.Tensor
+    fine_pcd_uv: torch.Tensor
+    fine_pcd_xyz: torch.Tensor
+
+
+def network_depth(depth: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """GT depth resized to the network input (nearest: depth must not be blended across edges)."""
+    h, w = image_size
+    if depth.shape == (h, w):
+        return depth
+    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def point_patch_labels(patch_indices: np.ndarray, num_points: int) -> np.ndarray:
+    """(N_c, P) padded patch members -> (N_f,) superpoint of every fine point, -1 = none."""
+    labels = np.full(num_points, -1, dtype=np.int64)
+    rows = np.repeat(np.arange(patch_indices.shape[0]), patch_indices.shape[1])
+    flat = patch_indices.reshape(-1)
+    ok = flat < num_points
+    labels[flat[ok]] = rows[ok]
+    return labels
+
+
+def patch_overlap_matrix(outputs: ModelOutputs, depth_net: np.ndarray, K_net: np.ndarray,
+                         T_cam_from_cloud: np.ndarray, levels, pixel_stride: int) -> np.ndarray:
+    """(M, N_c) GT overlap of the model's image patches (all levels) with its superpoints."""
+    h, w = outputs.image_size
+    points_f = outputs.pcd_points_f.detach().cpu().numpy()
+    labels = point_patch_labels(outputs.pcd_patch_indices.cpu().numpy(), len(points_f))
+    n_c = outputs.pcd_points_c.shape[0]
+    blocks = []
+    for gh, gw in levels:
+        ov = patch_overlaps(depth_net, K_net, points_f, T_cam_from_cloud,
+                            grid_patch_map(h, w, gh, gw), labels, num_img_patches=gh * gw,
+                            num_pcd_patches=n_c, pixel_stride=pixel_stride)
+        blocks.append(ov.overlap)
+    return np.concatenate(blocks, axis=0)
+
+
+def build_targets(outputs: ModelOutputs, depth: np.ndarray, K_net: np.ndarray,
+                  T_cam_from_cloud: np.ndarray, cfg: ModelConfig, loss_cfg: LossConfig,
+                  pixel_stride: int) -> Targets:
+    """GT patch overlaps and fine pixel-point pairs for one forward pass's structures."""
+    h, w = outputs.image_size
+    depth_net = network_depth(depth, (h, w))
+    device = outputs.img_feats_c.device
+    overlaps = patch_overlap_matrix(outputs, depth_net, K_net, T_cam_from_cloud,
+                                    cfg.interaction.image_levels, pixel_stride)
+    fs = cfg.image.fine_stride
+    points_f = outputs.pcd_points_f.detach().cpu().numpy()
+    # candidate pixels: the top-left input pixel of every fine-map cell, so pixel -> cell is u // fs
+    pixels, point_idx = gt_correspondences(depth_net, K_net, points_f, T_cam_from_cloud,
+                                           pixel_stride=fs,
+                                           max_dist_3d=loss_cfg.fine_pos_radius_3d,
+                                           max_reproj_px=loss_cfg.fine_pos_radius_2d)
+    wf = w // fs
+    cell = (pixels[:, 1] // fs) * wf + pixels[:, 0] // fs
+    z = depth_net[pixels[:, 1], pixels[:, 0]].astype(np.float64)
+    fx, fy, cx, cy = K_net[0, 0], K_net[1, 1], K_net[0, 2], K_net[1, 2]
+    coords = outputs.img_coords_f.detach().cpu().numpy()[cell] if len(cell) else np.zeros((0, 2))
+    pix_xyz = np.stack([(coords[:, 0] - cx) * z / fx, (coords[:, 1] - cy) * z / fy, z], 1)
+    pcd_xyz = transform_points(T_cam_from_cloud, points_f[point_idx].astype(np.float64))
+    pcd_uv, _ = project(K_net, pcd_xyz) if len(pcd_xyz) else (np.zeros((0, 2)), None)
+
+    def t(a, dtype=torch.float32):
+        return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
+
+    return Targets(overlaps=t(overlaps), pcd_valid=outputs.pcd_patch_mask.to(device),
+                   fine_pixel_index=t(cell, torch.long), fine_point_index=t(point_idx, torch.long),
+                   fine_pix_uv=t(coords), fine_pix_xyz=t(pix_xyz.reshape(-1, 3)),
+                   fine_pcd_uv=t(np.asarray(pcd_uv).reshape(-1, 2)),
+                   fine_pcd_xyz=t(pcd_xyz.reshape(-1, 3)))
+
+
+def matching_losses(outputs: ModelOutputs, targets: Targets, loss_cfg: LossConfig,
+                    generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """(coarse loss, fine loss, number of GT fine pairs) of one pass."""
+    valid = targets.pcd_valid
+    coarse = coarse_matching_loss(outputs.img_feats_c, outputs.pcd_feats_c[valid],
+                                  targets.overlaps[:, valid], loss_cfg)
+    n = targets.fine_pixel_index.numel()
+    sel = sample_pairs(n, loss_cfg.fine_max_pairs, generator, outputs.img_feats_c.device)
+    img_f = outputs.img_feats_f.flatten(1).T                            # (Hf*Wf, Cf)
+    fine = fine_matching_loss(img_f[targets.fine_pixel_index[sel]],
+                              outputs.pcd_feats_f[targets.fine_point_index[sel]],
+                              targets.fine_pix_uv[sel], targets.fine_pix_xyz[sel],
+                              targets.fine_pcd_uv[sel], targets.fine_pcd_xyz[sel], loss_cfg)
+    return coarse, fine, n
+
+
+# --------------------------------------------------------------------------------------------
+# Distributed helpers
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> DistInfo:
+    """torchrun's environment -> process group (NCCL for CUDA, gloo for CPU); single process
+    otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _all_true(flag: bool, info: DistInfo) -> bool:
+    if not info.enabled:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0])
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return bool(t.item() > 0.5)
+
+
+def parameter_checksum(model: torch.nn.Module) -> float:
+    return float(sum(p.detach().double().sum().item() for p in model.parameters()))
+
+
+# --------------------------------------------------------------------------------------------
+# RNG
+# --------------------------------------------------------------------------------------------
+
+def step_seed(seed: int, epoch: int, iteration: int, rank: int) -> int:
+    return int(np.random.SeedSequence([seed, epoch, iteration, rank]).generate_state(1)[0])
+
+
+def capture_rng() -> dict:
+    """Global RNG states as plain containers (weights_only-loadable)."""
+    np_state = np.random.get_state()
+    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
+             "numpy": {"name": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                       "pos": int(np_state[2]), "has_gauss": int(np_state[3]),
+                       "cached": float(np_state[4])}}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"],
+                         n["has_gauss"], n["cached"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# --------------------------------------------------------------------------------------------
+# The trainer
+# --------------------------------------------------------------------------------------------
+
+class Trainer:
+    """One run folder: config, checkpoints (last.pt, epoch_NNN.pt, best.pt), metrics.jsonl,
+    TensorBoard events (tb/)."""
+
+    def __init__(self, tcfg: TrainConfig, run_dir: str | Path, device: str = "cpu",
+                 progress: bool = True, dist_info: DistInfo | None = None,
+                 train_data=None, val_data=None):
+        self.tcfg = tcfg
+        self.run_dir = Path(run_dir)
+        self.dist = dist_info or DistInfo()
+        self.device = torch.device(device)
+        self.progress = progress and self.dist.main
+        self.cfg = tcfg.model_config()
+        if tcfg.iters_per_epoch < 0 or tcfg.epochs < 1:
+            raise ValueError("epochs must be >= 1 and iters_per_epoch >= 0")
+        torch.manual_seed(tcfg.seed)
+        self.model = A2SI(self.cfg).to(self.device)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tcfg.lr,
+                                          weight_decay=tcfg.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tcfg.lr_decay)
+        self.schedule = TriStageSchedule(self.cfg.agents)
+        self.ddp = None
+        if self.dist.enabled:
+            # find_unused_parameters: Stage I and II use different parts of the agent module
+            self.ddp = torch.nn.parallel.DistributedDataParallel(
+                self.model, find_unused_parameters=True)
+        self.epoch = 0
+        self.iteration = 0          # within the epoch, next to run
+        self.global_step = 0
+        self.best: dict | None = None
+        self.train_seconds = 0.0
+        self.train_data = train_data
+        self.val_data = val_data
+        self.writer = None
+
+    # -- data ---------------------------------------------------------------------------------
+
+    def open_data(self) -> None:
+        cache = self.run_dir.parent / "prepared"
+        if self.train_data is None:
+            if not self.tcfg.data:
+                raise ValueError("no training data: give --data at least once")
+            self.train_data = ConcatPairs([open_pairs(s, self.tcfg.split, self.tcfg.frames,
+                                                      self.tcfg.image_stride, cache, self.progress)
+                                           for s in self.tcfg.data])
+        if len(self.train_data) == 0:
+            raise ValueError("the training data has no pairs (check --data, --split, --frames)")
+        if self.val_data is None and self.tcfg.val_data:
+            self.val_data = ConcatPairs([open_pairs(s, self.tcfg.val_split, self.tcfg.val_frames,
+                                                    self.tcfg.val_image_stride, cache,
+                                                    self.progress)
+                                         for s in self.tcfg.val_data])
+
+    def iters_in_epoch(self) -> int:
+        per_rank = math.ceil(len(self.train_data) / self.dist.world_size)
+        return self.tcfg.iters_per_epoch or per_rank
+
+    def sample_order(self, epoch: int) -> np.ndarray:
+        """This rank's sample indices for ``epoch``: seeded permutations, repeated as needed."""
+        n, need = len(self.train_data), self.iters_in_epoch() * self.dist.world_size
+        order, k = [], 0
+        while sum(len(o) for o in order) < need:
+            order.append(np.random.default_rng([self.tcfg.seed, epoch, k]).permutation(n))
+            k += 1
+        return np.concatenate(order)[:need][self.dist.rank::self.dist.world_size]
+
+    # -- state --------------------------------------------------------------------------------
+
+    def state(self) -> dict:
+        return {"format": TRAIN_STATE_FORMAT, "train_config": self.tcfg.to_dict(),
+                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                "epoch": self.epoch, "iteration": self.iteration, "global_step": self.global_step,
+                "rng": capture_rng(), "best": self.best, "train_seconds": self.train_seconds,
+                "world_size": self.dist.world_size}
+
+    def save(self, name: str) -> Path:
+        meta = {"epoch": self.epoch, "iteration": self.iteration, "global_step": self.global_step,
+                "variant": self.cfg.variant, "preset": self.cfg.preset,
+                "data": {"train": self.tcfg.data, "frames": self.tcfg.frames,
+                         "split": self.tcfg.split, "image_stride": self.tcfg.image_stride},
+                "train_state": self.state()}
+        return save_checkpoint(self.run_dir / name, self.model, self.cfg, meta)
+
+    def try_resume(self) -> bool:
+        path = self.run_dir / "last.pt"
+        if not path.is_file():
+            return False
+        ckpt = load_checkpoint(path, self.cfg, map_location=self.device)
+        st = ckpt.metadata.get("train_state")
+        if not st or st.get("format") != TRAIN_STATE_FORMAT:
+            raise ValueError(f"{path} holds no training state; start a new --run-dir")
+        old = TrainConfig.from_dict(st["train_config"])
+        changed = [k for k, v in old.to_dict().items()
+                   if v != self.tcfg.to_dict()[k] and k not in _RESUMABLE_CHANGES]
+        if changed:
+            raise ValueError(f"{self.run_dir} was started with other settings ({', '.join(changed)}"
+                             f"); resume it with the same arguments or use a new --run-dir")
+        if st["world_size"] != self.dist.world_size:
+            log.warning("resuming a %d-process run with %d processes: the sample order changes",
+                        st["world_size"], self.dist.world_size)
+        self.model.load_state_dict(ckpt.state_dict)
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.scheduler.load_state_dict(st["scheduler"])
+        self.epoch, self.iteration = st["epoch"], st["iteration"]
+        self.global_step, self.best = st["global_step"], st["best"]
+        self.train_seconds = st.get("train_seconds", 0.0)
+        restore_rng(st["rng"])
+        if self.dist.main:
+            log.info("resumed %s at epoch %d, iteration %d (step %d)", path, self.epoch,
+                     self.iteration, self.global_step)
+        return True
+
+    # -- one step -----------------------------------------------------------------------------
+
+    def train_step(self, sample, epoch: int, iteration: int) -> dict:
+        info = self.schedule(epoch)
+        seed = step_seed(self.tcfg.seed, epoch, iteration, self.dist.rank)
+        rng = np.random.default_rng(seed)
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed)
+        points, T = augment_pair(sample.points, sample.T_cam_from_cloud, rng, self.tcfg.augment)
+        inputs = prepare_inputs(sample.image, sample.K, points, self.cfg).to(self.device)
+        net = self.ddp if self.ddp is not None else self.model
+        outputs = net(inputs)
+        targets = build_targets(outputs, sample.depth, inputs.K, T, self.cfg, self.tcfg.loss,
+                                self.tcfg.supervision_pixel_stride)
+        coarse, fine, n_fine = matching_losses(outputs, targets, self.tcfg.loss, gen)
+        task = self.tcfg.loss.weight_coarse * coarse + self.tcfg.loss.weight_fine * fine
+        full = None
+        if outputs.agents is not None and info.stage == STAGE_REINFORCE:
+            full = reinforce_loss(outputs.agents, task, info.alpha, self.cfg.agents)
+        terms = total_loss(coarse, fine, full, self.tcfg.loss)
+        loss = terms["loss"]
+        ok = _all_true(bool(torch.isfinite(loss)), self.dist)
+        self.optimizer.zero_grad(set_to_none=True)
+        if ok:
+            loss.backward()
+            if self.tcfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.tcfg.grad_clip)
+            self.optimizer.step()
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out.update(stage=info.stage, alpha=info.alpha, tau=info.tau, gt_pairs=n_fine,
+                   positives=int((targets.overlaps > self.tcfg.loss.coarse_pos_overlap).sum()),
+                   skipped=not ok, lr=self.optimizer.param_groups[0]["lr"])
+        if outputs.agents is not None:
+            out["agents_selected"] = float(outputs.agents.actions.sum())
+        return out
+
+    # -- validation ---------------------------------------------------------------------------
+
+    def validate(self) -> dict:
+        """Registration metrics of the current weights on the validation pairs (rank 0)."""
+        from a2si_core.train.evaluate import evaluate_pairs
+
+        model = copy.deepcopy(self.model)
+        res = evaluate_pairs(model, self.cfg, self.val_data, device=self.device,
+                             max_pairs=self.tcfg.val_max_pairs, progress=False)
+        return res["mean"]
+
+    # -- loop ---------------------------------------------------------------------------------
+
+    def _log(self, record: dict) -> None:
+        if not self.dist.main:
+            return
+        with open(self.run_dir / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.writer is not None:
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and not isinstance(v, bool) and k not in (
+                        "epoch", "iteration", "step"):
+                    self.writer.add_scalar(f"{record.get('kind', 'train')}/{k}", v,
+                                           record["step"])
+
+    def run(self, stop_after: int | None = None) -> dict:
+        """Train until ``epochs`` (or ``stop_after`` more steps: an interruption for tests).
+
+        Returns {"epoch", "global_step", "seconds", "last_loss"}.
+        """
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.open_data()
+        self.try_resume()
+        if self.dist.main:
+            (self.run_dir / "train_config.json").write_text(json.dumps(self.tcfg.to_dict(), indent=1))
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+                self.writer = SummaryWriter(str(self.run_dir / "tb"))
+            except ImportError:
+                log.warning("tensorboard is not installed: no TensorBoard curves")
+            log.info("training %s/%s: %d pairs, %d iterations per epoch, %d epochs, %d process(es)",
+                     self.cfg.preset, self.cfg.variant, len(self.train_data), self.iters_in_epoch(),
+                     self.tcfg.epochs, self.dist.world_size)
+        done, last = 0, math.nan
+        self.model.train()
+        while self.epoch < self.tcfg.epochs:
+            info = self.schedule(self.epoch)
+            self.model.set_agent_stage(info.stage)
+            order = self.sample_order(self.epoch)
+            n_iter = len(order)
+            bar = tqdm(total=n_iter, initial=self.iteration, desc=f"epoch {self.epoch} "
+                       f"(stage {info.stage})", disable=not self.progress, mininterval=5.0,
+                       dynamic_ncols=True)
+            sums: dict[str, float] = {}
+            while self.iteration < n_iter:
+                if stop_after is not None and done >= stop_after:
+                    bar.close()
+                    return self._finish(last, interrupted=True)
+                t0 = time.perf_counter()
+                sample = self.train_data[int(order[self.iteration])]
+                rec = self.train_step(sample, self.epoch, self.iteration)
+                dt = time.perf_counter() - t0
+                self.train_seconds += dt
+                last = rec["loss"]
+                self.iteration += 1
+                self.global_step += 1
+                done += 1
+                rec.update(kind="train", epoch=self.epoch, iteration=self.iteration - 1,
+                           step=self.global_step, seconds=dt, pair=sample.name)
+                self._log(rec)
+                for k in ("loss", "coarse", "fine", "full"):
+                    if k in rec:
+                        sums[k] = sums.get(k, 0.0) + rec[k]
+                sums["n"] = sums.get("n", 0) + 1
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", c=f"{rec['coarse']:.3f}",
+                                f=f"{rec['fine']:.3f}", s=f"{dt:.2f}")
+                bar.update(1)
+                if (self.tcfg.checkpoint_every and self.global_step % self.tcfg.checkpoint_every == 0
+                        and self.dist.main and self.iteration < n_iter):
+                    self.save("last.pt")
+            bar.close()
+            self.epoch += 1
+            self.iteration = 0
+            self.scheduler.step()
+            summary = {k: v / sums["n"] for k, v in sums.items() if k != "n"} if sums else {}
+            val = None
+            if (self.val_data is not None and len(self.val_data) and self.tcfg.val_every
+                    and self.epoch % self.tcfg.val_every == 0 and self.dist.main):
+                val = self.validate()
+                self._log({"kind": "val", "epoch": self.epoch - 1, "step": self.global_step,
+                           **{k: v for k, v in val.items() if isinstance(v, (int, float))}})
+                key = (val["RR"], val["IR"])
+                if self.best is None or key > (self.best["RR"], self.best["IR"]):
+                    self.best = {"epoch": self.epoch - 1, "step": self.global_step,
+                                 **{k: val[k] for k in ("IR", "FMR", "RR", "PIR", "RRE", "RTE")}}
+            if self.dist.main:
+                self.save("last.pt")
+                if self.tcfg.keep_epoch_checkpoints:
+                    self.save(f"epoch_{self.epoch - 1:03d}.pt")
+                if val is not None and self.best["epoch"] == self.epoch - 1:
+                    self.save("best.pt")
+                msg = " ".join(f"{k} {v:.4f}" for k, v in summary.items())
+                if val is not None:
+                    msg += (f" | val RR {100 * val['RR']:.1f} IR {100 * val['IR']:.1f} "
+                            f"FMR {100 * val['FMR']:.1f}")
+                log.info("epoch %d done (stage %d, step %d, %.0f s trained): %s", self.epoch - 1,
+                         info.stage, self.global_step, self.train_seconds, msg)
+        return self._finish(last, interrupted=False)
+
+    def _finish(self, last: float, interrupted: bool) -> dict:
+        if self.dist.enabled:
+            sums = torch.tensor([parameter_checksum(self.model)], dtype=torch.float64)
+            lo, hi = sums.clone(), sums.clone()
+            dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+            dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+            if self.dist.main:
+                log.info("ddp: %d processes, parameter checksum spread %.3g", self.dist.world_size,
+                         float(hi - lo))
+        if interrupted and self.dist.main:
+            self.save("last.pt")
+        if self.writer is not None:
+            self.writer.flush()
+        return {"epoch": self.epoch, "global_step": self.global_step, "seconds": self.train_seconds,
+                "last_loss": last}
+
+
+# --------------------------------------------------------------------------------------------
+# Export
+# --------------------------------------------------------------------------------------------
+
+def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
+                      metadata: dict | None = None) -> Path:
+    """A training checkpoint -> a deployable one (weights + config + data/metrics metadata)."""
+    ckpt = load_checkpoint(src)
+    model = A2SI(ckpt.config)
+    model.load_state_dict(ckpt.state_dict)
+    meta = {k: v for k, v in ckpt.metadata.items()
+            if k not in ("train_state", "version", "created", "dtype")}
+    st = ckpt.metadata.get("train_state") or {}
+    if st:
+        meta["training"] = {"train_config": st.get("train_config"), "best": st.get("best"),
+                            "train_seconds": st.get("train_seconds"),
+                            "world_size": st.get("world_size")}
+    meta["source"] = str(src)
+    meta.update(metadata or {})
+    return save_checkpoint(dst, model, ckpt.config, meta, half=half)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="a2si-train", description=(
+        "Train A2SI (presets paper/live, variants M1-M8). Re-run the same command to resume "
+        "from RUN_DIR/last.pt. Multi-process: torchrun --nproc_per_node N -m "
+        "a2si_core.train.train ..."))
+    ap.add_argument("--run-dir", help="output folder (checkpoints, metrics.jsonl, tb/)")
+    ap.add_argument("--preset", default=d.preset, choices=["paper", "live"])
+    ap.add_argument("--variant", default=d.variant, choices=[f"M{i}" for i in range(1, 9)])
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="model config override, e.g. point.max_points=4000 (repeatable)")
+    ap.add_argument("--data", action="append", default=[], metavar="SPEC",
+                    help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)")
+    ap.add_argument("--split", default=d.split, choices=["train", "val", "test", "all"])
+    ap.add_argument("--frames", default=None, metavar="START:END",
+                    help="frame range of the real data, END exclusive (e.g. 0:450)")
+    ap.add_argument("--image-stride", type=int, default=d.image_stride)
+    ap.add_argument("--val-data", action="append", default=[], metavar="SPEC")
+    ap.add_argument("--val-split", default=d.val_split, choices=["train", "val", "test", "all"])
+    ap.add_argument("--val-frames", default=None, metavar="START:END")
+    ap.add_argument("--val-image-stride", type=int, default=d.val_image_stride)
+    ap.add_argument("--val-every", type=int, default=d.val_every, help="epochs (0 = never)")
+    ap.add_argument("--val-max-pairs", type=int, default=d.val_max_pairs)
+    ap.add_argument("--epochs", type=int, default=d.epochs)
+    ap.add_argument("--iters-per-epoch", type=int, default=d.iters_per_epoch,
+                    help="iterations per epoch and process (0 = one pass over the pairs)")
+    ap.add_argument("--lr", type=float, default=d.lr)
+    ap.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    ap.add_argument("--lr-decay", type=float, default=d.lr_decay, help="per epoch")
+    ap.add_argument("--grad-clip", type=float, default=d.grad_clip)
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
+                    help="also save last.pt every N iterations")
+    ap.add_argument("--no-epoch-checkpoints", action="store_true")
+    ap.add_argument("--no-augment", action="store_true")
+    ap.add_argument("--max-points", type=int, default=d.augment.max_points,
+                    help="random thinning of the training clouds")
+    ap.add_argument("--stop-after", type=int, default=None,
+                    help="stop after N iterations of this invocation (saving last.pt)")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = default)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--export", metavar="CKPT", help="export CKPT to --out and exit")
+    ap.add_argument("--out", help="with --export: destination file")
+    ap.add_argument("--full-precision", action="store_true",
+                    help="with --export: keep float32 (default float16 storage)")
+    ap.add_argument("--metrics-json", help="with --export: a2si-eval JSON whose 'mean' is stored")
+    return ap
+
+
+def config_from_args(args) -> TrainConfig:
+    d = TrainConfig()
+    return TrainConfig(
+        preset=args.preset, variant=args.variant, overrides=list(args.overrides),
+        epochs=args.epochs, iters_per_epoch=args.iters_per_epoch, lr=args.lr,
+        weight_decay=args.weight_decay, lr_decay=args.lr_decay, grad_clip=args.grad_clip,
+        seed=args.seed, checkpoint_every=args.checkpoint_every,
+        keep_epoch_checkpoints=not args.no_epoch_checkpoints,
+        supervision_pixel_stride=d.supervision_pixel_stride,
+        augment=AugmentConfig(enabled=not args.no_augment, max_points=args.max_points),
+        data=list(args.data), split=args.split, frames=args.frames,
+        image_stride=args.image_stride, val_data=list(args.val_data), val_split=args.val_split,
+        val_frames=args.val_frames, val_image_stride=args.val_image_stride,
+        val_every=args.val_every, val_max_pairs=args.val_max_pairs)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    try:
+        if args.export:
+            if not args.out:
+                raise ValueError("--export needs --out FILE")
+            extra = {}
+            if args.metrics_json:
+                extra["metrics"] = json.loads(Path(args.metrics_json).read_text())["mean"]
+            path = export_checkpoint(args.export, args.out, half=not args.full_precision,
+                                     metadata=extra)
+            print(f"exported {args.export} -> {path} ({path.stat().st_size / 1e6:.1f} MB)")
+            return 0
+        if not args.run_dir:
+            raise ValueError("--run-dir is required for training")
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        tcfg = config_from_args(args)
+        info = init_distributed(args.device)
+        device = args.device
+        if device.startswith("cuda") and info.enabled:
+            device = f"cuda:{info.local_rank}"
+            torch.cuda.set_device(device)
+        trainer = Trainer(tcfg, args.run_dir, device=device, progress=not args.quiet,
+                          dist_info=info)
+        result = trainer.run(stop_after=args.stop_after)
+        if info.main:
+            print(json.dumps(result))
+        if info.enabled:
+            dist.barrier()
+            dist.destroy_process_group()
+        return 0
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"a2si-train: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,666 @@
+"""register_node: live image-to-point-cloud registration (A2SI) as a ROS 2 localization node.
+
+Fragment mode: Image + CameraInfo + a local PointCloud2, paired by approximate time.
+Map mode: a latched map PointCloud2 plus a prior pose (topic or the last good estimate);
+the map is cropped to the prior frustum, or searched coarsely when no prior exists.
+
+Threading: subscriptions and the diagnostics timer share the default (mutually exclusive)
+group and only convert, validate and hand off; a guard condition wakes the inference
+callback, which runs alone in its own MutuallyExclusiveCallbackGroup and always takes the
+newest synchronised input from a single-slot mailbox. A MultiThreadedExecutor runs both, so
+no subscription ever waits for inference and memory is bounded by the sync queues plus one
+slot. Topics, parameters, frames and the covariance are documented in docs/ros.md.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import InvalidParameterValueException, ParameterException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+
+from a2si_core import localization
+from a2si_core.geometry import invert_transform
+from a2si_ros.conversions import (ConversionError, Undistorter, camera_info_to_K,
+                                  cloud_to_numpy, image_to_numpy, make_pose_stamped,
+                                  make_pose_with_covariance, ns_to_stamp, numpy_to_image,
+                                  pose_msg_to_matrix, stamp_to_ns, to_model_image)
+from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
+
+# REP-103 body axes (x forward, y left, z up) expressed in the OpenCV optical frame.
+T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
+                                [0.0, 0.0, -1.0, 0.0],
+                                [1.0, 0.0, 0.0, 0.0],
+                                [0.0, 0.0, 0.0, 1.0]])
+# The inference group needs one thread, conversions and diagnostics one more; a third keeps
+# diagnostics flowing while a burst of large clouds is being converted.
+EXECUTOR_THREADS = 3
+
+_F, _I, _S, _B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER,
+                  ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_BOOL)
+
+# name -> (default, description, range (lo, hi) or choices tuple or None, read_only)
+PARAMETERS: dict[str, tuple] = {
+    "mode": ("fragment", "fragment (image+camera_info+local cloud) or map (latched map + prior)",
+             ("fragment", "map"), True),
+    "checkpoint": ("", "model checkpoint path; empty = the shipped default "
+                   "(a2si_core/weights), random weights with a warning if none is shipped",
+                   None, True),
+    "preset": ("", "empty = use the checkpoint; live/paper = build that preset with RANDOM "
+               "weights (tests and benchmarks only)", ("", "live", "paper"), True),
+    "variant": ("M8", "paper variant used with preset", ("M1", "M2", "M3", "M4", "M5", "M6",
+                                                          "M7", "M8"), True),
+    "device": ("cpu", "torch device: cpu, cuda or cuda:N", None, True),
+    "image_topic": ("image", "sensor_msgs/Image input", None, True),
+    "camera_info_topic": ("camera_info", "sensor_msgs/CameraInfo input", None, True),
+    "cloud_topic": ("cloud", "fragment mode: local sensor_msgs/PointCloud2", None, True),
+    "map_topic": ("map_cloud", "map mode: latched (transient-local) map PointCloud2", None, True),
+    "prior_pose_topic": ("prior_pose", "map mode: geometry_msgs/PoseStamped prior camera pose",
+                         None, True),
+    "initialpose_topic": ("initialpose", "map mode: PoseWithCovarianceStamped prior (RViz)",
+                          None, True),
+    "pose_topic": ("pose", "geometry_msgs/PoseStamped output", None, True),
+    "pose_cov_topic": ("pose_with_covariance", "PoseWithCovarianceStamped output", None, True),
+    "match_image_topic": ("match_image", "match visualisation output", None, True),
+    "frame_id": ("", "frame of the published poses; empty = the cloud's/map's header frame; "
+                 "non-empty = clouds/maps/priors in another (non-empty) frame are rejected",
+                 None, True),
+    "camera_frame_id": ("", "expected image/camera_info frame; empty = accept any", None, True),
+    "pose_convention": ("optical", "pose of the optical frame (z forward, x right, y down) "
+                        "or of the REP-103 body frame (x forward, y left, z up) at the same "
+                        "origin; priors are read in the same convention", ("optical", "body"),
+                        False),
+    "sync_slop": (0.05, "max stamp spread (s) within one synchronised set", (0.0, 10.0), False),
+    "sync_queue_size": (10, "messages kept per input stream while waiting for a match",
+                        (1, 100), True),
+    "sync_camera_info": (True, "true: CameraInfo is part of the synchronised set; false: the "
+                         "latest CameraInfo is used with every image", None, True),
+    "max_image_age": (1.0, "images older (or further in the future) than this many seconds "
+                      "against the node clock are rejected; 0 disables", (0.0, 3600.0), False),
+    "max_image_pixels": (4096 * 4096, "larger images are rejected", (1, 1 << 28), False),
+    "max_cloud_points": (2_000_000, "larger clouds (height*width) are rejected", (1, 1 << 28),
+                         False),
+    "min_cloud_points": (50, "clouds/crops with fewer finite points are rejected",
+                         (1, 1 << 28), False),
+    "min_inliers": (15, "fewer PnP inliers: rejected (diagnostic only)", (0, 1_000_000), False),
+    "min_inlier_ratio": (0.0, "lower inlier ratio: rejected", (0.0, 1.0), False),
+    "max_translation_jump": (1.0, "metres the camera may move between accepted poses within "
+                             "jump_timeout; 0 disables", (0.0, 1000.0), False),
+    "max_rotation_jump": (45.0, "degrees the camera may turn between accepted poses within "
+                          "jump_timeout; 0 disables", (0.0, 180.0), False),
+    "jump_timeout": (2.0, "an accepted pose older than this (s, by image stamp) no longer "
+                     "constrains jumps", (0.0, 3600.0), False),
+    "crop_depth_min": (0.1, "map mode: nearest kept depth (m) of the prior frustum",
+                       (0.0, 1000.0), False),
+    "crop_depth_max": (6.0, "map mode: farthest kept depth (m)", (0.01, 1000.0), False),
+    "crop_margin": (0.25, "map mode: frustum margin as a fraction of the image size per side",
+                    (0.0, 5.0), False),
+    "global_search": (True, "map mode without prior (or an empty prior crop): search map crops",
+                      None, False),
+    "global_crop_size": (4.0, "global search cube side (m)", (0.1, 1000.0), False),
+    "global_stride": (2.0, "global search crop-centre pitch (m)", (0.05, 1000.0), False),
+    "global_max_crops": (50, "global search: at most this many crops (most populated)",
+                         (1, 100_000), False),
+    "pnp_reprojection_error": (0.0, "PnP RANSAC threshold in network-input pixels; 0 = the "
+                               "model config's", (0.0, 100.0), True),
+    "pnp_iterations": (0, "PnP RANSAC iterations; 0 = the model config's", (0, 1_000_000), True),
+    "pnp_confidence": (0.0, "PnP RANSAC confidence; 0 = the model config's", (0.0, 1.0), True),
+    "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
+                                   (0.01, 100.0), False),
+    "publish_match_image": (False, "publish the match visualisation", None, False),
+    "diagnostics_period": (1.0, "seconds between periodic /diagnostics", (0.05, 60.0), True),
+}
+
+_DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
+
+
+def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
+    d = ParameterDescriptor(name=name, description=text, read_only=read_only)
+    if isinstance(default, bool):
+        d.type = _B
+    elif isinstance(default, int):
+        d.type = _I
+    elif isinstance(default, float):
+        d.type = _F
+    else:
+        d.type = _S
+    if isinstance(spec, tuple) and not isinstance(default, str):
+        lo, hi = spec
+        if d.type == _I:
+            d.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi),
+                                                         step=0.0)]
+    elif isinstance(spec, tuple):
+        d.additional_constraints = "one of: " + ", ".join(repr(c) for c in spec)
+    return d
+
+
+def _check_value(name: str, value) -> str:
+    """'' when ``value`` is acceptable for ``name`` beyond what the descriptor enforces."""
+    default, _, spec, _ = PARAMETERS[name]
+    if isinstance(default, str) and isinstance(spec, tuple) and value not in spec:
+        return f"{name}={value!r} is not one of {list(spec)}"
+    if name == "device" and not _DEVICE.match(value):
+        return f"device={value!r} is not cpu, cuda or cuda:N"
+    return ""
+
+
+@dataclass
+class Frame:
+    """One synchronised input, converted."""
+    stamp_ns: int
+    header_stamp: object
+    image: np.ndarray
+    image_frame: str
+    K: np.ndarray
+    D: np.ndarray
+    distortion_model: str
+    info_size: tuple[int, int]
+    info_frame: str
+    cloud: np.ndarray | None
+    cloud_frame: str
+
+
+class RegisterNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__("register_node", **kwargs)
+        for name, (default, text, spec, ro) in PARAMETERS.items():
+            self.declare_parameter(name, default, _descriptor(name, default, text, spec, ro))
+        for name in PARAMETERS:
+            problem = _check_value(name, self.get_parameter(name).value)
+            if problem:
+                raise InvalidParameterValueException(name, self.get_parameter(name).value,
+                                                     problem)
+        self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        problem = self._cross_check(self.p)
+        if problem:
+            raise InvalidParameterValueException("crop_depth_min", self.p["crop_depth_min"],
+                                                 problem)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self.registrar = self._build_registrar()
+        self.map_mode = self.p["mode"] == "map"
+        streams = ["image"] + (["camera_info"] if self.p["sync_camera_info"] else [])
+        if not self.map_mode:
+            streams.append("cloud")
+        self.sync = ApproximateSync(streams, self.p["sync_slop"], self.p["sync_queue_size"])
+        self.slot = LatestSlot()
+        self.undistort = Undistorter()
+        self.rates = {k: RateMeter() for k in ("image", "camera_info", "cloud", "pose")}
+        self.bad_inputs: dict[str, int] = {}
+        self.counts = {"registered": 0, "rejected": 0, "not_registered": 0, "errors": 0}
+        self.last = {"level": DiagnosticStatus.OK, "message": "waiting for input",
+                     "inliers": 0, "inlier_ratio": 0.0, "inference_ms": 0.0, "latency_ms": 0.0}
+        self.last_received = {"image": -1, "cloud": -1}
+        self.latest_info: tuple | None = None
+        self.map_points: np.ndarray | None = None
+        self.map_frame = ""
+        self.map_crops: list[np.ndarray] | None = None
+        self.prior: tuple[np.ndarray, str] | None = None   # (T_cam_from_map, source)
+        self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
+        self._lock = threading.Lock()
+
+        self.infer_group = MutuallyExclusiveCallbackGroup()
+        self.wake = self.create_guard_condition(self._infer, callback_group=self.infer_group)
+        p = self.p
+        self.create_subscription(Image, p["image_topic"], self._on_image, qos_profile_sensor_data)
+        self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info,
+                                 qos_profile_sensor_data)
+        if self.map_mode:
+            latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
+                                 reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self.create_subscription(PointCloud2, p["map_topic"], self._on_map, latched)
+            self.create_subscription(PoseStamped, p["prior_pose_topic"], self._on_prior, 10)
+            self.create_subscription(PoseWithCovarianceStamped, p["initialpose_topic"],
+                                     self._on_prior, 10)
+        else:
+            self.create_subscription(PointCloud2, p["cloud_topic"], self._on_cloud,
+                                     qos_profile_sensor_data)
+        self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], 10)
+        self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.pub_match = self.create_publisher(Image, p["match_image_topic"], 1)
+        self.create_timer(p["diagnostics_period"], self._periodic_diagnostics)
+        self.get_logger().info(f"register_node ready in {p['mode']} mode on {p['device']}")
+
+    # ------------------------------------------------------------------ parameters
+    @staticmethod
+    def _cross_check(values: dict) -> str:
+        if values["crop_depth_min"] >= values["crop_depth_max"]:
+            return (f"crop_depth_min {values['crop_depth_min']} must be < crop_depth_max "
+                    f"{values['crop_depth_max']}")
+        return ""
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        new = dict(self.p)
+        for prm in params:
+            if prm.name in PARAMETERS:
+                problem = _check_value(prm.name, prm.value)
+                if problem:
+                    return SetParametersResult(successful=False, reason=problem)
+                new[prm.name] = prm.value
+        problem = self._cross_check(new)
+        if problem:
+            return SetParametersResult(successful=False, reason=problem)
+        self.p = new
+        self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
+        return SetParametersResult(successful=True)
+
+    def _build_registrar(self):
+        from a2si_core.config import make_config
+        from a2si_core.registrar import Registrar
+        p = self.p
+        pnp = {k: v for k, v in (("reprojection_error", p["pnp_reprojection_error"]),
+                                 ("iterations", p["pnp_iterations"]),
+                                 ("confidence", p["pnp_confidence"])) if v}
+        device = p["device"]
+        if device.startswith("cuda"):
+            import torch
+            if not torch.cuda.is_available():
+                raise InvalidParameterValueException("device", device, "CUDA is not available")
+        if p["preset"]:
+            reg = Registrar.from_config(make_config(p["preset"], p["variant"]), device=device)
+        else:
+            path = p["checkpoint"] or None
+            if path is not None and not Path(path).is_file():
+                raise InvalidParameterValueException("checkpoint", path, "file does not exist")
+            reg = Registrar.from_checkpoint(path, device=device)
+        # The Registrar reads cfg.pnp on every call, so overriding it here is enough.
+        reg.cfg = dataclasses.replace(reg.cfg, pnp=dataclasses.replace(reg.cfg.pnp, **pnp))
+        if reg.metadata.get("weights") == "random":
+            self.get_logger().warn("model has RANDOM weights (preset given or no shipped "
+                                   "checkpoint): registrations are meaningless")
+        else:
+            self.get_logger().info(f"model: {reg.metadata.get('checkpoint', '?')}")
+        return reg
+
+    # ------------------------------------------------------------------ diagnostics
+    def _status(self, level, message: str, extra: dict | None = None) -> DiagnosticStatus:
+        values = {"mode": self.p["mode"], "event": message}
+        values.update(extra or {})
+        values.update({f"rate_{k}_hz": f"{m.rate():.2f}" for k, m in self.rates.items()})
+        values.update({f"dropped.{k}": str(v) for k, v in self.sync.drop_counts().items()})
+        values["dropped.busy"] = str(self.slot.busy_drops)
+        values["sync_pending"] = str(self.sync.pending())
+        with self._lock:
+            values.update({f"bad_input.{k}": str(v) for k, v in sorted(self.bad_inputs.items())})
+            values.update({k: str(v) for k, v in self.counts.items()})
+        return DiagnosticStatus(level=level, name="a2si: register_node", message=message,
+                                hardware_id=self.get_fully_qualified_name(),
+                                values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+
+    def _publish_status(self, status: DiagnosticStatus) -> None:
+        arr = DiagnosticArray(status=[status])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(arr)
+
+    def _bad_input(self, kind: str, level, reason: str, stamp_ns: int | None = None) -> None:
+        """A message that cannot be used: counted, reported at once, never raised."""
+        with self._lock:
+            self.bad_inputs[kind] = self.bad_inputs.get(kind, 0) + 1
+        extra = {"reason": reason, "input": kind}
+        if stamp_ns is not None:
+            extra["image_stamp"] = str(stamp_ns)
+        self._publish_status(self._status(level, f"{kind}: {reason}", extra))
+
+    def _periodic_diagnostics(self) -> None:
+        last = self.last
+        extra = {"reason": last["message"], "inliers": last["inliers"],
+                 "inlier_ratio": f"{last['inlier_ratio']:.3f}",
+                 "inference_ms": f"{last['inference_ms']:.1f}",
+                 "latency_ms": f"{last['latency_ms']:.1f}",
+                 "map_points": 0 if self.map_points is None else len(self.map_points),
+                 "has_prior": self.prior is not None}
+        self._publish_status(self._status(last["level"], last["message"], extra))
+
+    # ------------------------------------------------------------------ subscriptions
+    def _check_stamp(self, kind: str, header) -> int | None:
+        try:
+            ns = stamp_to_ns(header.stamp)
+        except ConversionError as exc:
+            self._bad_input(kind, DiagnosticStatus.ERROR, str(exc))
+            return None
+        max_age = self.p["max_image_age"]
+        if max_age > 0 and kind == "image":
+            age = (self.get_clock().now().nanoseconds - ns) * 1e-9
+            if age > max_age:
+                self._bad_input(kind, DiagnosticStatus.WARN,
+                                f"stale: stamp is {age:.2f} s old > max_image_age {max_age}", ns)
+                return None
+            if -age > max_age:
+                self._bad_input(kind, DiagnosticStatus.WARN,
+                                f"stamp {-age:.2f} s in the future > max_image_age {max_age}", ns)
+                return None
+        if kind in self.last_received:
+            if ns <= self.last_received[kind]:
+                self._bad_input(kind, DiagnosticStatus.WARN,
+                                f"out-of-order: stamp {ns} not newer than {self.last_received[kind]}",
+                                ns)
+                return None
+            self.last_received[kind] = ns
+        return ns
+
+    def _offer(self, stream: str, ns: int, item) -> None:
+        match = self.sync.add(stream, ns, item)
+        if match is None:
+            return
+        image_ns, (img, header, img_frame) = match["image"]
+        if "camera_info" in match:
+            info = match["camera_info"][1]
+        elif self.latest_info is not None:
+            info = self.latest_info
+        else:
+            self._bad_input("camera_info", DiagnosticStatus.WARN,
+                            f"no CameraInfo received on '{self.p['camera_info_topic']}' yet",
+                            image_ns)
+            return
+        cloud, cloud_frame = match["cloud"][1] if "cloud" in match else (None, "")
+        self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud, cloud_frame))
+        self.wake.trigger()
+
+    def _on_image(self, msg: Image) -> None:
+        self.rates["image"].tick()
+        try:
+            img = image_to_numpy(msg, self.p["max_image_pixels"])
+        except ConversionError as exc:
+            self._bad_input("image", DiagnosticStatus.ERROR, str(exc), self._safe_ns(msg))
+            return
+        if not self._frame_ok("image", msg.header.frame_id, self.p["camera_frame_id"],
+                              self._safe_ns(msg)):
+            return
+        ns = self._check_stamp("image", msg.header)
+        if ns is not None:
+            self._offer("image", ns, (img, msg.header, msg.header.frame_id))
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.rates["camera_info"].tick()
+        try:
+            K, D, model, size = camera_info_to_K(msg)
+            ns = stamp_to_ns(msg.header.stamp)
+        except ConversionError as exc:
+            self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc))
+            return
+        if not self._frame_ok("camera_info", msg.header.frame_id, self.p["camera_frame_id"]):
+            return
+        info = (K, D, model, size, msg.header.frame_id)
+        if self.p["sync_camera_info"]:
+            self._offer("camera_info", ns, info)
+        else:
+            self.latest_info = info
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        self.rates["cloud"].tick()
+        try:
+            pts = cloud_to_numpy(msg, self.p["max_cloud_points"])
+        except ConversionError as exc:
+            self._bad_input("cloud", DiagnosticStatus.ERROR, str(exc))
+            return
+        if len(pts) < self.p["min_cloud_points"]:
+            self._bad_input("cloud", DiagnosticStatus.WARN,
+                            f"{len(pts)} finite points < min_cloud_points "
+                            f"{self.p['min_cloud_points']}")
+            return
+        if not self._frame_ok("cloud", msg.header.frame_id, self.p["frame_id"]):
+            return
+        ns = self._check_stamp("cloud", msg.header)
+        if ns is not None:
+            self._offer("cloud", ns, (pts, msg.header.frame_id))
+
+    def _on_map(self, msg: PointCloud2) -> None:
+        try:
+            pts = cloud_to_numpy(msg, self.p["max_cloud_points"])
+        except ConversionError as exc:
+            self._bad_input("map", DiagnosticStatus.ERROR, str(exc))
+            return
+        if len(pts) < self.p["min_cloud_points"]:
+            self._bad_input("map", DiagnosticStatus.WARN,
+                            f"{len(pts)} finite points < min_cloud_points")
+            return
+        if not self._frame_ok("map", msg.header.frame_id, self.p["frame_id"]):
+            return
+        with self._lock:
+            self.map_points, self.map_frame, self.map_crops = pts, msg.header.frame_id, None
+            self.accepted = None
+        self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'")
+
+    def _on_prior(self, msg) -> None:
+        try:
+            T_map_from_pose = pose_msg_to_matrix(msg)
+        except ConversionError as exc:
+            self._bad_input("prior", DiagnosticStatus.ERROR, str(exc))
+            return
+        expected = self.p["frame_id"] or self.map_frame
+        if not self._frame_ok("prior", msg.header.frame_id, expected):
+            return
+        if self.p["pose_convention"] == "body":
+            T_map_from_pose = T_map_from_pose @ invert_transform(T_OPTICAL_FROM_BODY)
+        with self._lock:
+            self.prior = (invert_transform(T_map_from_pose), "topic")
+            self.accepted = None  # an external prior is a re-initialisation, not a jump
+        self.get_logger().info("prior pose received")
+
+    def _frame_ok(self, kind: str, got: str, expected: str, stamp_ns: int | None = None) -> bool:
+        if expected and got and got != expected:
+            self._bad_input(kind, DiagnosticStatus.WARN,
+                            f"mismatched frame_id '{got}' (expected '{expected}')", stamp_ns)
+            return False
+        return True
+
+    @staticmethod
+    def _safe_ns(msg) -> int | None:
+        try:
+            return stamp_to_ns(msg.header.stamp)
+        except ConversionError:
+            return None
+
+    # ------------------------------------------------------------------ inference
+    def _infer(self) -> None:
+        frame = self.slot.take()
+        if frame is None:
+            return
+        try:
+            self._process(frame)
+        except Exception as exc:  # the node must outlive any single bad frame
+            self.counts["errors"] += 1
+            self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")
+            self._outcome(frame, DiagnosticStatus.ERROR, f"internal error: {exc}")
+
+    def _outcome(self, frame: Frame, level, message: str, res=None, t_infer=0.0) -> None:
+        latency = (self.get_clock().now().nanoseconds - frame.stamp_ns) * 1e-6
+        self.last = {"level": level, "message": message,
+                     "inliers": getattr(res, "num_inliers", 0),
+                     "inlier_ratio": float(getattr(res, "inlier_ratio", 0.0)),
+                     "inference_ms": t_infer * 1e3, "latency_ms": latency}
+        extra = {"reason": message, "image_stamp": str(frame.stamp_ns),
+                 "inliers": self.last["inliers"], "inlier_ratio": f"{self.last['inlier_ratio']:.3f}",
+                 "inference_ms": f"{t_infer * 1e3:.1f}", "latency_ms": f"{latency:.1f}"}
+        if res is not None:
+            extra.update({f"stage_ms.{k}": f"{v:.1f}" for k, v in res.timings_ms.items()})
+        self._publish_status(self._status(level, message, extra))
+
+    def _prepare(self, frame: Frame) -> np.ndarray | None:
+        """Checks that need the pair (sizes, frames, age) and undistorts; None = rejected."""
+        h, w = frame.image.shape[:2]
+        if frame.info_size != (0, 0) and frame.info_size != (w, h):
+            self._bad_input("camera_info", DiagnosticStatus.WARN,
+                            f"mismatched size: CameraInfo {frame.info_size[0]}x"
+                            f"{frame.info_size[1]} vs image {w}x{h}", frame.stamp_ns)
+            return None
+        if frame.image_frame and frame.info_frame and frame.image_frame != frame.info_frame:
+            self._bad_input("camera_info", DiagnosticStatus.WARN,
+                            f"mismatched frame_id: image '{frame.image_frame}' vs CameraInfo "
+                            f"'{frame.info_frame}'", frame.stamp_ns)
+            return None
+        max_age = self.p["max_image_age"]
+        age = (self.get_clock().now().nanoseconds - frame.stamp_ns) * 1e-9
+        if max_age > 0 and age > max_age:
+            self._bad_input("image", DiagnosticStatus.WARN,
+                            f"stale before inference: {age:.2f} s old", frame.stamp_ns)
+            return None
+        try:
+            return self.undistort(to_model_image(frame.image), frame.K, frame.D,
+                                  frame.distortion_model)
+        except ConversionError as exc:
+            self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc), frame.stamp_ns)
+            return None
+
+    def _process(self, frame: Frame) -> None:
+        image = self._prepare(frame)
+        if image is None:
+            return
+        t0 = time.monotonic()
+        if self.map_mode:
+            res, cloud_frame, note = self._register_map(frame, image)
+            if res is None:
+                self.counts["not_registered"] += 1
+                self._outcome(frame, DiagnosticStatus.WARN, note, None, time.monotonic() - t0)
+                return
+        else:
+            res = self.registrar.register(image, frame.K, frame.cloud)
+            cloud_frame, note = frame.cloud_frame, ""
+        t_infer = time.monotonic() - t0
+        if not res.registered:
+            self.counts["not_registered"] += 1
+            self._outcome(frame, DiagnosticStatus.WARN, f"not registered: {res.reason}", res,
+                          t_infer)
+            return
+        reject = self._rejection(frame, res, cloud_frame)
+        if reject:
+            self.counts["rejected"] += 1
+            self._outcome(frame, DiagnosticStatus.WARN, f"rejected: {reject}", res, t_infer)
+            return
+        self._publish_pose(frame, image, res, cloud_frame)
+        with self._lock:
+            self.accepted = (frame.stamp_ns, res.T_cam_from_cloud, cloud_frame)
+            if self.map_mode:
+                self.prior = (res.T_cam_from_cloud, "estimate")
+        self.counts["registered"] += 1
+        self.rates["pose"].tick()
+        self._outcome(frame, DiagnosticStatus.OK,
+                      f"registered with {res.num_inliers} inliers{note}", res, t_infer)
+
+    def _register_map(self, frame: Frame, image: np.ndarray):
+        with self._lock:
+            pts, map_frame, prior = self.map_points, self.map_frame, self.prior
+        if pts is None:
+            return None, "", f"no map received on '{self.p['map_topic']}' yet"
+        p = self.p
+        if prior is not None:
+            mask = localization.frustum_mask(pts, prior[0], frame.K, image.shape[:2],
+                                             p["crop_depth_min"], p["crop_depth_max"],
+                                             p["crop_margin"])
+            n = int(mask.sum())
+            if n >= p["min_cloud_points"]:
+                res = self.registrar.register(image, frame.K, pts[mask])
+                return res, map_frame, f" (prior from {prior[1]}, crop of {n} points)"
+            if not p["global_search"]:
+                return None, "", (f"prior frustum crop has {n} points < min_cloud_points "
+                                  f"{p['min_cloud_points']}")
+        elif not p["global_search"]:
+            return None, "", "no prior pose and global_search is off"
+        if self.map_crops is None:
+            self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
+                                                     p["global_stride"], p["min_cloud_points"],
+                                                     p["global_max_crops"])
+        out = localization.global_search(lambda c: self.registrar.register(image, frame.K, c),
+                                         self.map_crops, pts, time.monotonic)
+        self.get_logger().info(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
+        if out.result is None:
+            return None, "", f"global search: none of {out.num_tried} map crops registered"
+        return out.result, map_frame, (f" (global search, best of {out.num_tried} crops, "
+                                       f"{out.seconds:.1f} s)")
+
+    def _rejection(self, frame: Frame, res, cloud_frame: str) -> str:
+        p = self.p
+        if res.num_inliers < p["min_inliers"]:
+            return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
+        if res.inlier_ratio < p["min_inlier_ratio"]:
+            return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
+        with self._lock:
+            ref = self.accepted
+        if ref is None or ref[2] != cloud_frame:
+            return ""
+        if (frame.stamp_ns - ref[0]) * 1e-9 > p["jump_timeout"]:
+            return ""
+        dt, dr = localization.pose_jump(ref[1], res.T_cam_from_cloud)
+        if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
+            return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
+        if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
+            return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
+        return ""
+
+    def _publish_pose(self, frame: Frame, image: np.ndarray, res, cloud_frame: str) -> None:
+        frame_id = self.p["frame_id"] or cloud_frame
+        T_cloud_from_cam = invert_transform(res.T_cam_from_cloud)
+        if self.p["pose_convention"] == "body":
+            T_cloud_from_cam = T_cloud_from_cam @ T_OPTICAL_FROM_BODY
+        inl = np.asarray(res.inliers, bool)
+        try:
+            cov = localization.pnp_pose_covariance(res.T_cam_from_cloud, frame.K,
+                                                   res.pixels[inl], res.points[inl],
+                                                   self.p["covariance_min_pixel_sigma"])
+        except ValueError:
+            cov = np.eye(6) * 1e6  # too few inliers to say anything: "unknown"
+        self.pub_pose.publish(make_pose_stamped(T_cloud_from_cam, frame_id, frame.header_stamp))
+        self.pub_cov.publish(make_pose_with_covariance(T_cloud_from_cam, cov, frame_id,
+                                                       frame.header_stamp))
+        if self.p["publish_match_image"]:
+            self.pub_match.publish(self._match_image(frame, image, res))
+
+    @staticmethod
+    def _match_image(frame: Frame, image: np.ndarray, res) -> Image:
+        """The processed image with every correspondence: inliers green, outliers red."""
+        vis = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+        vis = vis.copy()
+        for (u, v), ok in zip(np.asarray(res.pixels), np.asarray(res.inliers, bool)):
+            cv2.circle(vis, (int(round(u)), int(round(v))), 2,
+                       (0, 255, 0) if ok else (255, 0, 0), -1)
+        return numpy_to_image(vis, "rgb8", frame.header_stamp, frame.image_frame)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = RegisterNode()
+        except (ParameterException, InvalidParameterValueException, ValueError) as exc:
+            print(f"register_node: invalid parameters: {exc}", file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        executor.add_node(node)
+        try:
+            executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown()
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

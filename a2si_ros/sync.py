@@ -1,0 +1,153 @@
+"""Approximate-time synchronisation, keep-latest hand-off and rate metering (message_filters
+is not available on these machines, and its policies do not report drops anyway).
+
+``ApproximateSync`` pairs one message per stream whose stamps lie within ``slop`` of each
+other, always preferring the newest such set. Memory is bounded: each stream keeps at most
+``queue_size`` messages. Every message that leaves the synchroniser without being part of a
+delivered set is counted, per stream and per reason:
+
+- ``unmatched``: superseded by a delivered set (it was older than that set's member of its
+  stream) or evicted from a full queue,
+- ``out_of_order``: its stamp was not newer than the last delivered member of its stream.
+
+``LatestSlot`` is the hand-off from subscription callbacks to the inference callback: a
+single slot, overwritten by newer sets (counted as ``busy`` drops), so inference always
+takes the newest input and never works through a backlog.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from typing import Any
+
+
+class ApproximateSync:
+    """One deque per stream; ``add`` returns the newest complete set within ``slop`` or None.
+
+    Stamps are integer nanoseconds. ``add`` and ``drop_counts`` may be called from
+    different threads (subscriptions vs. diagnostics).
+    """
+
+    def __init__(self, streams: list[str], slop_s: float, queue_size: int = 10):
+        if not streams:
+            raise ValueError("ApproximateSync needs at least one stream")
+        if slop_s < 0:
+            raise ValueError(f"slop must be >= 0, got {slop_s}")
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        self.streams = list(streams)
+        self.slop_ns = int(round(slop_s * 1e9))
+        self.queue_size = queue_size
+        self._queues: dict[str, deque] = {s: deque() for s in self.streams}
+        self._last_out: dict[str, int] = {s: -1 for s in self.streams}
+        self.dropped: Counter = Counter()   # (stream, reason) -> count
+        self.delivered = 0
+        self._lock = threading.Lock()
+
+    def add(self, stream: str, stamp_ns: int, item: Any) -> dict[str, tuple[int, Any]] | None:
+        """Insert ``item`` of ``stream`` stamped ``stamp_ns``; return {stream: (stamp, item)}
+        for a completed set (its members and everything older leave the queues) or None."""
+        if stream not in self._queues:
+            raise ValueError(f"unknown stream '{stream}' (streams: {self.streams})")
+        with self._lock:
+            return self._add(stream, stamp_ns, item)
+
+    def _add(self, stream: str, stamp_ns: int, item: Any) -> dict[str, tuple[int, Any]] | None:
+        if stamp_ns <= self._last_out[stream]:
+            self.dropped[(stream, "out_of_order")] += 1
+            return None
+        q = self._queues[stream]
+        # Stamps usually arrive in order; an out-of-order one is placed where it belongs.
+        idx = len(q)
+        while idx > 0 and q[idx - 1][0] > stamp_ns:
+            idx -= 1
+        q.insert(idx, (stamp_ns, item))
+        if len(q) > self.queue_size:
+            q.popleft()
+            self.dropped[(stream, "unmatched")] += 1
+        match = self._newest_match()
+        if match is None:
+            return None
+        for s, (stamp, _) in match.items():
+            qs = self._queues[s]
+            while qs and qs[0][0] <= stamp:
+                old_stamp, _ = qs.popleft()
+                if old_stamp != stamp:
+                    self.dropped[(s, "unmatched")] += 1
+            self._last_out[s] = stamp
+        self.delivered += 1
+        return match
+
+    def _newest_match(self) -> dict[str, tuple[int, Any]] | None:
+        if any(not q for q in self._queues.values()):
+            return None
+        best, best_key = None, None
+        for pivot_stream in self.streams:
+            for pivot_stamp, _ in self._queues[pivot_stream]:
+                chosen = {}
+                for s in self.streams:
+                    chosen[s] = min(self._queues[s], key=lambda e: abs(e[0] - pivot_stamp))
+                stamps = [e[0] for e in chosen.values()]
+                if max(stamps) - min(stamps) > self.slop_ns:
+                    continue
+                key = (min(stamps), max(stamps))
+                if best_key is None or key > best_key:
+                    best, best_key = chosen, key
+        return best
+
+    def pending(self) -> int:
+        return sum(len(q) for q in self._queues.values())
+
+    def drop_counts(self) -> dict[str, int]:
+        """{'<stream>.<reason>': count} for the diagnostics."""
+        with self._lock:
+            return {f"{s}.{r}": n for (s, r), n in sorted(self.dropped.items())}
+
+
+class LatestSlot:
+    """Thread-safe single-item mailbox: ``put`` overwrites (counting the overwritten item as
+    a ``busy`` drop), ``take`` empties it."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._item = None
+        self.busy_drops = 0
+
+    def put(self, item: Any) -> None:
+        with self._lock:
+            if self._item is not None:
+                self.busy_drops += 1
+            self._item = item
+
+    def take(self) -> Any:
+        with self._lock:
+            item, self._item = self._item, None
+            return item
+
+
+class RateMeter:
+    """Events per second over a sliding window, with bounded memory (at most ``max_events``
+    timestamps are kept; beyond that the rate is computed from the kept span)."""
+
+    def __init__(self, window_s: float = 5.0, max_events: int = 1000):
+        self.window_s = window_s
+        self._times: deque = deque(maxlen=max_events)
+        self._lock = threading.Lock()
+        self.total = 0
+
+    def tick(self, now: float | None = None) -> None:
+        with self._lock:
+            self._times.append(time.monotonic() if now is None else now)
+            self.total += 1
+
+    def rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            while self._times and now - self._times[0] > self.window_s:
+                self._times.popleft()
+            n = len(self._times)
+            if n == 0:
+                return 0.0
+            span = self.window_s if len(self._times) < self._times.maxlen else now - self._times[0]
+            return n / max(span, 1e-9)

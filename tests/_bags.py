@@ -1,0 +1,59 @@
+"""Helpers for the bags tests: a tiny procedurally generated RGB-D sequence written in the raw
+7-Scenes layout (so the converter goes through the real readers and fragment fusion)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from a2si_core.geometry import make_transform
+
+TINY_K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+TINY_SIZE = (120, 160)        # H, W
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def tiny_pose(i: int) -> np.ndarray:
+    """Camera i slides along x and pans slowly, facing a wall about 2 m ahead."""
+    return make_transform(_rot_y(0.004 * i), [0.01 * i, 0.02 * np.sin(0.1 * i), 0.0])
+
+
+def write_tiny_7scenes(root: Path, num_frames: int = 50, scene: str = "tinyroom",
+                       seq: str = "seq-01") -> Path:
+    """``root/scene/seq/frame-XXXXXX.{color.png,depth.png,pose.txt}`` + camera-intrinsics.txt.
+
+    The wall z_world = 2 + 0.15 sin(4 x) cos(3 y) is ray-cast exactly enough for fusion tests
+    (fixed-point iteration along each ray); its colour is a texture of the world coordinates.
+    """
+    seq_dir = root / scene / seq
+    seq_dir.mkdir(parents=True, exist_ok=True)
+    np.savetxt(root / scene / "camera-intrinsics.txt", TINY_K)
+    h, w = TINY_SIZE
+    vs, us = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(us - TINY_K[0, 2]) / TINY_K[0, 0], (vs - TINY_K[1, 2]) / TINY_K[1, 1],
+                     np.ones_like(us)], axis=-1)
+    for i in range(num_frames):
+        T = tiny_pose(i)
+        R, t = T[:3, :3], T[:3, 3]
+        d = rays @ R.T                       # world ray directions (z component ~1)
+        s = np.full((h, w), 2.0)
+        for _ in range(8):                   # solve t_z + s d_z = wall(x(s), y(s))
+            X = t[0] + s * d[..., 0]
+            Y = t[1] + s * d[..., 1]
+            s = (2.0 + 0.15 * np.sin(4 * X) * np.cos(3 * Y) - t[2]) / d[..., 2]
+        X, Y = t[0] + s * d[..., 0], t[1] + s * d[..., 1]
+        depth_m = s                          # camera z = s since rays have unit z
+        depth = np.round(depth_m * 1000.0).astype(np.uint16)
+        depth[:4, :4] = 0                    # a few invalid pixels, as real sensors have
+        rgb = np.stack([127 + 120 * np.sin(9 * X), 127 + 120 * np.cos(7 * Y),
+                        127 + 120 * np.sin(5 * (X + Y))], axis=-1).astype(np.uint8)
+        stem = seq_dir / f"frame-{i:06d}"
+        cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        cv2.imwrite(f"{stem}.depth.png", depth)
+        np.savetxt(f"{stem}.pose.txt", T)
+    return root / scene

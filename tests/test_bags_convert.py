@@ -1,0 +1,218 @@
+"""a2si-bag-convert: round trip, stamps, topics/types, error handling, atomic output."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap_ros2.reader import read_ros2_messages
+from rosbags.interfaces import QosDurability
+from rosbags.rosbag2 import Reader, Writer, StoragePlugin
+from rosbags.typesys import Stores, get_typestore
+from scipy.spatial import cKDTree
+
+from a2si_core.data.fragments import fragment_windows, fuse_fragment
+from a2si_core.data.readers import open_reader
+from a2si_core.geometry import invert_transform
+from bags import convert
+from bags.replay import inspect_bag, read_frames, read_static_transforms
+from _bags import write_tiny_7scenes
+
+TS = get_typestore(Stores.ROS2_JAZZY)
+EXPECTED_FRAGMENT_TOPICS = {
+    "/camera/image_raw": "sensor_msgs/msg/Image",
+    "/camera/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/cloud/fragment": "sensor_msgs/msg/PointCloud2",
+    "/ground_truth/pose": "geometry_msgs/msg/PoseStamped",
+    "/tf_static": "tf2_msgs/msg/TFMessage",
+}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("tiny7s")
+    write_tiny_7scenes(root, num_frames=50)
+    return root
+
+
+FUSED: dict[int, object] = {}     # the fragments the converter fused, by window start
+
+
+@pytest.fixture(scope="module")
+def frag_bag(tiny, tmp_path_factory) -> Path:
+    """Converted with a wrapper that keeps the fragments the converter fused, so the bag's
+    clouds can be compared bit for bit (open3d's voxel fusion is not bit-reproducible
+    across calls: point order and last-ulp centroids vary)."""
+    out = tmp_path_factory.mktemp("bags") / "frag"
+    real = convert.fuse_fragment
+
+    def keep(frames, *a, **k):
+        frag = real(frames, *a, **k)
+        FUSED[frag.start] = frag
+        return frag
+    mp = pytest.MonkeyPatch()
+    mp.setattr(convert, "fuse_fragment", keep)
+    try:
+        convert.convert("7scenes", tiny, out, clouds="fragments", stride=10, progress=False)
+    finally:
+        mp.undo()
+    return out
+
+
+def _source_sequence(tiny):
+    (seq,) = list(open_reader("7scenes", tiny).sequences())
+    return seq
+
+
+def _raw(bag: Path) -> dict[str, list]:
+    """topic -> [(log ns, deserialized message)] read with rosbags alone."""
+    out: dict[str, list] = {}
+    with Reader(bag) as r:
+        for conn, ns, raw in r.messages():
+            out.setdefault(conn.topic, []).append((ns, TS.deserialize_cdr(raw, conn.msgtype)))
+    return out
+
+
+def test_round_trip_fragments_bit_exact(tiny, frag_bag):
+    seq = _source_sequence(tiny)
+    windows = fragment_windows(seq.frames)
+    fragments = FUSED
+    assert sorted(fragments) == [w[0].index for w in windows] == [0, 25]
+    # An independent fusion of the same window gives the same cloud (up to order / 1 ulp).
+    again = fuse_fragment(windows[1]).points
+    assert again.shape == fragments[25].points.shape
+    assert cKDTree(again).query(fragments[25].points)[0].max() < 1e-5
+    frames = read_frames(frag_bag)
+    picked = [f for f in seq.frames if f.index % 10 == 0]      # stride 10, 2 full windows
+    got = list(frames)
+    assert [round((g.stamp_ns - got[0].stamp_ns) * 30 / 1e9) for g in got] == \
+        [f.index for f in picked]
+    for g, f in zip(got, picked):
+        assert np.array_equal(g.image, f.load_color())          # rgb8, bit for bit
+        assert np.array_equal(g.K, f.K)
+        frag = fragments[(f.index // 25) * 25]
+        assert g.cloud_frame == f"fragment_{frag.start:06d}"
+        assert g.points.dtype == np.float32 and np.array_equal(g.points, frag.points)
+        T_gt = invert_transform(f.T_world_from_cam) @ frag.T_world_from_fragment
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt, T_gt, atol=1e-12)
+    static = read_static_transforms(frag_bag)
+    for start, frag in fragments.items():
+        np.testing.assert_allclose(static[("map", f"fragment_{start:06d}")],
+                                   frag.T_world_from_fragment, atol=1e-12)
+    body = static[("camera_link", "camera_color_optical_frame")]
+    np.testing.assert_allclose(body[:3, :3] @ [0, 0, 1], [1, 0, 0], atol=1e-12)  # z_opt = x_body
+
+    # The same file through mcap_ros2, an independent decoder.
+    mcap_file = next(frag_bag.glob("*.mcap"))
+    images = [m for m in read_ros2_messages(str(mcap_file), topics=["/camera/image_raw"])]
+    assert len(images) == len(picked)
+    assert bytes(images[0].ros_msg.data) == picked[0].load_color().tobytes()
+    infos = list(read_ros2_messages(str(mcap_file), topics=["/camera/camera_info"]))
+    np.testing.assert_array_equal(np.reshape(infos[0].ros_msg.k, (3, 3)), picked[0].K)
+
+
+def test_stamps_topics_and_types(frag_bag):
+    info = inspect_bag(frag_bag)
+    assert info.topics == EXPECTED_FRAGMENT_TOPICS
+    assert info.custom["a2si.frame_rate_hz"] == "30" and info.custom["a2si.dataset"] == "7scenes"
+    raw = _raw(frag_bag)
+    assert len(raw["/tf_static"]) == 1
+    stamps = {}
+    for topic in ("/camera/image_raw", "/camera/camera_info", "/cloud/fragment",
+                  "/ground_truth/pose"):
+        header_ns = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for _, m in raw[topic]]
+        assert header_ns == [ns for ns, _ in raw[topic]]            # log time = header stamp
+        stamps[topic] = header_ns
+    assert len({tuple(v) for v in stamps.values()}) == 1             # one stamp per image
+    d = np.diff(stamps["/camera/image_raw"])
+    assert np.all(d > 0)
+    # stride 10 at 30 Hz: 10/30 s apart (rounded to the nanosecond)
+    assert np.all(np.abs(d - 10 / 30 * 1e9) <= 1)
+    img = raw["/camera/image_raw"][0][1]
+    assert img.encoding == "rgb8" and img.header.frame_id == "camera_color_optical_frame"
+    gt = raw["/ground_truth/pose"][0][1]
+    assert gt.header.frame_id.startswith("fragment_")
+    assert raw["/camera/camera_info"][0][1].distortion_model == "plumb_bob"
+
+
+def test_map_mode_sqlite3_latched(tiny, tmp_path):
+    out = tmp_path / "map"
+    convert.convert("7scenes", tiny, out, clouds="map", stride=5, frames="0:30",
+                    storage="sqlite3", progress=False)
+    assert list(out.glob("*.db3")) and not list(out.glob("*.mcap"))
+    info = inspect_bag(out)
+    assert info.clouds == "map" and info.counts["/map/cloud"] == 1
+    assert info.qos["/map/cloud"][0].durability == QosDurability.TRANSIENT_LOCAL
+    assert info.qos["/tf_static"][0].durability == QosDurability.TRANSIENT_LOCAL
+    assert info.qos["/camera/image_raw"][0].durability == QosDurability.VOLATILE
+    seq = list(open_reader("7scenes", tiny, frames=(0, 30)).sequences())[0]
+    got = list(read_frames(out))
+    assert len(got) == 6
+    for g, f in zip(got, seq.frames[::5]):
+        assert g.cloud_frame == "map"
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt, invert_transform(f.T_world_from_cam),
+                                   atol=1e-12)
+    # every map point lies on the wall seen by the frames: z_world in [1.85, 2.15]
+    assert got[0].points.shape[0] > 1000
+    assert got[0].points[:, 2].min() > 1.8 and got[0].points[:, 2].max() < 2.2
+
+
+def test_truncated_bag_gives_clear_error(frag_bag, tmp_path):
+    bad = tmp_path / "frag"
+    bad.mkdir()
+    (bad / "metadata.yaml").write_bytes((frag_bag / "metadata.yaml").read_bytes())
+    data = (frag_bag / "frag.mcap").read_bytes()
+    (bad / "frag.mcap").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="not a readable rosbag2 bag|truncated"):
+        list(read_frames(bad))
+    with pytest.raises(ValueError, match="does not exist"):
+        inspect_bag(tmp_path / "nothing")
+
+
+def test_bag_without_expected_topics(tmp_path):
+    path = tmp_path / "other"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/chatter", "std_msgs/msg/String", typestore=TS)
+        w.write(c, 1, bytes(TS.serialize_cdr(TS.types["std_msgs/msg/String"](data="hi"),
+                                             "std_msgs/msg/String")))
+    with pytest.raises(ValueError, match=r"lacks the expected topic.*/camera/image_raw.*/chatter"):
+        inspect_bag(path)
+
+
+def test_interrupted_conversion_leaves_no_output(tiny, tmp_path, monkeypatch):
+    out = tmp_path / "never"
+    real = convert.fuse_fragment
+    calls = []
+
+    def interrupted(frames, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(frames, *a, **k)
+    monkeypatch.setattr(convert, "fuse_fragment", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        convert.convert("7scenes", tiny, out, clouds="fragments", stride=5, progress=False)
+    assert len(calls) == 2                        # it was mid-way, the first fragment written
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []         # no partial folder either
+
+
+def test_cli_missing_and_malformed_input_named(tiny, tmp_path):
+    broken = tmp_path / "broken"
+    scene = write_tiny_7scenes(broken, num_frames=26)
+    bad = scene / "seq-01" / "frame-000010.color.png"
+    bad.write_bytes(b"not a png")
+    cmd = [sys.executable, "-m", "bags.convert", "--dataset", "7scenes", "--root", str(broken),
+           "--stride", "5", "--out", str(tmp_path / "out"), "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "frame-000010.color.png" in r.stderr
+    assert not (tmp_path / "out").exists()
+    (scene / "seq-01" / "frame-000003.pose.txt").unlink()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "frame-000003" in r.stderr
+    r = subprocess.run(cmd[:4] + [str(tmp_path / "absent")] + cmd[5:], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 2 and "absent" in r.stderr

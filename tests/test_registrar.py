@@ -1,0 +1,205 @@
+"""Registrar end to end on a rendered synthetic scene, bad inputs, and checkpoints."""
+import dataclasses
+import logging
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+import a2si_core.registrar as registrar_mod
+from a2si_core.checkpoint import load_checkpoint, load_model, save_checkpoint
+from a2si_core.config import VARIANTS, make_config
+from a2si_core.geometry import (invert_transform, is_rigid, make_transform, project,
+                                rotation_error_deg, transform_points, translation_error)
+from a2si_core.model.a2si import A2SI, Correspondences, prepare_inputs
+from a2si_core.model.matching import CoarseMatches
+from a2si_core.registrar import Registrar, RegistrationResult
+
+H0, W0 = 300, 400      # deliberately not the live network size (240x320)
+K0 = np.array([[330.0, 0.0, 199.5], [0.0, 330.0, 149.5], [0.0, 0.0, 1.0]])
+T_CAM_FROM_CLOUD = make_transform(cv2.Rodrigues(np.array([0.05, 0.3, -0.1]))[0], [0.2, -0.1, 0.4])
+
+
+def _render_scene():
+    """Textured back wall (z=3) and floor (y=0.8) ray-cast from the camera; cloud = hits."""
+    vs, us = np.mgrid[0:H0, 0:W0]
+    rays = np.stack([(us - K0[0, 2]) / K0[0, 0], (vs - K0[1, 2]) / K0[1, 1], np.ones_like(us, float)], -1)
+    t_wall = 3.0 / rays[..., 2]
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(rays[..., 1] > 0, 0.8 / rays[..., 1], np.inf)
+    t = np.minimum(t_wall, t_floor)
+    hits = rays * t[..., None]                                           # (H0, W0, 3) camera
+    x, y, z = hits[..., 0], hits[..., 1], hits[..., 2]
+    checker = ((np.floor(x / 0.3) + np.floor(y / 0.3) + np.floor(z / 0.3)) % 2)
+    gray = 60 + 120 * checker + 40 * np.sin(7 * x) * np.cos(5 * z)
+    image = np.repeat(np.clip(gray, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    cam_points = hits[::3, ::3].reshape(-1, 3)
+    cloud = transform_points(invert_transform(T_CAM_FROM_CLOUD), cam_points).astype(np.float32)
+    return image, cloud
+
+
+IMAGE, CLOUD = _render_scene()
+
+
+def _check_result(res: RegistrationResult):
+    m = len(res.pixels)
+    assert res.pixels.shape == (m, 2) and res.points.shape == (m, 3)
+    assert res.scores.shape == (m,) and res.inliers.shape == (m,) and res.inliers.dtype == bool
+    assert res.num_inliers == int(res.inliers.sum())
+    assert 0.0 <= res.inlier_ratio <= 1.0
+    if res.registered:
+        assert is_rigid(res.T_cam_from_cloud) and res.reason == ""
+    else:
+        assert res.reason and np.array_equal(res.T_cam_from_cloud, np.eye(4))
+    if m:
+        assert np.all(res.pixels >= -0.5) and np.all(res.pixels[:, 0] <= W0 - 0.5)
+        assert np.all(res.pixels[:, 1] <= H0 - 0.5)
+        # returned points are voxel centroids of the input cloud, in its frame
+        dist, _ = cKDTree(CLOUD).query(res.points)
+        assert dist.max() < 0.1
+    for stage in ("preprocess", "image_backbone", "point_backbone", "interaction",
+                  "coarse_matching", "fine_matching", "pnp", "total"):
+        assert stage in res.timings_ms and res.timings_ms[stage] >= 0
+    assert res.timings_ms["total"] >= res.timings_ms["preprocess"]
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_registrar_end_to_end_every_variant(variant):
+    reg = Registrar.from_config(make_config("live", variant))
+    res = reg.register(IMAGE, K0, CLOUD)
+    _check_result(res)
+    assert ("phase" in res.timings_ms) == reg.cfg.phase.enabled
+    assert ("agents" in res.timings_ms) == (reg.cfg.interaction.kind == "rai")
+
+
+def test_registrar_pipeline_recovers_pose_from_oracle_matches(monkeypatch):
+    """Model replaced by perfect matches: checks K scaling, PnP and pixel mapping together."""
+    reg = Registrar.from_config(make_config("live", "M8"))
+    h, w = reg.cfg.image_size
+    sx, sy = w / W0, h / H0
+    K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
+
+    def oracle(outputs):
+        pts = outputs.pcd_points_f.double().numpy()
+        uv, z = project(K_net, transform_points(T_CAM_FROM_CLOUD, pts))
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        idx = torch.from_numpy(np.nonzero(ok)[0])
+        empty = torch.zeros(0, dtype=torch.long)
+        return Correspondences(torch.from_numpy(uv[ok]).float(), outputs.pcd_points_f[idx], idx,
+                               idx, torch.ones(len(idx)), CoarseMatches(empty, empty, torch.zeros(0)))
+
+    monkeypatch.setattr(reg.model, "match", oracle)
+    res = reg.register(IMAGE, K0, CLOUD)
+    assert res.registered, res.reason
+    assert rotation_error_deg(res.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
+    assert translation_error(res.T_cam_from_cloud[:3, 3], T_CAM_FROM_CLOUD[:3, 3]) < 0.01
+    uv0, _ = project(K0, transform_points(T_CAM_FROM_CLOUD, res.points))
+    assert np.abs(res.pixels - uv0).max() < 0.05          # original image coordinates
+    assert res.inlier_ratio > 0.95
+
+
+def test_prepare_inputs_scales_K_and_removes_invalid_points(caplog):
+    cfg = make_config("live", "M8")
+    cloud = CLOUD.copy()
+    cloud[:7, 1] = np.nan
+    cloud[7:9, 2] = np.inf
+    with caplog.at_level(logging.WARNING):
+        inputs = prepare_inputs(IMAGE, K0, cloud, cfg)
+    assert inputs.num_invalid_points == 9 and "removed 9" in caplog.text
+    assert inputs.image.shape == (1, 1, *cfg.image_size)
+    assert abs(float(inputs.image.mean())) < 1e-4              # mean-subtracted
+    p = np.array([[0.3, -0.2, 2.5]])
+    uv0, _ = project(K0, p)
+    uv, _ = project(inputs.K, p)
+    sx, sy = inputs.scale
+    assert np.allclose((uv[0] + 0.5) / [sx, sy] - 0.5, uv0[0])
+    reg = Registrar.from_config(cfg)
+    assert reg.register(IMAGE, K0, cloud).num_invalid_points == 9
+
+
+BAD_INPUTS = [
+    ("empty", lambda: (IMAGE, K0, np.zeros((0, 3), np.float32)), "empty"),
+    ("all-nan", lambda: (IMAGE, K0, np.full((50, 3), np.nan, np.float32)), "no finite points"),
+    ("points-2d", lambda: (IMAGE, K0, CLOUD[:, :2]), "Nx3"),
+    ("points-int", lambda: (IMAGE, K0, CLOUD.astype(np.int32)), "float32 or float64"),
+    ("points-list", lambda: (IMAGE, K0, CLOUD.tolist()), "numpy array"),
+    ("image-float", lambda: (IMAGE.astype(np.float32), K0, CLOUD), "uint8"),
+    ("image-4ch", lambda: (np.zeros((H0, W0, 4), np.uint8), K0, CLOUD), "HxWx3"),
+    ("image-tiny", lambda: (IMAGE[:8, :10], K0, CLOUD), "smaller than the coarse patch grid"),
+    ("K-shape", lambda: (IMAGE, K0[:2], CLOUD), "3x3"),
+    ("K-singular", lambda: (IMAGE, np.diag([330.0, 0.0, 1.0]), CLOUD), "singular"),
+    ("K-nan", lambda: (IMAGE, np.where(np.eye(3) > 0, np.nan, K0), CLOUD), "NaN"),
+]
+
+
+@pytest.fixture(scope="module")
+def live_registrar():
+    return Registrar.from_config(make_config("live", "M8"))
+
+
+@pytest.mark.parametrize("name,make,message", BAD_INPUTS, ids=[b[0] for b in BAD_INPUTS])
+def test_bad_inputs_raise_named_errors(live_registrar, name, make, message):
+    with pytest.raises(ValueError, match=message):
+        live_registrar.register(*make())
+
+
+def test_grayscale_input_is_accepted(live_registrar):
+    _check_result(live_registrar.register(IMAGE[..., 0], K0, CLOUD))
+
+
+def test_default_checkpoint_falls_back_to_random_with_warning(monkeypatch, tmp_path, caplog):
+    monkeypatch.setattr(registrar_mod, "DEFAULT_CHECKPOINT", tmp_path / "absent.pt")
+    with caplog.at_level(logging.WARNING):
+        reg = Registrar.from_checkpoint()
+    assert "RANDOM weights" in caplog.text and reg.metadata["weights"] == "random"
+
+
+def _forward(model, inputs):
+    with torch.no_grad():
+        return model.eval()(inputs)
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path, monkeypatch):
+    cfg = make_config("live", "M8")
+    model = Registrar.from_config(cfg).model
+    path = save_checkpoint(tmp_path / "ckpt" / "m8.pt", model, cfg,
+                           {"data": "synthetic", "metrics": {"RR": 0.5}})
+    assert path.is_file() and not list(path.parent.glob("*.tmp"))
+    inputs = prepare_inputs(IMAGE, K0, CLOUD, cfg)
+    ref = _forward(model, inputs)
+
+    loaded, ckpt = load_model(path)
+    assert ckpt.metadata["data"] == "synthetic" and ckpt.metadata["metrics"] == {"RR": 0.5}
+    assert ckpt.metadata["version"] and ckpt.config == cfg
+    out = _forward(loaded, inputs)
+    assert torch.equal(out.img_feats_c, ref.img_feats_c)
+    assert torch.equal(out.pcd_feats_f, ref.pcd_feats_f)
+
+    reg = Registrar.from_checkpoint(path)
+    assert reg.cfg == cfg and reg.metadata["checkpoint"] == str(path)
+    monkeypatch.setattr(registrar_mod, "DEFAULT_CHECKPOINT", path)
+    assert Registrar.from_checkpoint().metadata["checkpoint"] == str(path)
+
+    half = save_checkpoint(tmp_path / "half.pt", model, cfg, half=True)
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    out_half = _forward(load_model(half)[0], inputs)
+    assert torch.allclose(out_half.img_feats_c, ref.img_feats_c, atol=0.05)
+
+    other = make_config("live", "M1")
+    with pytest.raises(ValueError, match=r"interaction\.kind: 'rai' != 'transformer'"):
+        load_checkpoint(path, other)
+    wider = dataclasses.replace(cfg, interaction=dataclasses.replace(cfg.interaction, d_model=64))
+    with pytest.raises(ValueError, match=r"interaction\.d_model: 128 != 64"):
+        Registrar.from_checkpoint(path, cfg=wider)
+    # inference-time settings may differ: the requested ones are used
+    looser = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, coarse_topk=5))
+    assert load_checkpoint(path, looser).config.matching.coarse_topk == 5
+
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable A2SI checkpoint"):
+        load_checkpoint(tmp_path / "junk.pt")
+    torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not an A2SI checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")

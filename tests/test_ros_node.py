@@ -1,0 +1,319 @@
+"""register_node end to end: the node in its own process with the real Registrar, a test
+client publishing over DDS (loopback only, a fresh domain per test)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from _ros import MODEL_PARAMS, SHIPPED_MODEL, diag_values, make_scene, ros, wait_for  # noqa: F401
+
+rclpy = pytest.importorskip("rclpy")
+
+from builtin_interfaces.msg import Time  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField  # noqa: E402
+
+from a2si_core.geometry import (invert_transform, make_transform, rotation_error_deg,  # noqa: E402
+                                translation_error)
+from a2si_ros.conversions import (make_pose_stamped, numpy_to_cloud, numpy_to_image,  # noqa: E402
+                                  pose_to_matrix, stamp_to_ns)
+
+CAM_FRAME, WORLD = "camera_optical", "world"
+START_TIMEOUT = 90.0     # torch import + model build on a shared 2-core machine
+RESULT_TIMEOUT = 60.0
+# Generous: one same-view pair with the shipped live model.
+ROT_TOL_DEG, TRANS_TOL_M = 10.0, 0.25
+
+
+def camera_info(K, w, h, stamp, frame=CAM_FRAME, D=(), model="plumb_bob"):
+    msg = CameraInfo(width=w, height=h, distortion_model=model)
+    msg.k = [float(v) for v in np.asarray(K).reshape(-1)]
+    msg.d = [float(v) for v in D]
+    msg.header.stamp, msg.header.frame_id = stamp, frame
+    return msg
+
+
+class Harness:
+    """Client side of one node: publishers, collectors and the wait helpers."""
+
+    def __init__(self, ros, params: dict, map_mode=False):
+        self.node = ros.start_node({**MODEL_PARAMS, **params})
+        self.c = ros.client()
+        self.pub_img = self.c.publisher(Image, "image")
+        self.pub_info = self.c.publisher(CameraInfo, "camera_info")
+        self.pub_cloud = self.c.publisher(PointCloud2, "cloud")
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.pub_map = self.c.publisher(PointCloud2, "map_cloud", latched) if map_mode else None
+        self.pub_prior = self.c.publisher(PoseStamped, "prior_pose", 10) if map_mode else None
+        self.poses = self.c.collect(PoseStamped, "pose")
+        self.cov = self.c.collect(PoseWithCovarianceStamped, "pose_with_covariance")
+        self.diags = self.c.collect(DiagnosticArray, "/diagnostics")
+        ready = wait_for(lambda: self.diags and self.pub_img.get_subscription_count() > 0,
+                         START_TIMEOUT, 0.2)
+        assert ready, f"node did not come up:\n{self.node.output()[-3000:]}"
+
+    def send(self, scene, stamp=None, image=None, info=None, cloud=None, cloud_msg=True):
+        stamp = stamp or self.c.now_stamp()
+        img = image if image is not None else numpy_to_image(scene.image, "rgb8", stamp, CAM_FRAME)
+        h, w = scene.image.shape[:2]
+        inf = info if info is not None else camera_info(scene.K, w, h, stamp)
+        self.pub_info.publish(inf)
+        self.pub_img.publish(img)
+        if cloud_msg:
+            self.pub_cloud.publish(cloud if cloud is not None
+                                   else numpy_to_cloud(scene.points, WORLD, stamp))
+        return stamp_to_ns(stamp)
+
+    def diag_with(self, key, value):
+        with self.c.lock:
+            for _, arr in self.diags:
+                vals = diag_values(arr)
+                if vals.get(key) == value:
+                    return vals
+        return None
+
+    def diag_matching(self, text, since):
+        with self.c.lock:
+            for t, arr in self.diags:
+                vals = diag_values(arr)
+                if t >= since and text in vals.get("reason", ""):
+                    return vals
+        return None
+
+    def pose_for(self, ns):
+        with self.c.lock:
+            for t, msg in self.poses:
+                if stamp_to_ns(msg.header.stamp) == ns:
+                    return msg
+        return None
+
+    def outcome(self, ns, timeout=RESULT_TIMEOUT):
+        """The node's answer for the image stamped ``ns``: ('pose', msg) or ('diag', values)
+        of a registration outcome (not a bad-input report)."""
+        def check():
+            pose = self.pose_for(ns)
+            if pose is not None:
+                return "pose", pose
+            vals = self.diag_with("image_stamp", str(ns))
+            if vals is not None and "input" not in vals:
+                return "diag", vals
+            return None
+        got = wait_for(check, timeout, 0.05)
+        assert got, (f"no pose or outcome diagnostic for image {ns}; node alive="
+                     f"{self.node.alive}\n{self.node.output()[-3000:]}")
+        return got
+
+
+def _check_pose(kind, got, h, ns, truth, frame):
+    assert kind in ("pose", "diag")
+    if kind == "diag":
+        assert got["_level"] in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
+        assert got["reason"].startswith(("not registered", "rejected", "global search")), got
+        return None
+    assert stamp_to_ns(got.header.stamp) == ns
+    assert got.header.frame_id == frame
+    T_world_from_cam = pose_to_matrix(got.pose)
+    assert np.isfinite(T_world_from_cam).all()
+    cov = wait_for(lambda: [m for _, m in h.cov if stamp_to_ns(m.header.stamp) == ns], 5.0)
+    assert cov, "PoseWithCovarianceStamped missing for a published pose"
+    C = np.asarray(cov[0].pose.covariance).reshape(6, 6)
+    assert cov[0].header.frame_id == frame
+    assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+    if SHIPPED_MODEL.is_file():
+        T_est = invert_transform(T_world_from_cam)
+        assert rotation_error_deg(T_est[:3, :3], truth[:3, :3]) < ROT_TOL_DEG
+        assert translation_error(T_world_from_cam[:3, 3], invert_transform(truth)[:3, 3]) < TRANS_TOL_M
+    return T_world_from_cam
+
+
+def test_fragment_mode_pose_stamp_frames(ros):
+    scene = make_scene()
+    h = Harness(ros, {"min_inliers": 6})
+    ns = h.send(scene)
+    kind, got = h.outcome(ns)
+    _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
+    if kind == "diag":
+        assert int(got["inliers"]) >= 0 and float(got["inference_ms"]) > 0
+    if SHIPPED_MODEL.is_file():
+        assert kind == "pose", f"shipped model did not register the same-view pair: {got}"
+    else:
+        pytest.skip(f"outcome '{kind}' checked (stamp, frames); pose tolerance needs the "
+                    f"shipped model {SHIPPED_MODEL.name}, which does not exist yet")
+
+
+def test_map_mode_with_prior(ros):
+    scene = make_scene(frames=(0, 10, 20), max_points=12000)
+    h = Harness(ros, {"mode": "map", "min_inliers": 6, "crop_depth_max": 8.0}, map_mode=True)
+    h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
+    # prior: the true camera pose disturbed by 5 cm and 3 degrees
+    from scipy.spatial.transform import Rotation
+    T_world_from_cam = invert_transform(scene.T_cam_from_cloud)
+    dR = Rotation.from_euler("xyz", [3, 0, 0], degrees=True).as_matrix()
+    prior = T_world_from_cam @ make_transform(dR, [0.05, 0, 0])
+    assert wait_for(lambda: h.pub_prior.get_subscription_count() > 0, 10)
+    h.pub_prior.publish(make_pose_stamped(prior, WORLD, h.c.now_stamp()))
+    assert wait_for(lambda: [v for _, a in h.diags if (v := diag_values(a))
+                             .get("has_prior") == "True" and v.get("map_points") != "0"], 15), \
+        "node never reported the map and the prior"
+    ns = h.send(scene, cloud_msg=False)
+    kind, got = h.outcome(ns)
+    _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
+    if kind == "pose":
+        assert "prior from topic" in h.diag_with("image_stamp", str(ns))["reason"]
+    else:
+        assert "prior from topic" in got["reason"] or got["reason"].startswith("not registered")
+        if SHIPPED_MODEL.is_file():
+            pytest.fail(f"shipped model did not register with a prior: {got}")
+        pytest.skip("map-mode outcome checked (stamp, frames, crop used); pose tolerance "
+                    "needs the shipped model")
+
+
+def test_map_mode_global_search_without_prior(ros):
+    scene = make_scene(frames=(0,), max_points=6000)
+    h = Harness(ros, {"mode": "map", "min_inliers": 6, "global_crop_size": 3.0,
+                      "global_stride": 3.0, "global_max_crops": 3}, map_mode=True)
+    h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
+    assert wait_for(lambda: [1 for _, a in h.diags if diag_values(a).get("map_points") != "0"], 15)
+    ns = h.send(scene, cloud_msg=False)
+    kind, got = h.outcome(ns)
+    if kind == "pose":
+        assert got.header.frame_id == WORLD
+        assert "global search" in h.diag_with("image_stamp", str(ns))["reason"]
+    else:
+        assert "global search" in got["reason"] or got["reason"].startswith("not registered")
+
+
+def _bad_inputs(scene):
+    """(name, kind of message, builder(stamp) -> message, expected reason text)."""
+    h, w = scene.image.shape[:2]
+    good_img = lambda s: numpy_to_image(scene.image, "rgb8", s, CAM_FRAME)  # noqa: E731
+
+    def truncated_image(s):
+        m = good_img(s)
+        m.data = bytes(m.data)[: len(m.data) // 2]
+        return m
+
+    def step_too_small(s):
+        m = good_img(s)
+        m.step = w
+        return m
+
+    def old(s):
+        return Time(sec=s.sec - 30, nanosec=s.nanosec)
+
+    def future(s):
+        return Time(sec=s.sec + 30, nanosec=s.nanosec)
+
+    def cloud_without_z(s):
+        m = numpy_to_cloud(scene.points, WORLD, s)
+        m.fields = [f for f in m.fields if f.name != "z"]
+        return m
+
+    def cloud_int16(s):
+        m = numpy_to_cloud(scene.points, WORLD, s)
+        m.fields[0].datatype = PointField.INT16
+        return m
+
+    def cloud_truncated(s):
+        m = numpy_to_cloud(scene.points, WORLD, s)
+        m.data = bytes(m.data)[:100]
+        return m
+
+    nan = np.full((200, 3), np.nan, np.float32)
+    return [
+        ("image", lambda s: Image(header=good_img(s).header, height=h, width=w,
+                                  encoding="yuv422", step=2 * w, data=bytes(2 * w * h)),
+         "unsupported image encoding"),
+        ("image", truncated_image, "image data has"),
+        ("image", step_too_small, "step"),
+        ("image", lambda s: Image(header=good_img(s).header, encoding="rgb8"), "empty image"),
+        ("image", lambda s: numpy_to_image(np.zeros((700, 700), np.uint8), "mono8", s, CAM_FRAME),
+         "too large"),
+        ("image", lambda s: numpy_to_image(scene.image, "rgb8", old(s), CAM_FRAME), "stale"),
+        ("image", lambda s: numpy_to_image(scene.image, "rgb8", future(s), CAM_FRAME), "future"),
+        ("image", lambda s: numpy_to_image(scene.image, "rgb8", s, "other_camera"),
+         "mismatched frame_id"),
+        ("cloud", cloud_without_z, "no field"),
+        ("cloud", cloud_int16, "expected FLOAT32"),
+        ("cloud", cloud_truncated, "data has"),
+        ("cloud", lambda s: numpy_to_cloud(nan, WORLD, s), "finite points"),
+        ("cloud", lambda s: PointCloud2(header=numpy_to_cloud(nan, WORLD, s).header), "empty point cloud"),
+        ("cloud", lambda s: numpy_to_cloud(scene.points, "elsewhere", s), "mismatched frame_id"),
+        ("info", lambda s: camera_info(np.zeros((3, 3)), w, h, s), "focal length"),
+        ("info_sync", lambda s: camera_info(scene.K, w + 8, h, s), "mismatched size"),
+        ("info_sync", lambda s: camera_info(scene.K, w, h, s, D=[0.1, 0, 0, 0, 0], model="weird"),
+         "distortion model"),
+    ]
+
+
+def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
+    scene = make_scene(max_points=3000)
+    h = Harness(ros, {"min_inliers": 6, "max_image_pixels": 400_000, "frame_id": WORLD,
+                      "camera_frame_id": CAM_FRAME, "max_image_age": 5.0})
+    # one good set first so 'out-of-order' below has a reference
+    h.outcome(h.send(scene))
+    cases = _bad_inputs(scene)
+    cases.append(("image_out_of_order", None, "out-of-order"))
+    for kind, build, reason in cases:
+        since = time.time()
+        stamp = h.c.now_stamp()
+        if kind == "image":
+            h.pub_img.publish(build(stamp))
+        elif kind == "cloud":
+            h.pub_cloud.publish(build(stamp))
+        elif kind == "info":
+            h.pub_info.publish(build(stamp))
+        elif kind == "info_sync":
+            h.send(scene, stamp, info=build(stamp))
+        else:  # an image older than the last one received
+            old = Time(sec=stamp.sec - 2, nanosec=stamp.nanosec)
+            h.pub_img.publish(numpy_to_image(scene.image, "rgb8", old, CAM_FRAME))
+        vals = wait_for(lambda: h.diag_matching(reason, since), 20)
+        assert vals, f"no diagnostic containing '{reason}' for bad {kind}:\n{h.node.output()[-2000:]}"
+        assert vals["_level"] in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
+        assert h.node.alive, f"node died on bad {kind} ({reason})"
+        time.sleep(0.02)
+        ns = h.send(scene)
+        kind_out, _ = h.outcome(ns)
+        assert kind_out in ("pose", "diag")
+    counts = wait_for(lambda: [v for _, a in h.diags
+                               if int((v := diag_values(a)).get("bad_input.image", 0)) >= 8], 5)
+    assert counts, "bad inputs were not counted in the diagnostics"
+
+
+def test_out_of_range_parameters_are_refused(ros):
+    bad = ros.start_node({**MODEL_PARAMS, "sync_slop": 99.0})
+    assert bad.wait(60) != 0
+    assert "sync_slop" in bad.output()
+    wrong_choice = ros.start_node({**MODEL_PARAMS, "mode": "teleport"})
+    assert wrong_choice.wait(60) != 0 and "mode" in wrong_choice.output()
+
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    h = Harness(ros, {})
+    cli = h.c.node.create_client(SetParameters, "/register_node/set_parameters")
+    assert cli.wait_for_service(timeout_sec=20)
+
+    def set_param(name, value):
+        v = (ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+             if isinstance(value, float) else
+             ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+             if isinstance(value, int) else
+             ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value))
+        fut = cli.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=v)]))
+        assert wait_for(fut.done, 20)
+        return fut.result().results[0]
+
+    assert not set_param("min_inlier_ratio", 1.5).successful
+    assert not set_param("min_inliers", -3).successful
+    assert not set_param("pose_convention", "sideways").successful
+    assert not set_param("crop_depth_min", 50.0).successful  # > crop_depth_max
+    assert not set_param("device", "cuda").successful        # read-only
+    assert set_param("min_inliers", 20).successful
+    assert h.node.alive
+    assert h.node.stop() == 0, "SIGINT did not shut the node down cleanly"
