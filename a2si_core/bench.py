@@ -15,7 +15,9 @@ Interaction scaling: the coarse interaction alone (M1 [self, cross] x 3 transfor
 linearly and M1 quadratically; the log-log slope of time vs tokens is printed.
 
 JSON: {"results": [{preset, variant, device, points, points_fine, superpoints, patches_image,
-patches_total, image [H, W], input_image [H0, W0], total_ms (median), stages_ms {stage: median},
+patches_total, image [H, W], input_image [H0, W0], total_ms (median wall), cpu_ms (median
+process CPU time of one registration: the work done, whatever the machine's load),
+stages_ms {stage: median wall},
 coarse_interaction_ms, peak_rss_mb, params, repeats}],
 "interaction_scaling": [{variant, device, d_model, tokens, ms}], "slopes": {variant: slope},
 "env": {...}}.
@@ -91,7 +93,11 @@ def run_case(case: dict) -> dict:
     image, K, cloud = synthetic_scene(case["points"])
     for _ in range(case["warmup"]):
         reg.register(image, K, cloud)
-    runs = [reg.register(image, K, cloud) for _ in range(case["repeats"])]
+    runs, cpu = [], []
+    for _ in range(case["repeats"]):
+        c0 = time.process_time()
+        runs.append(reg.register(image, K, cloud))
+        cpu.append(1000.0 * (time.process_time() - c0))
     stages = sorted({k for r in runs for k in r.timings_ms})
     median = {k: statistics.median(r.timings_ms.get(k, 0.0) for r in runs) for k in stages}
     from a2si_core.model.a2si import prepare_inputs
@@ -105,7 +111,7 @@ def run_case(case: dict) -> dict:
         "superpoints": superpoints, "patches_image": patches_image,
         "patches_total": patches_image + superpoints,
         "image": list(cfg.image_size), "input_image": list(image.shape[:2]),
-        "total_ms": median.pop("total"), "stages_ms": median,
+        "total_ms": median.pop("total"), "cpu_ms": statistics.median(cpu), "stages_ms": median,
         "coarse_interaction_ms": median.get("agents", 0.0) + median.get("interaction", 0.0),
         "peak_rss_mb": peak, "params": sum(p.numel() for p in reg.model.parameters()),
         "repeats": case["repeats"], "correspondences": len(runs[-1].pixels),
@@ -165,7 +171,7 @@ def _parse_image(text: str) -> tuple[int, int]:
 
 def _table(rows: list[dict]) -> str:
     head = (f"{'preset':6} {'var':3} {'dev':4} {'points':>6} {'fine':>5} {'sp':>4} {'image':>8} "
-            f"{'total':>8} {'prep':>6} {'img':>6} {'phase':>6} {'pcd':>6} {'coarse':>6} "
+            f"{'total':>8} {'cpu':>7} {'prep':>6} {'img':>6} {'phase':>6} {'pcd':>6} {'coarse':>6} "
             f"{'match':>6} {'pnp':>5} {'rss MB':>7} {'params':>9}")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -174,7 +180,7 @@ def _table(rows: list[dict]) -> str:
         lines.append(
             f"{r['preset']:6} {r['variant']:3} {r['device'][:4]:4} {r['points']:>6} "
             f"{r['points_fine']:>5} {r['superpoints']:>4} {'x'.join(map(str, r['image'])):>8} "
-            f"{r['total_ms']:>8.1f} {s.get('preprocess', 0):>6.1f} {s.get('image_backbone', 0):>6.1f} "
+            f"{r['total_ms']:>8.1f} {r['cpu_ms']:>7.1f} {s.get('preprocess', 0):>6.1f} {s.get('image_backbone', 0):>6.1f} "
             f"{s.get('phase', 0):>6.1f} {s.get('point_backbone', 0):>6.1f} "
             f"{r['coarse_interaction_ms']:>6.1f} {match:>6.1f} {s.get('pnp', 0):>5.1f} "
             f"{r['peak_rss_mb']:>7.0f} {r['params']:>9,}")

@@ -181,8 +181,10 @@ def _live() -> ModelConfig:
                                   num_groups=8, coarse_channels=128, fine_channels=64,
                                   fpn_channels=32, fine_stride=2),
         phase=PhaseConfig(adaptor_channels=32),
+        # 4096 points x 20 neighbours bound the KPFCNN (the largest stage on CPU) to ~40 ms of
+        # one core at any cloud size; 20 ~ the neighbour count of a surface within 2.5 voxels.
         point=PointBackboneConfig(input_voxel=0.05, num_stages=3, stage_channels=(32, 64, 128),
-                                  neighbor_limits=(24, 24, 24), num_groups=8, max_points=8000,
+                                  neighbor_limits=(20, 20, 20), num_groups=8, max_points=4096,
                                   coarse_channels=128, fine_channels=64, patch_max_points=64),
         interaction=InteractionConfig(d_model=128, num_heads=4, ffn_dim=256,
                                       image_levels=((12, 16), (6, 8))),

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from a2si_core.checkpoint import load_model
+from a2si_core.checkpoint import INFERENCE_SECTIONS, load_model
 from a2si_core.config import ModelConfig
 from a2si_core.model.a2si import A2SI, prepare_inputs
 from a2si_core.pnp import solve_pnp
@@ -52,6 +52,10 @@ class Registrar:
 
     def __init__(self, model: A2SI, cfg: ModelConfig, device: str | torch.device = "cpu",
                  metadata: dict | None = None):
+        """``cfg`` may differ from ``model.cfg`` in its matching and PnP settings only."""
+        diffs = [d for d in model.cfg.diff(cfg) if not d.startswith(INFERENCE_SECTIONS)]
+        if diffs:
+            raise ValueError("config does not match the model's: " + "; ".join(diffs))
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.cfg = cfg
@@ -110,7 +114,7 @@ class Registrar:
         timings = {"preprocess": 1000.0 * (time.perf_counter() - t0)}
         with torch.no_grad():
             outputs = self.model(inputs.to(self.device))
-            corr = self.model.match(outputs)
+            corr = self.model.match(outputs, self.cfg.matching)
         timings.update(outputs.timings_ms)
 
         t1 = time.perf_counter()

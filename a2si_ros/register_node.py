@@ -41,7 +41,7 @@ from a2si_core import localization
 from a2si_core.geometry import invert_transform
 from a2si_ros.conversions import (ConversionError, Undistorter, camera_info_to_K,
                                   cloud_to_numpy, image_to_numpy, make_pose_stamped,
-                                  make_pose_with_covariance, ns_to_stamp, numpy_to_image,
+                                  make_pose_with_covariance, numpy_to_image,
                                   pose_msg_to_matrix, stamp_to_ns, to_model_image)
 from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
 
@@ -221,26 +221,28 @@ class RegisterNode(Node):
 
         self.infer_group = MutuallyExclusiveCallbackGroup()
         self.wake = self.create_guard_condition(self._infer, callback_group=self.infer_group)
-        p = self.p
-        self.create_subscription(Image, p["image_topic"], self._on_image, qos_profile_sensor_data)
-        self.create_subscription(CameraInfo, p["camera_info_topic"], self._on_info,
+        p, g = self.p, self._guarded
+        self.create_subscription(Image, p["image_topic"], g("image", self._on_image),
                                  qos_profile_sensor_data)
+        self.create_subscription(CameraInfo, p["camera_info_topic"],
+                                 g("camera_info", self._on_info), qos_profile_sensor_data)
         if self.map_mode:
             latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.create_subscription(PointCloud2, p["map_topic"], self._on_map, latched)
-            self.create_subscription(PoseStamped, p["prior_pose_topic"], self._on_prior, 10)
+            self.create_subscription(PointCloud2, p["map_topic"], g("map", self._on_map), latched)
+            self.create_subscription(PoseStamped, p["prior_pose_topic"],
+                                     g("prior", self._on_prior), 10)
             self.create_subscription(PoseWithCovarianceStamped, p["initialpose_topic"],
-                                     self._on_prior, 10)
+                                     g("prior", self._on_prior), 10)
         else:
-            self.create_subscription(PointCloud2, p["cloud_topic"], self._on_cloud,
+            self.create_subscription(PointCloud2, p["cloud_topic"], g("cloud", self._on_cloud),
                                      qos_profile_sensor_data)
         self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], 10)
         self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.pub_match = self.create_publisher(Image, p["match_image_topic"], 1)
-        self.create_timer(p["diagnostics_period"], self._periodic_diagnostics)
+        self.create_timer(p["diagnostics_period"], g("diagnostics", self._periodic_diagnostics))
         self.get_logger().info(f"register_node ready in {p['mode']} mode on {p['device']}")
 
     # ------------------------------------------------------------------ parameters
@@ -262,6 +264,9 @@ class RegisterNode(Node):
         problem = self._cross_check(new)
         if problem:
             return SetParametersResult(successful=False, reason=problem)
+        if any(new[k] != self.p[k] for k in ("global_crop_size", "global_stride",
+                                              "global_max_crops", "min_cloud_points")):
+            self.map_crops = None
         self.p = new
         self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
         return SetParametersResult(successful=True)
@@ -334,6 +339,16 @@ class RegisterNode(Node):
         self._publish_status(self._status(last["level"], last["message"], extra))
 
     # ------------------------------------------------------------------ subscriptions
+    def _guarded(self, kind: str, callback):
+        """An exception escaping a callback would stop the executor: report it instead."""
+        def run(*args):
+            try:
+                callback(*args)
+            except Exception as exc:
+                self.get_logger().error(f"{kind} callback failed: {exc}\n{traceback.format_exc()}")
+                self._bad_input(kind, DiagnosticStatus.ERROR, f"internal error: {exc}")
+        return run
+
     def _check_stamp(self, kind: str, header) -> int | None:
         try:
             ns = stamp_to_ns(header.stamp)
@@ -541,8 +556,8 @@ class RegisterNode(Node):
         t_infer = time.monotonic() - t0
         if not res.registered:
             self.counts["not_registered"] += 1
-            self._outcome(frame, DiagnosticStatus.WARN, f"not registered: {res.reason}", res,
-                          t_infer)
+            self._outcome(frame, DiagnosticStatus.WARN, f"not registered: {res.reason}{note}",
+                          res, t_infer)
             return
         reject = self._rejection(frame, res, cloud_frame)
         if reject:

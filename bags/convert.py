@@ -29,7 +29,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -43,6 +43,7 @@ from rosbags.typesys import Stores, get_typestore
 from a2si_core.data.fragments import (FRAGMENT_FRAMES, VOXEL_SIZE, fragment_windows,
                                      fuse_fragment, voxel_downsample)
 from a2si_core.data.readers import open_reader, parse_frame_range
+from a2si_core.data.synthetic import make_scene
 from a2si_core.geometry import invert_transform, orthonormalize, transform_points
 
 TOPIC_IMAGE = "/camera/image_raw"
@@ -383,14 +384,28 @@ def open_sequence(dataset: str, root: str | Path, scene: str | None = None,
 def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | None = None,
             sequence: str | None = None, frames: str | None = None, clouds: str = "fragments",
             stride: int | None = None, storage: str = "mcap", rate_hz: float | None = None,
-            map_voxel: float = VOXEL_SIZE, progress: bool = True) -> Path:
-    """One dataset sequence -> one bag at ``out``; returns ``out``."""
+            map_voxel: float = VOXEL_SIZE, synth_seed: int = 0, synth_frames: int = 150,
+            progress: bool = True) -> Path:
+    """One dataset sequence -> one bag at ``out``; returns ``out``.
+
+    ``dataset="synthetic"`` reads a folder written by ``a2si-synth`` (either layout); when
+    ``root`` does not exist, a 7-Scenes-layout scene of ``synth_frames`` frames of room
+    ``synth_seed`` is rendered there first.
+    """
     if dataset not in FRAME_RATES:
         raise ValueError(f"unknown dataset '{dataset}', expected one of {sorted(FRAME_RATES)}")
     out = Path(out)
     if out.exists():
         raise ValueError(f"output {out} exists already; remove it or choose another --out")
-    reader_dataset = dataset
+    root = Path(root)
+    if dataset == "synthetic":
+        if not root.exists():
+            make_scene(root, layout="7scenes", seed=synth_seed, frames=synth_frames,
+                       progress=progress)
+        # a2si-synth writes either raw layout; RGB-D v2 is the one with imgs/.
+        reader_dataset = "rgbdv2" if (root / "imgs").is_dir() else "7scenes"
+    else:
+        reader_dataset = dataset
     seq = open_sequence(reader_dataset, root, scene, sequence, frames)
     rate = rate_hz or FRAME_RATES[dataset]
     plan, images = plan_sequence(seq, clouds, stride, rate, map_voxel,
@@ -416,13 +431,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="frame rate of the stamps in Hz (default: the dataset's, 30)")
     p.add_argument("--map-voxel", type=float, default=VOXEL_SIZE, help="map voxel size (m)")
     p.add_argument("--storage", default="mcap", choices=sorted(STORAGES))
+    p.add_argument("--synth-seed", type=int, default=0,
+                   help="synthetic: room seed when --root does not exist yet")
+    p.add_argument("--synth-frames", type=int, default=150,
+                   help="synthetic: frames to render when --root does not exist yet")
     p.add_argument("--out", required=True, help="bag folder to create (must not exist)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         out = convert(a.dataset, a.root, a.out, scene=a.scene, sequence=a.sequence,
                       frames=a.frames, clouds=a.clouds, stride=a.stride, storage=a.storage,
-                      rate_hz=a.rate, map_voxel=a.map_voxel, progress=not a.no_progress)
+                      rate_hz=a.rate, map_voxel=a.map_voxel, synth_seed=a.synth_seed,
+                      synth_frames=a.synth_frames, progress=not a.no_progress)
     except ValueError as exc:
         print(f"a2si-bag-convert: error: {exc}", file=sys.stderr)
         return 2

@@ -38,6 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
+from a2si_core.localization import frustum_mask, global_search, grid_crops
 from a2si_core.metrics import RR_THRESHOLD, evaluate_pair
 from bags.convert import (MAP_FRAME, TOPIC_CAMERA_INFO, TOPIC_IMAGE)
 from bags.replay import (BagFrame, BagInfo, Replayer, inspect_bag, read_frames,
@@ -51,6 +52,7 @@ NODE_POSE_TOPIC = "/a2si/pose"   # set on the node through its pose_topic parame
 DIAGNOSTICS_TOPIC = "/diagnostics"
 NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
+RMSE_DEPTH_RANGE = (0.1, 6.0)     # map mode: the GT-frustum crop the RMSE is taken over (m)
 
 
 @dataclass
@@ -64,8 +66,8 @@ class FrameRecord:
     rmse_m: float
     rre_deg: float
     rte_m: float
-    latency_ms: float             # offline: Registrar total; live: publish -> pose received
-    num_inliers: int
+    latency_ms: float             # offline: registration wall time; live: publish -> answer
+    num_inliers: int              # PnP inliers (live: from the node's report; -1 unknown)
     reason: str
     gt_x: float                   # camera centre in the map frame (ground truth)
     gt_y: float
@@ -104,6 +106,16 @@ def map_from_cloud(static: dict, cloud_frame: str) -> np.ndarray:
     return T
 
 
+def _rmse_points(f: BagFrame) -> np.ndarray:
+    """The cloud the RMSE is taken over: a fragment whole; of a map, the part the camera
+    sees at its ground-truth pose (a whole map would weigh rooms the camera never saw)."""
+    if f.cloud_frame != MAP_FRAME:
+        return f.points
+    mask = frustum_mask(f.points, f.T_cam_from_cloud_gt, f.K, f.image.shape[:2],
+                        RMSE_DEPTH_RANGE[0], RMSE_DEPTH_RANGE[1], 0.0)
+    return f.points[mask] if mask.any() else f.points
+
+
 def _record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status: str,
             latency_ms: float, num_inliers: int, reason: str, T_map_from_cloud: np.ndarray
             ) -> FrameRecord:
@@ -111,7 +123,7 @@ def _record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status: str,
     if f.T_cam_from_cloud_gt is None:
         raise ValueError(f"image {i} (stamp {f.stamp_ns}) has no /ground_truth/pose in its "
                          f"cloud frame '{f.cloud_frame}'")
-    rec = evaluate_pair("bag", str(i), f.T_cam_from_cloud_gt, f.points, T_est=T_est)
+    rec = evaluate_pair("bag", str(i), f.T_cam_from_cloud_gt, _rmse_points(f), T_est=T_est)
     gt_c = (T_map_from_cloud @ invert_transform(f.T_cam_from_cloud_gt))[:3, 3]
     est_c = ((T_map_from_cloud @ invert_transform(T_est))[:3, 3] if T_est is not None
              else np.full(3, nan))
@@ -124,6 +136,37 @@ def _record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status: str,
 
 
 # ----------------------------------------------------------------------------- offline
+class MapLocalizer:
+    """Map mode offline, the node's way (a2si_ros/register_node.py, its default parameters):
+    register against the map crop in the frustum of the last estimate; without one (or with
+    an empty crop), search grid crops of the map and keep the best registration."""
+
+    def __init__(self, registrar, points: np.ndarray):
+        from a2si_ros.register_node import PARAMETERS
+        self.p = {k: v[0] for k, v in PARAMETERS.items()}
+        self.reg, self.points = registrar, points
+        self.prior: np.ndarray | None = None
+        self.crops: list[np.ndarray] | None = None
+
+    def register(self, image: np.ndarray, K: np.ndarray):
+        p, pts = self.p, self.points
+        res = None
+        if self.prior is not None:
+            mask = frustum_mask(pts, self.prior, K, image.shape[:2], p["crop_depth_min"],
+                                p["crop_depth_max"], p["crop_margin"])
+            if mask.sum() >= p["min_cloud_points"]:
+                res = self.reg.register(image, K, pts[mask])
+        if res is None:
+            if self.crops is None:
+                self.crops = grid_crops(pts, p["global_crop_size"], p["global_stride"],
+                                        p["min_cloud_points"], p["global_max_crops"])
+            res = global_search(lambda c: self.reg.register(image, K, c), self.crops, pts,
+                                time.monotonic).result
+        if res is not None and res.registered:
+            self.prior = res.T_cam_from_cloud
+        return res
+
+
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
                      progress: bool = True) -> list[FrameRecord]:
     """Run the Registrar on every synchronised input of the bag."""
@@ -131,16 +174,23 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     info = inspect_bag(bag)
     static = read_static_transforms(bag)
     reg = Registrar.from_checkpoint(checkpoint, device=device)
-    records, t0 = [], None
+    records, t0, localizer = [], None, None
     frames = read_frames(bag, info)
     for i, f in enumerate(tqdm(frames, total=info.num_images, desc="offline", unit="img",
                                disable=not progress)):
         t0 = f.stamp_ns if t0 is None else t0
-        res = reg.register(f.image, f.K, f.points)
-        T_est = res.T_cam_from_cloud if res.registered else None
-        records.append(_record(i, f, t0, T_est, "registered" if res.registered else "failed",
-                               float(res.timings_ms.get("total", math.nan)),
-                               int(res.num_inliers), res.reason,
+        start = time.perf_counter()
+        if info.clouds == "map":
+            localizer = localizer or MapLocalizer(reg, f.points)
+            res = localizer.register(f.image, f.K)
+        else:
+            res = reg.register(f.image, f.K, f.points)
+        latency = (time.perf_counter() - start) * 1e3
+        ok = res is not None and res.registered
+        records.append(_record(i, f, t0, res.T_cam_from_cloud if ok else None,
+                               "registered" if ok else "failed", latency,
+                               int(res.num_inliers) if res is not None else 0,
+                               "no map crop registered" if res is None else res.reason,
                                map_from_cloud(static, f.cloud_frame)))
     return records
 
@@ -208,6 +258,16 @@ class _Recorder:
                 self.published[stamp_ns] = wall
 
 
+def _reports(diagnostics: list[tuple[float, dict]]) -> dict[int, dict]:
+    """The node's first per-image report for each image stamp (``image_stamp`` key)."""
+    out = {}
+    for _, v in diagnostics:
+        stamp = v.get("image_stamp")
+        if stamp and stamp.isdigit():
+            out.setdefault(int(stamp), v)
+    return out
+
+
 def _outcomes(diagnostics: list[tuple[float, dict]]) -> dict[int, tuple[float, str]]:
     """Image stamps the node reported on without a pose (not registered, rejected, bad
     input): {stamp: (wall time of the report, the node's reason)}; the node's per-image
@@ -222,6 +282,16 @@ def _outcomes(diagnostics: list[tuple[float, dict]]) -> dict[int, tuple[float, s
         except ValueError:
             continue
     return out
+
+
+def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
+    """Images the node discarded unprocessed (busy or unsynchronised), from its last report."""
+    for _, v in reversed(diagnostics):
+        if "dropped.busy" in v:
+            return sum(int(n) for k, n in v.items()
+                       if (k == "dropped.busy" or k.startswith("dropped.image.")) and
+                       str(n).isdigit())
+    return 0
 
 
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
@@ -253,6 +323,9 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         node = rclpy.create_node("a2si_bag_eval", context=context)
         recorder = _Recorder(node, pose_topic)
         replayer = Replayer(node, bag, rate=rate, on_publish=recorder.on_publish)
+        for topic in replayer.skipped:
+            print(f"[a2si-bag-eval] {topic} ({info.topics[topic]}) is not replayed: its "
+                  "message package is not installed for rclpy (the node does not use it)")
         executor = MultiThreadedExecutor(num_threads=2, context=context)
         executor.add_node(node)
         spin = threading.Thread(target=executor.spin, daemon=True)
@@ -276,11 +349,12 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         replayer.run()
         bar.close()
         # Drain: the last images may still be in inference.
+        # Done when every published image is answered or counted as dropped by the node.
         deadline = time.time() + DRAIN_TIMEOUT_S
-        answered = lambda: len(set(recorder.poses) | set(_outcomes(recorder.diagnostics)))
         while time.time() < deadline and proc.poll() is None:
             with recorder.lock:
-                done = answered()
+                done = (len(set(recorder.poses) | set(_outcomes(recorder.diagnostics)))
+                        + _image_drops(recorder.diagnostics))
             if done >= len(recorder.published):
                 break
             if done != last[0]:
@@ -302,6 +376,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         poses, published = dict(recorder.poses), dict(recorder.published)
         diagnostics = list(recorder.diagnostics)
     failed = _outcomes(diagnostics)
+    reports = _reports(diagnostics)
     t0 = frames[0].stamp_ns
     records = []
     for i, f in enumerate(frames):
@@ -311,7 +386,9 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
             wall, frame_id, T_frame_from_cam = got
             T_est = _to_cam_from_cloud(frame_id, T_frame_from_cam, f.cloud_frame, static)
             latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
-            records.append(_record(i, f, t0, T_est, "registered", latency, -1, "",
+            inliers = reports.get(f.stamp_ns, {}).get("inliers", "-1")
+            records.append(_record(i, f, t0, T_est, "registered", latency,
+                                   int(inliers) if inliers.isdigit() else -1, "",
                                    T_map_from_cloud))
         elif f.stamp_ns in failed:
             wall, reason = failed[f.stamp_ns]
@@ -467,7 +544,6 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     a1.plot(t, rre, ".-", color="tab:blue")
     a1.set_ylabel("RRE (deg)")
     a2.plot(t, rte, ".-", color="tab:orange")
-    a2.axhline(RR_THRESHOLD, color="0.5", ls="--", lw=0.8)
     a2.set_ylabel("RTE (m)")
     a2.set_xlabel("bag time (s)")
     for ax_ in (a1, a2):
@@ -475,7 +551,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
             if r.status != "registered":
                 ax_.axvline(r.t_s, color="tab:red" if r.status == "failed" else "0.7",
                             lw=0.8, alpha=0.6)
-        ax_.set_yscale("symlog", linthresh=1.0 if ax_ is a1 else 0.1)
+        ax_.set_ylim(bottom=0)
     a1.set_title(f"{title}: error over time (vertical lines: no pose; red = failed, "
                  "grey = dropped)", fontsize=9)
     errors = out_dir / "errors.png"
@@ -501,6 +577,19 @@ def print_summary(s: dict) -> None:
           f"{s['dropped']}")
 
 
+def _json_safe(value):
+    """NaN / inf (no value) -> null, numpy scalars -> Python: strict JSON for any reader."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
 def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    rate: float = 1.0, checkpoint: str | None = None,
                    out_dir: str | Path | None = None, node_args: list[str] | None = None,
@@ -523,7 +612,7 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     traj, errors = write_plots(records, out_dir, Path(bag).name)
     summary.update(bag=str(bag), checkpoint=checkpoint or "shipped default", csv=str(csv_path),
                    trajectory_plot=str(traj), error_plot=str(errors))
-    json_path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    json_path.write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
     print_summary(summary)
     print(f"  per-frame CSV {csv_path}\n  plots {traj} {errors}\n  summary {json_path}")
     return summary

@@ -295,7 +295,8 @@ class Replayer:
 
     ``on_publish(topic, stamp_ns, wall_time)`` is called after each message is published, with
     the bag log time, so callers can measure latency from publication. Topics whose message
-    package is not installed for rclpy (e.g. tf2_msgs here) are skipped with a warning.
+    package is not installed for rclpy (e.g. tf2_msgs here) are not replayed; ``skipped``
+    lists them.
     """
 
     def __init__(self, node, path: str | Path, rate: float = 1.0,
@@ -307,12 +308,13 @@ class Replayer:
         self.rate = rate
         self.on_publish = on_publish
         self.publishers = {}
+        self.skipped: list[str] = []
         for topic, msgtype in self.info.topics.items():
             if topics is not None and topic not in topics:
                 continue
             cls = _rclpy_type(msgtype)
             if cls is None:
-                warnings.warn(f"{msgtype} is not available to rclpy; {topic} is not replayed")
+                self.skipped.append(topic)
                 continue
             self.publishers[topic] = node.create_publisher(cls, topic,
                                                            _rclpy_qos(self.info.qos.get(topic)))

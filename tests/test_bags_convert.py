@@ -216,3 +216,27 @@ def test_cli_missing_and_malformed_input_named(tiny, tmp_path):
     r = subprocess.run(cmd[:4] + [str(tmp_path / "absent")] + cmd[5:], capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and "absent" in r.stderr
+
+
+def test_synthetic_rendered_on_the_spot(tmp_path):
+    root = tmp_path / "synth_root"           # absent: the converter renders a scene there
+    out = tmp_path / "syn"
+    convert.convert("synthetic", root, out, clouds="map", stride=1, synth_frames=3,
+                    progress=False)
+    (seq,) = list(open_reader("7scenes", root).sequences())
+    got = list(read_frames(out))
+    assert inspect_bag(out).custom["a2si.dataset"] == "synthetic"
+    assert len(got) == len(seq.frames) == 3
+    for g, f in zip(got, seq.frames):
+        assert np.array_equal(g.image, f.load_color()) and g.image.shape == (480, 640, 3)
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt, invert_transform(f.T_world_from_cam),
+                                   atol=1e-12)
+    # The map is the fused depth: each frame's depth pixels land on map points.
+    depth = seq.frames[1].load_depth()
+    v, u = np.nonzero(depth > 0)
+    pick = np.linspace(0, len(u) - 1, 500).astype(int)
+    z = depth[v[pick], u[pick]]
+    K = seq.frames[1].K
+    cam = np.stack([(u[pick] - K[0, 2]) * z / K[0, 0], (v[pick] - K[1, 2]) * z / K[1, 1], z], 1)
+    world = cam @ seq.frames[1].T_world_from_cam[:3, :3].T + seq.frames[1].T_world_from_cam[:3, 3]
+    assert np.median(cKDTree(got[0].points).query(world)[0]) < 0.025

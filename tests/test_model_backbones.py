@@ -31,9 +31,9 @@ def _room(n: int, seed: int = 0) -> np.ndarray:
     return pts.astype(np.float32)
 
 
-def _small_point_cfg(preset: str):
+def _small_point_cfg(preset: str, max_points: int = 3000):
     cfg = make_config(preset).point
-    cfg.max_points = 3000
+    cfg.max_points = max_points
     return cfg
 
 
@@ -208,11 +208,12 @@ def test_kpconv_matches_naive_formula():
     q = torch.rand(5, 3)
     s = torch.rand(20, 3)
     feats = torch.randn(20, 4)
-    idx = torch.from_numpy(radius_neighbors(q.numpy(), s.numpy(), 0.5, 6))
+    idx = torch.from_numpy(radius_neighbors(q.numpy(), s.numpy(), 0.35, 6))
+    assert (idx == 20).any() and (idx < 20).any()  # both real and padded neighbours occur
     kernel = torch.from_numpy(kernel_disposition(7)).float() * 0.3
     sigma = 0.25
     conv = KPConv(4, 3, 7)
-    out = conv(feats, idx, kp_influence(q, s, idx, kernel, sigma))
+    out = conv(feats, idx.clamp_max(19), kp_influence(q, s, idx, kernel, sigma))
     expected = torch.zeros(5, 3)
     for m in range(5):
         valid = [int(j) for j in idx[m] if j < 20]
@@ -229,7 +230,7 @@ def test_kpconv_matches_naive_formula():
 @pytest.mark.parametrize("preset", ["live", "paper"])
 def test_kpfcnn_forward_backward(preset):
     torch.manual_seed(0)
-    cfg = _small_point_cfg(preset)
+    cfg = _small_point_cfg(preset, max_points=1200)
     pyramid = build_point_pyramid(_room(8000), cfg)
     model = KPFCNN(cfg)
     pcd_feats_c, pcd_feats_f = model(pyramid)

@@ -35,12 +35,21 @@ def _render_scene():
     checker = ((np.floor(x / 0.3) + np.floor(y / 0.3) + np.floor(z / 0.3)) % 2)
     gray = 60 + 120 * checker + 40 * np.sin(7 * x) * np.cos(5 * z)
     image = np.repeat(np.clip(gray, 0, 255).astype(np.uint8)[..., None], 3, axis=2)
-    cam_points = hits[::3, ::3].reshape(-1, 3)
+    cam_points = hits[::4, ::4].reshape(-1, 3)
     cloud = transform_points(invert_transform(T_CAM_FROM_CLOUD), cam_points).astype(np.float32)
     return image, cloud
 
 
 IMAGE, CLOUD = _render_scene()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on the shared 2-core machine, two threads per process oversubscribe."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _check_result(res: RegistrationResult):
@@ -81,7 +90,7 @@ def test_registrar_pipeline_recovers_pose_from_oracle_matches(monkeypatch):
     sx, sy = w / W0, h / H0
     K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
 
-    def oracle(outputs):
+    def oracle(outputs, cfg=None):
         pts = outputs.pcd_points_f.double().numpy()
         uv, z = project(K_net, transform_points(T_CAM_FROM_CLOUD, pts))
         ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
@@ -143,6 +152,15 @@ def live_registrar():
 def test_bad_inputs_raise_named_errors(live_registrar, name, make, message):
     with pytest.raises(ValueError, match=message):
         live_registrar.register(*make())
+
+
+def test_registrar_rejects_a_config_that_does_not_fit_the_model():
+    model = A2SI(make_config("live", "M8"))
+    with pytest.raises(ValueError, match=r"interaction\.kind"):
+        Registrar(model, make_config("live", "M1"))
+    cfg = make_config("live", "M8")
+    looser = dataclasses.replace(cfg, pnp=dataclasses.replace(cfg.pnp, method="usac_magsac"))
+    assert Registrar(model, looser).cfg.pnp.method == "usac_magsac"
 
 
 def test_grayscale_input_is_accepted(live_registrar):

@@ -2,6 +2,7 @@
 client publishing over DDS (loopback only, a fresh domain per test)."""
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -53,7 +54,9 @@ class Harness:
         self.poses = self.c.collect(PoseStamped, "pose")
         self.cov = self.c.collect(PoseWithCovarianceStamped, "pose_with_covariance")
         self.diags = self.c.collect(DiagnosticArray, "/diagnostics")
-        ready = wait_for(lambda: self.diags and self.pub_img.get_subscription_count() > 0,
+        pubs = [self.pub_img, self.pub_info] + ([self.pub_map, self.pub_prior] if map_mode
+                                                else [self.pub_cloud])
+        ready = wait_for(lambda: self.diags and all(p.get_subscription_count() for p in pubs),
                          START_TIMEOUT, 0.2)
         assert ready, f"node did not come up:\n{self.node.output()[-3000:]}"
 
@@ -91,6 +94,17 @@ class Harness:
                 if stamp_to_ns(msg.header.stamp) == ns:
                     return msg
         return None
+
+    def process(self, scene, cloud_msg=True, attempts=4, per_attempt=RESULT_TIMEOUT / 4):
+        """Send fresh good sets until one is answered (sensor-data QoS is best effort, so a
+        set can be lost on a loaded machine); returns (ns, kind, got)."""
+        for i in range(attempts):
+            ns = self.send(scene, cloud_msg=cloud_msg)
+            try:
+                return (ns, *self.outcome(ns, per_attempt))
+            except AssertionError:
+                if i == attempts - 1 or not self.node.alive:
+                    raise
 
     def outcome(self, ns, timeout=RESULT_TIMEOUT):
         """The node's answer for the image stamped ``ns``: ('pose', msg) or ('diag', values)
@@ -134,8 +148,7 @@ def _check_pose(kind, got, h, ns, truth, frame):
 def test_fragment_mode_pose_stamp_frames(ros):
     scene = make_scene()
     h = Harness(ros, {"min_inliers": 6})
-    ns = h.send(scene)
-    kind, got = h.outcome(ns)
+    ns, kind, got = h.process(scene)
     _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
     if kind == "diag":
         assert int(got["inliers"]) >= 0 and float(got["inference_ms"]) > 0
@@ -149,7 +162,10 @@ def test_fragment_mode_pose_stamp_frames(ros):
 def test_map_mode_with_prior(ros):
     scene = make_scene(frames=(0, 10, 20), max_points=12000)
     h = Harness(ros, {"mode": "map", "min_inliers": 6, "crop_depth_max": 8.0}, map_mode=True)
-    h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
+    # the map: the scene plus a copy 20 m away that the prior frustum must exclude
+    far_copy = scene.points + np.float32([20.0, 0.0, 0.0])
+    h.pub_map.publish(numpy_to_cloud(np.concatenate([scene.points, far_copy]), WORLD,
+                                     h.c.now_stamp()))
     # prior: the true camera pose disturbed by 5 cm and 3 degrees
     from scipy.spatial.transform import Rotation
     T_world_from_cam = invert_transform(scene.T_cam_from_cloud)
@@ -160,13 +176,13 @@ def test_map_mode_with_prior(ros):
     assert wait_for(lambda: [v for _, a in h.diags if (v := diag_values(a))
                              .get("has_prior") == "True" and v.get("map_points") != "0"], 15), \
         "node never reported the map and the prior"
-    ns = h.send(scene, cloud_msg=False)
-    kind, got = h.outcome(ns)
+    ns, kind, got = h.process(scene, cloud_msg=False)
     _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
-    if kind == "pose":
-        assert "prior from topic" in h.diag_with("image_stamp", str(ns))["reason"]
-    else:
-        assert "prior from topic" in got["reason"] or got["reason"].startswith("not registered")
+    reason = h.diag_with("image_stamp", str(ns))["reason"]
+    match = re.search(r"prior from topic, crop of (\d+) points", reason)
+    assert match, f"the prior's frustum crop was not used: {reason}"
+    assert 0 < int(match.group(1)) <= len(scene.points)
+    if kind == "diag":
         if SHIPPED_MODEL.is_file():
             pytest.fail(f"shipped model did not register with a prior: {got}")
         pytest.skip("map-mode outcome checked (stamp, frames, crop used); pose tolerance "
@@ -179,13 +195,12 @@ def test_map_mode_global_search_without_prior(ros):
                       "global_stride": 3.0, "global_max_crops": 3}, map_mode=True)
     h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
     assert wait_for(lambda: [1 for _, a in h.diags if diag_values(a).get("map_points") != "0"], 15)
-    ns = h.send(scene, cloud_msg=False)
-    kind, got = h.outcome(ns)
+    ns, kind, got = h.process(scene, cloud_msg=False)
+    reason = h.diag_with("image_stamp", str(ns))["reason"]
+    match = re.search(r"global search.* of (\d+) (map )?crops", reason)
+    assert match and 1 <= int(match.group(1)) <= 3, reason   # global_max_crops bounds the cost
     if kind == "pose":
         assert got.header.frame_id == WORLD
-        assert "global search" in h.diag_with("image_stamp", str(ns))["reason"]
-    else:
-        assert "global search" in got["reason"] or got["reason"].startswith("not registered")
 
 
 def _bad_inputs(scene):
@@ -256,30 +271,31 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
     h = Harness(ros, {"min_inliers": 6, "max_image_pixels": 400_000, "frame_id": WORLD,
                       "camera_frame_id": CAM_FRAME, "max_image_age": 5.0})
     # one good set first so 'out-of-order' below has a reference
-    h.outcome(h.send(scene))
+    h.process(scene)
     cases = _bad_inputs(scene)
     cases.append(("image_out_of_order", None, "out-of-order"))
     for kind, build, reason in cases:
         since = time.time()
-        stamp = h.c.now_stamp()
-        if kind == "image":
-            h.pub_img.publish(build(stamp))
-        elif kind == "cloud":
-            h.pub_cloud.publish(build(stamp))
-        elif kind == "info":
-            h.pub_info.publish(build(stamp))
-        elif kind == "info_sync":
-            h.send(scene, stamp, info=build(stamp))
-        else:  # an image older than the last one received
-            old = Time(sec=stamp.sec - 2, nanosec=stamp.nanosec)
-            h.pub_img.publish(numpy_to_image(scene.image, "rgb8", old, CAM_FRAME))
-        vals = wait_for(lambda: h.diag_matching(reason, since), 20)
+        for _ in range(3):  # best effort: resend if the bad message itself was lost
+            stamp = h.c.now_stamp()
+            if kind == "image":
+                h.pub_img.publish(build(stamp))
+            elif kind == "cloud":
+                h.pub_cloud.publish(build(stamp))
+            elif kind == "info":
+                h.pub_info.publish(build(stamp))
+            elif kind == "info_sync":
+                h.send(scene, stamp, info=build(stamp))
+            else:  # an image older than the last one received
+                old = Time(sec=stamp.sec - 2, nanosec=stamp.nanosec)
+                h.pub_img.publish(numpy_to_image(scene.image, "rgb8", old, CAM_FRAME))
+            vals = wait_for(lambda: h.diag_matching(reason, since), 7)
+            if vals:
+                break
         assert vals, f"no diagnostic containing '{reason}' for bad {kind}:\n{h.node.output()[-2000:]}"
         assert vals["_level"] in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
         assert h.node.alive, f"node died on bad {kind} ({reason})"
-        time.sleep(0.02)
-        ns = h.send(scene)
-        kind_out, _ = h.outcome(ns)
+        _, kind_out, _ = h.process(scene)
         assert kind_out in ("pose", "diag")
     counts = wait_for(lambda: [v for _, a in h.diags
                                if int((v := diag_values(a)).get("bad_input.image", 0)) >= 8], 5)

@@ -3,8 +3,9 @@
 Protocol (the paper's, after 2D3D-MATR):
 - A sequence's selected frames are cut, in order, into windows of ``fragment_frames`` (25)
   consecutive frames; an incomplete last window is dropped. Each window's depth maps are
-  back-projected, moved into one frame with the GT poses, fused and voxelised
-  (``voxel_size`` 2.5 cm: one point per occupied voxel, the centroid of its points).
+  back-projected (every ``FUSION_STRIDE``-th pixel), moved into one frame with the GT poses,
+  fused and voxelised (``voxel_size`` 2.5 cm: one point per occupied voxel, the centroid of its
+  points).
 - Reference frame of a fragment: the camera frame of its *anchor*, the middle frame of the
   window (position ``fragment_frames // 2``, i.e. the 13th of 25). ``T_world_from_fragment`` is
   that frame's ``T_world_from_cam``. (The middle rather than the first frame keeps the pair of
@@ -28,14 +29,16 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-from a2si_core.data.readers import Frame, Sequence
-from a2si_core.geometry import backproject_depth, invert_transform, transform_points
+from a2si_core.data.readers import Frame
+from a2si_core.geometry import backproject_depth, invert_transform
 
 FRAGMENT_FRAMES = 25
 VOXEL_SIZE = 0.025
 OVERLAP_RADIUS = 0.0375
 MAX_DEPTH = 6.0                     # metres; the baseline's depth limit
 MIN_OVERLAP = {"7scenes": 0.5, "rgbdv2": 0.3}
+# every 2nd pixel: a pixel's footprint is <= 1 cm up to 6 m, so 2.5 cm voxels see no difference
+FUSION_STRIDE = 2
 
 
 @dataclass
@@ -55,14 +58,18 @@ class Fragment:
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """(N,3) -> (M,3) float32, one point (the centroid) per occupied voxel (open3d)."""
+    """(N,3) -> (M,3) float32, one point (the centroid) per occupied voxel (open3d), sorted
+    by voxel (x, then y, then z index)."""
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     points = np.ascontiguousarray(points, dtype=np.float32)
     if len(points) == 0:
         return points.reshape(0, 3)
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points))
-    return cloud.voxel_down_sample(voxel_size).point.positions.numpy().astype(np.float32)
+    out = cloud.voxel_down_sample(voxel_size).point.positions.numpy().astype(np.float32)
+    # open3d's threaded output order varies run to run; sort by voxel for reproducible files
+    cell = np.floor(out / voxel_size).astype(np.int64)
+    return np.ascontiguousarray(out[np.lexsort((cell[:, 2], cell[:, 1], cell[:, 0]))])
 
 
 def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
@@ -74,8 +81,13 @@ def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
     return [frames[i * fragment_frames:(i + 1) * fragment_frames] for i in range(n)]
 
 
+def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    # einsum rather than matmul: BLAS threads crawl on an oversubscribed CPU
+    return np.einsum("ij,kj->ik", points, T[:3, :3]) + T[:3, 3]
+
+
 def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
-                  max_depth: float = MAX_DEPTH, pixel_stride: int = 1) -> Fragment:
+                  max_depth: float = MAX_DEPTH, pixel_stride: int = FUSION_STRIDE) -> Fragment:
     """Fuse the depth of ``frames`` into one voxelised cloud in the middle frame's camera frame."""
     if not frames:
         raise ValueError("fuse_fragment needs at least one frame")
@@ -86,7 +98,7 @@ def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
         pts, _ = backproject_depth(f.load_depth(max_depth=max_depth), f.K, stride=pixel_stride)
         # voxelising each frame first bounds memory; the second pass merges the frames
         pts = voxel_downsample(pts, voxel_size)
-        parts.append(transform_points(T_frag_from_world @ f.T_world_from_cam, pts))
+        parts.append(_transform(T_frag_from_world @ f.T_world_from_cam, pts))
     points = voxel_downsample(np.concatenate(parts, axis=0), voxel_size)
     return Fragment(anchor.scene, anchor.seq, frames[0].index, frames[-1].index, anchor.index,
                     anchor.T_world_from_cam.copy(), points)
@@ -100,7 +112,7 @@ def image_points_world(frame: Frame, depth: np.ndarray | None = None, pixel_stri
     else:
         depth = np.where(depth <= max_depth, depth, 0.0)
     pts, _ = backproject_depth(depth, frame.K, stride=pixel_stride)
-    return transform_points(frame.T_world_from_cam, pts)
+    return _transform(frame.T_world_from_cam, pts)
 
 
 class FragmentIndex:
@@ -108,8 +120,8 @@ class FragmentIndex:
 
     def __init__(self, fragment: Fragment):
         self.fragment = fragment
-        self.points_world = transform_points(fragment.T_world_from_fragment,
-                                             fragment.points.astype(np.float64))
+        self.points_world = _transform(fragment.T_world_from_fragment,
+                                       fragment.points.astype(np.float64))
         self.tree = cKDTree(self.points_world) if len(self.points_world) else None
         if len(self.points_world):
             self.lo, self.hi = self.points_world.min(0), self.points_world.max(0)
@@ -161,11 +173,3 @@ def select_pairs(images: list[Frame], fragments: list[Fragment], min_overlap: fl
                 pairs.append({"image": frame, "fragment": j, "overlap": ov,
                               "T_cam_from_cloud": T_cam_from_world @ idx.fragment.T_world_from_fragment})
     return pairs
-
-
-def sequence_fragments(seq: Sequence, fragment_frames: int = FRAGMENT_FRAMES,
-                       voxel_size: float = VOXEL_SIZE, max_depth: float = MAX_DEPTH
-                       ) -> list[Fragment]:
-    """All fragments of a sequence (no caching; ``prepare`` adds the on-disk, resumable one)."""
-    return [fuse_fragment(w, voxel_size, max_depth) for w in fragment_windows(seq.frames,
-                                                                               fragment_frames)]

@@ -157,7 +157,7 @@ def _palette(rng) -> np.ndarray:
     return rgb
 
 
-def _material(rng, kinds=TEXTURES, scale=(0.15, 0.5)) -> Material:
+def _material(rng, kinds=TEXTURES, scale=(0.08, 0.3)) -> Material:
     kind = str(rng.choice(kinds))
     return Material(kind, _palette(rng), float(rng.uniform(*scale)), int(rng.integers(1, 2 ** 30)),
                     int(rng.integers(0, 3)))
@@ -219,7 +219,7 @@ class Room:
         to_light = self.light - p_room
         dist2 = np.einsum("ij,ij->i", to_light, to_light)
         lambert = np.abs(np.einsum("ij,ij->i", normal, to_light)) / np.sqrt(dist2 + 1e-12)
-        shade = 0.35 + 0.75 * lambert * np.clip(6.0 / (dist2 + 3.0), 0, 1.2)
+        shade = 0.45 + 0.7 * lambert * np.clip(6.0 / (dist2 + 3.0), 0, 1.2)
         cos_inc = np.abs(np.einsum("ij,ij->i", normal, d_ok)) / np.linalg.norm(d_ok, axis=1)
         color_ok = np.zeros((len(z), 3))
         id_to_obj = {g: k for k, g in enumerate(self.ids)}
@@ -277,29 +277,34 @@ def make_room(seed: int) -> Room:
     plain_wall = int(rng.integers(0, 4))       # one textureless wall, as in real rooms
     for k, (size, center) in enumerate(walls):
         kinds = ("plain",) if k == plain_wall else ("blobs", "stripes", "dots", "tiles")
-        objs.append(SceneObject(*_box(size, center), _material(rng, kinds, (0.25, 0.7))))
+        objs.append(SceneObject(*_box(size, center), _material(rng, kinds, (0.12, 0.4))))
         # posters: thin textured panels on the wall, strong local features
-        for _ in range(int(rng.integers(1, 4))):
+        for _ in range(int(rng.integers(2, 6))):
             along = 0 if size[0] > size[1] else 1
             extent = size[along]
-            w, h = rng.uniform(0.4, 1.2), rng.uniform(0.4, 1.0)
+            w, h = rng.uniform(0.4, 1.3), rng.uniform(0.4, 1.1)
             pos = np.array(center, dtype=np.float64)
             pos[along] = rng.uniform(-extent / 2 + w, extent / 2 - w)
             pos[2] = rng.uniform(0.9, sz - 0.3 - h / 2)
             inward = -np.sign(center[1 - along])
             pos[1 - along] = center[1 - along] + inward * (wall_t / 2 + 0.01)
             psize = [w, 0.02, h] if along == 0 else [0.02, w, h]
-            objs.append(SceneObject(*_box(psize, pos), _material(rng, ("blobs", "dots"),
-                                                                 (0.08, 0.2))))
-    # furniture in the ring between the camera's orbit and the walls
-    n_boxes, n_cyl = int(rng.integers(5, 9)), int(rng.integers(2, 5))
+            objs.append(SceneObject(*_box(psize, pos), _material(rng, ("blobs", "dots", "stripes"),
+                                                                 (0.06, 0.2))))
+    # furniture in the ring between the camera's orbit (radius <= 1.1 m) and the walls
+    n_boxes, n_cyl = int(rng.integers(7, 12)), int(rng.integers(3, 6))
     for k in range(n_boxes + n_cyl):
-        ang = rng.uniform(0, 2 * np.pi)
-        rad = rng.uniform(1.5, min(sx, sy) / 2 - 0.5)
-        xy = rad * np.array([np.cos(ang), np.sin(ang)])
         mat = _material(rng)
         if k < n_boxes:
             size = [rng.uniform(0.3, 1.1), rng.uniform(0.3, 1.1), rng.uniform(0.3, 1.3)]
+            reach = 0.5 * float(np.hypot(size[0], size[1]))
+        else:
+            r, h = rng.uniform(0.1, 0.35), rng.uniform(0.4, 1.5)
+            reach = r
+        ang = rng.uniform(0, 2 * np.pi)
+        rad = rng.uniform(1.4 + reach, max(1.4 + reach, min(sx, sy) / 2 - reach - 0.05))
+        xy = rad * np.array([np.cos(ang), np.sin(ang)])
+        if k < n_boxes:
             mesh, T = _box(size, [xy[0], xy[1], size[2] / 2], rng.uniform(0, np.pi))
             objs.append(SceneObject(mesh, T, mat))
             if rng.random() < 0.4:            # a smaller box stacked on top
@@ -308,7 +313,6 @@ def make_room(seed: int) -> Room:
                 mesh2, T2 = _box(top, [xy[0], xy[1], size[2] + top[2] / 2], rng.uniform(0, np.pi))
                 objs.append(SceneObject(mesh2, T2, _material(rng)))
         else:
-            r, h = rng.uniform(0.1, 0.35), rng.uniform(0.4, 1.5)
             mesh = o3d.geometry.TriangleMesh.create_cylinder(r, h, resolution=48, split=1)
             objs.append(SceneObject(mesh, make_transform(np.eye(3), [xy[0], xy[1], h / 2]), mat))
     return Room(np.array([sx, sy, sz]), objs, light=np.array([0.3, -0.2, sz - 0.2]))
@@ -342,7 +346,7 @@ def handheld_trajectory(seed: int, sequence: int, frames: int, room: Room) -> li
 
     direction = rng.choice([-1.0, 1.0])
     theta = rng.uniform(0, 2 * np.pi) + direction * 2 * np.pi * t / rng.uniform(700, 1000)
-    radius = rng.uniform(0.4, 0.8) + wander(0.25, (310, 170))
+    radius = rng.uniform(0.4, 0.75) + wander(0.25, (310, 170))
     height = rng.uniform(1.25, 1.55) + wander(0.12, (260, 90))
     gaze = theta + wander(0.5, (420, 150, 77))
     gaze_r = rng.uniform(1.8, 2.4)

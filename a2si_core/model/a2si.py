@@ -30,7 +30,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from a2si_core.config import ModelConfig
+from a2si_core.config import MatchingConfig, ModelConfig
 from a2si_core.model.agents import AgentOutputs, IterativeAgentsSelection
 from a2si_core.model.image_backbone import ImageBackbone
 from a2si_core.model.interaction import BaselineTransformer, ReliableAgentsInteraction
@@ -186,9 +186,6 @@ class ModelOutputs:
         img_patch_cell: (M, 2) long (row, col) of the patch in its level's grid.
         img_patch_boxes: (M, 4) long pixel box (u0, v0, u1, v1), half-open, network input.
         img_patch_centers: (M, 2) float (u, v) box centres, network input pixels.
-        img_patch_pixels: (M, P_i) long fine-map cells (row * W_f + col) fine matching uses
-            for each patch (every ``fine_pixel_stride``-th), padded with H_f * W_f.
-        img_patch_pixel_mask: (M, P_i) bool.
     Superpoints (the last pyramid level):
         pcd_feats_c: (N_c, C) L2-normalised coarse features after the interaction.
         pcd_points_c: (N_c, 3) superpoint coordinates (cloud frame).
@@ -210,8 +207,6 @@ class ModelOutputs:
     img_patch_cell: torch.Tensor
     img_patch_boxes: torch.Tensor
     img_patch_centers: torch.Tensor
-    img_patch_pixels: torch.Tensor
-    img_patch_pixel_mask: torch.Tensor
     pcd_feats_c: torch.Tensor
     pcd_points_c: torch.Tensor
     pcd_patch_indices: torch.Tensor
@@ -312,7 +307,7 @@ class A2SI(nn.Module):
     # ----------------------------------------------------------------------------------------
 
     def _image_patches(self, height: int, width: int, device: torch.device):
-        """Static patch layout for one input size: level, cell, box, centre, fine pixels."""
+        """Static patch layout for one input size: level, cell, box, centre, fine-cell coords."""
         key = (height, width, str(device))
         if key not in self._patch_cache:
             levels, cells, boxes = [], [], []
@@ -327,14 +322,11 @@ class A2SI(nn.Module):
             centers = (boxes_t[:, :2] + boxes_t[:, 2:]).float() / 2.0 - 0.5
             fs = self.cfg.image.fine_stride
             hf, wf = height // fs, width // fs
-            pixels, pixel_mask = patch_pixel_indices(boxes_t, (hf, wf), fs,
-                                                     self.cfg.matching.fine_pixel_stride)
             rows, cols = torch.meshgrid(torch.arange(hf), torch.arange(wf), indexing="ij")
             coords_f = torch.stack([cols, rows], dim=-1).reshape(-1, 2).float()
             coords_f = (coords_f + 0.5) * fs - 0.5                    # cell centre, input pixels
             self._patch_cache[key] = tuple(t.to(device) for t in (
-                torch.cat(levels), torch.cat(cells), boxes_t, centers, pixels, pixel_mask,
-                coords_f))
+                torch.cat(levels), torch.cat(cells), boxes_t, centers, coords_f))
         return self._patch_cache[key]
 
     def forward(self, inputs: ModelInputs) -> ModelOutputs:
@@ -364,8 +356,8 @@ class A2SI(nn.Module):
         pcd_feats_c, pcd_feats_f = self.point_backbone(pyramid)   # (N_c, Cc'), (N_f, Cf)
         timer.mark("point_backbone")
 
-        (patch_level, patch_cell, patch_boxes, patch_centers, patch_pixels, patch_pixel_mask,
-         coords_f) = self._image_patches(height, width, image.device)
+        patch_level, patch_cell, patch_boxes, patch_centers, coords_f = self._image_patches(
+            height, width, image.device)
         img_patches = torch.cat([
             F.adaptive_avg_pool2d(img_feats_c, (gh, gw)).flatten(2)[0].T     # (gh*gw, Cc)
             for gh, gw in self.cfg.interaction.image_levels])                # (M, Cc)
@@ -394,26 +386,40 @@ class A2SI(nn.Module):
         return ModelOutputs(
             img_feats_c=img_c, img_patch_level=patch_level, img_patch_cell=patch_cell,
             img_patch_boxes=patch_boxes, img_patch_centers=patch_centers,
-            img_patch_pixels=patch_pixels, img_patch_pixel_mask=patch_pixel_mask,
             pcd_feats_c=pcd_c, pcd_points_c=points_c, pcd_patch_indices=patch_indices,
             pcd_patch_mask=patch_mask, img_feats_f=img_f, img_coords_f=coords_f,
             pcd_feats_f=pcd_f, pcd_points_f=points_f, agents=agent_outputs,
             image_size=(height, width), timings_ms=timings)
 
+    def _patch_pixels(self, outputs: ModelOutputs, pixel_stride: int):
+        """(M, P_i) fine-map cells of every image patch (padded with H_f*W_f) and their mask."""
+        _, hf, wf = outputs.img_feats_f.shape
+        device = outputs.img_patch_boxes.device
+        key = ("pixels", outputs.image_size, hf, wf, pixel_stride, str(device))
+        if key not in self._patch_cache:
+            self._patch_cache[key] = patch_pixel_indices(
+                outputs.img_patch_boxes, (hf, wf), self.cfg.image.fine_stride, pixel_stride)
+        return self._patch_cache[key]
+
     @torch.no_grad()
-    def match(self, outputs: ModelOutputs) -> Correspondences:
-        """Coarse patch matching then fine pixel-to-point matching (``cfg.matching``).
+    def match(self, outputs: ModelOutputs, cfg: MatchingConfig | None = None) -> Correspondences:
+        """Coarse patch matching then fine pixel-to-point matching.
+
+        Args:
+            outputs: this model's ModelOutputs.
+            cfg: matching settings; None for the model's ``cfg.matching``.
 
         Adds "coarse_matching" and "fine_matching" to ``outputs.timings_ms``.
         """
+        cfg = cfg or self.cfg.matching
         timer = _StageTimer(outputs.img_feats_c.device, outputs.timings_ms)
         coarse = coarse_matching(outputs.img_feats_c, outputs.pcd_feats_c, outputs.pcd_patch_mask,
-                                 self.cfg.matching)
+                                 cfg)
         timer.mark("coarse_matching")
+        pixels, pixel_mask = self._patch_pixels(outputs, cfg.fine_pixel_stride)
         img_f = outputs.img_feats_f.flatten(1).T                              # (Hf*Wf, Cf)
-        fine: FineMatches = fine_matching(img_f, outputs.pcd_feats_f, outputs.img_patch_pixels,
-                                          outputs.img_patch_pixel_mask, outputs.pcd_patch_indices,
-                                          coarse, self.cfg.matching)
+        fine: FineMatches = fine_matching(img_f, outputs.pcd_feats_f, pixels, pixel_mask,
+                                          outputs.pcd_patch_indices, coarse, cfg)
         timer.mark("fine_matching")
         return Correspondences(pixels=outputs.img_coords_f[fine.pixel_indices],
                                points=outputs.pcd_points_f[fine.point_indices],

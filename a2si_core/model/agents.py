@@ -48,7 +48,7 @@ class AgentOutputs:
     local_rewards: (Q,) 1/2 [cos(F_q, F_i) + cos(F_q, F_p)], detached. weights: (Q,) the
     weight each query had in the interaction (soft mask in Stage II, 1/0 otherwise).
     selected: (k',) long indices of the queries used as agents (k' = num_agents except
-    Stage II). stage: 1, 2 or 3 (0 for ``fixed``: no policy).
+    Stage II). stage: 1, 2 or 3 (0 for ``fixed``: no policy, scores are zeros).
     """
     scores: torch.Tensor
     probs: torch.Tensor
@@ -98,8 +98,11 @@ class IterativeAgentsSelection(nn.Module):
         self.queries = nn.Parameter(torch.randn(pool, d_model))
         self.layers = nn.ModuleList(QueryAggregationLayer(d_model, num_heads, ffn_dim, dropout)
                                     for _ in range(cfg.num_layers))
-        self.score_bias = nn.Parameter(torch.zeros(pool))
-        self.score_head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, 1))
+        # ``fixed`` has no policy: no scores to learn (and no parameters DDP would see unused).
+        self.scored = cfg.selection != "fixed"
+        if self.scored:
+            self.score_bias = nn.Parameter(torch.zeros(pool))
+            self.score_head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, 1))
         self.stage = STAGE_WARMUP
 
     @property
@@ -138,7 +141,10 @@ class IterativeAgentsSelection(nn.Module):
         for layer in self.layers:
             queries = layer(queries, img_feats, pcd_feats)            # (Q, C)
 
-        scores = self.score_bias + self.score_head(queries.detach()).squeeze(-1)   # (Q,)
+        if self.scored:
+            scores = self.score_bias + self.score_head(queries.detach()).squeeze(-1)   # (Q,)
+        else:
+            scores = queries.new_zeros(self.pool_size)
         probs = torch.sigmoid(scores)
         log_p, log_not_p = F.logsigmoid(scores), F.logsigmoid(-scores)
         entropies = -(probs * log_p + (1.0 - probs) * log_not_p)

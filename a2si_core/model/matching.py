@@ -133,12 +133,18 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
     # One padding row each: padded entries gather a zero feature and are masked below.
     img_pad = torch.cat([img_feats_f, img_feats_f.new_zeros(1, img_feats_f.shape[1])])
     pcd_pad = torch.cat([pcd_feats_f, pcd_feats_f.new_zeros(1, pcd_feats_f.shape[1])])
+    # Pairs sorted by pixel count, and each chunk cut to its own widest patch: the image
+    # levels' patches differ in size by 4x per level, so padding to the global widest wastes.
+    pixel_counts = img_patch_pixel_mask.sum(dim=1)                       # (M,)
+    order = torch.argsort(pixel_counts[coarse.img_indices], stable=True)
+    img_order, pcd_order = coarse.img_indices[order], coarse.pcd_indices[order]
     pix_all, pts_all, score_all = [], [], []
-    for start in range(0, coarse.img_indices.numel(), cfg.fine_batch):
-        img_idx = coarse.img_indices[start:start + cfg.fine_batch]
-        pcd_idx = coarse.pcd_indices[start:start + cfg.fine_batch]
-        pix = img_patch_pixels[img_idx]                                  # (B, P_i)
-        pix_mask = img_patch_pixel_mask[img_idx]                         # (B, P_i)
+    for start in range(0, img_order.numel(), cfg.fine_batch):
+        img_idx = img_order[start:start + cfg.fine_batch]
+        pcd_idx = pcd_order[start:start + cfg.fine_batch]
+        width = int(pixel_counts[img_idx].max())
+        pix = img_patch_pixels[img_idx, :width]                          # (B, P_i)
+        pix_mask = img_patch_pixel_mask[img_idx, :width]                 # (B, P_i)
         pts = pcd_patch_indices[pcd_idx]                                 # (B, P_p)
         pts_mask = pts < num_points
         sim = torch.bmm(img_pad[pix], pcd_pad[pts].transpose(1, 2))      # (B, P_i, P_p)

@@ -6,7 +6,8 @@ Pre-processing (numpy/scipy, once per cloud, outside autograd):
 - ``radius_neighbors``: ``scipy.spatial.cKDTree`` built on the support points (O(N log N)),
   queried with ``k=limit`` and ``distance_upper_bound=radius`` (O(Nq (log N + limit))); the
   result is nearest first and padded with ``len(support)``, so a fixed ``limit`` bounds memory
-  and time exactly like the baseline's calibrated neighbour limits.
+  and time exactly like the baseline's calibrated neighbour limits. Queries run on
+  ``torch.get_num_threads()`` threads, so one setting governs the whole model.
 - ``build_point_pyramid``: level 0 is the cloud voxelised at ``input_voxel`` (thinned to
   ``max_points`` with a fixed seed, so the same cloud always gives the same pyramid); level l
   uses voxel ``input_voxel * 2^l``. Per level: neighbours for the KPConvs at that level,
@@ -27,7 +28,8 @@ KPConv: rigid kernel points (``kernel_disposition``: one at the centre, the othe
 deterministic repulsion optimisation, scaled so their mean distance from the centre is
 ``kernel_extent`` x the radius), linear influence max(0, 1 - d / sigma), radius and sigma =
 ``radius_factor`` / ``sigma_factor`` x the voxel of the level, output divided by the number of
-real neighbours so sparse and dense regions give comparable magnitudes.
+real neighbours so sparse and dense regions give comparable magnitudes. The influence depends
+only on geometry: KPFCNN computes it once per neighbour set per forward for all its KPConvs.
 """
 from __future__ import annotations
 
@@ -109,7 +111,7 @@ def radius_neighbors(queries, support, radius: float, limit: int,
     support = _as_points(support, "support")
     if tree is None:
         tree = cKDTree(support)
-    _, idx = tree.query(queries, k=limit, distance_upper_bound=radius, workers=-1)
+    _, idx = tree.query(queries, k=limit, distance_upper_bound=radius, workers=torch.get_num_threads())
     return np.asarray(idx, dtype=np.int64).reshape(len(queries), limit)
 
 
@@ -161,12 +163,12 @@ def build_point_pyramid(points: np.ndarray, cfg: PointBackboneConfig) -> PointPy
         if stage + 1 < len(levels):
             subsampling.append(radius_neighbors(levels[stage + 1], pts, radius, limit, trees[stage]))
             # Nearest point one level up, with no radius: every point gets a decoder feature.
-            _, nearest = trees[stage + 1].query(pts, k=1, workers=-1)
+            _, nearest = trees[stage + 1].query(pts, k=1, workers=torch.get_num_threads())
             upsampling.append(np.asarray(nearest, dtype=np.int64).reshape(-1, 1))
-    as_long = lambda arrays: [torch.from_numpy(a) for a in arrays]  # noqa: E731
     return PointPyramid(points=[torch.from_numpy(p) for p in levels],
-                        neighbors=as_long(neighbors), subsampling=as_long(subsampling),
-                        upsampling=as_long(upsampling))
+                        neighbors=[torch.from_numpy(a) for a in neighbors],
+                        subsampling=[torch.from_numpy(a) for a in subsampling],
+                        upsampling=[torch.from_numpy(a) for a in upsampling])
 
 
 def _check_config(cfg: PointBackboneConfig) -> None:
@@ -225,7 +227,8 @@ def kp_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indice
 
     It depends only on geometry, so KPFCNN computes it once per (level, neighbour set) and
     every KPConv there reuses it; dividing by the number of real neighbours here (rather than
-    after each convolution) is the same normalisation at no extra cost.
+    after each convolution) is the same normalisation at no extra cost. Computed in float32
+    even under autocast: squared distances of a few centimetres lose too much in half precision.
 
     Args:
         q_points: (M, 3) query points.
@@ -235,17 +238,19 @@ def kp_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indice
         sigma: influence distance.
 
     Returns:
-        (M, H, Kp) influence; padded neighbours get 0.
+        (M, H, Kp) float32 influence; exactly 0 for padded neighbours.
     """
     num_support = s_points.shape[0]
-    # A padded neighbour sits far outside every kernel point's influence.
-    s_points = torch.cat([s_points, s_points.new_full((1, 3), 1e6)], dim=0)   # (N+1, 3)
-    rel = s_points[neighbor_indices] - q_points.unsqueeze(1)                  # (M, H, 3)
-    sq = (rel.square().sum(-1, keepdim=True) + kernel_points.square().sum(-1)
-          - 2.0 * rel @ kernel_points.t())                                    # (M, H, Kp)
-    influence = (1.0 - sq.clamp_min_(0.0).sqrt_() / sigma).clamp_min_(0.0)
-    count = (neighbor_indices < num_support).sum(dim=1).clamp_min(1)          # (M,)
-    return influence / count.to(influence.dtype)[:, None, None]
+    valid = neighbor_indices < num_support                                    # (M, H)
+    with torch.autocast(device_type=q_points.device.type, enabled=False):
+        rel = (s_points.float()[neighbor_indices.clamp_max(num_support - 1)]
+               - q_points.float().unsqueeze(1))                               # (M, H, 3)
+        kp = kernel_points.float()
+        sq = (rel.square().sum(-1, keepdim=True) + kp.square().sum(-1)
+              - 2.0 * rel @ kp.t())                                           # (M, H, Kp)
+        influence = (1.0 - sq.clamp_min_(0.0).sqrt_() / sigma).clamp_min_(0.0)
+        scale = valid.float() / valid.sum(dim=1, keepdim=True).clamp_min(1).float()  # (M, H)
+        return influence * scale.unsqueeze(-1)
 
 
 class KPConv(nn.Module):
@@ -256,22 +261,22 @@ class KPConv(nn.Module):
         self.weight = nn.Parameter(torch.empty(num_kernel_points, in_channels, out_channels))
         nn.init.kaiming_uniform_(self.weight.view(-1, out_channels).t(), a=5 ** 0.5)
 
-    def forward(self, s_feats: torch.Tensor, neighbor_indices: torch.Tensor,
+    def forward(self, s_feats: torch.Tensor, gather_indices: torch.Tensor,
                 influence: torch.Tensor) -> torch.Tensor:
         """Convolve support features at the query points.
 
         Args:
             s_feats: (N, Cin) support features.
-            neighbor_indices: (M, H) long into the support, padded with N.
+            gather_indices: (M, H) long into s_feats with no padding value: padded slots point
+                at any real row (their influence is 0), which saves padding the features.
             influence: (M, H, Kp) from ``kp_influence``.
 
         Returns:
             (M, Cout)
         """
-        s_feats = torch.cat([s_feats, s_feats.new_zeros((1, s_feats.shape[1]))], dim=0)
-        nb_feats = s_feats[neighbor_indices]                                   # (M, H, Cin)
-        weighted = influence.transpose(1, 2) @ nb_feats                        # (M, Kp, Cin)
-        return weighted.flatten(1) @ self.weight.flatten(0, 1)                 # (M, Cout)
+        nb_feats = s_feats[gather_indices]                                     # (M, H, Cin)
+        weighted = influence.to(nb_feats.dtype).transpose(1, 2) @ nb_feats     # (M, Kp, Cin)
+        return weighted.flatten(1) @ self.weight.flatten(0, 1).to(weighted.dtype)  # (M, Cout)
 
 
 @dataclass
@@ -279,6 +284,7 @@ class _Geometry:
     """Neighbour indices and kernel influence shared by every KPConv on one neighbour set."""
 
     indices: torch.Tensor    # (M, H) long into the support, pad = N
+    gather: torch.Tensor     # (M, H) the same with padding clamped to a real row
     influence: torch.Tensor  # (M, H, Kp)
 
 
@@ -326,7 +332,7 @@ class ConvBlock(nn.Module):
     def forward(self, feats: torch.Tensor, geometry: dict) -> torch.Tensor:
         """feats (N_l, Cin) -> (N_l, Cout)."""
         geo = geometry[self.key]
-        return F.leaky_relu(self.norm(self.conv(feats, geo.indices, geo.influence)), _LEAKY_SLOPE)
+        return F.leaky_relu(self.norm(self.conv(feats, geo.gather, geo.influence)), _LEAKY_SLOPE)
 
 
 class ResidualBlock(nn.Module):
@@ -356,7 +362,7 @@ class ResidualBlock(nn.Module):
         """feats (N_s, Cin) at the support level -> (N_q, Cout) at this block's level."""
         geo = geometry[self.key]
         x = self.unary1(feats)                                                 # (N_s, mid)
-        x = F.leaky_relu(self.conv_norm(self.conv(x, geo.indices, geo.influence)), _LEAKY_SLOPE)
+        x = F.leaky_relu(self.conv_norm(self.conv(x, geo.gather, geo.influence)), _LEAKY_SLOPE)
         x = self.unary2(x)                                                     # (N_q, Cout)
         skip = feats
         if self.strided:
@@ -403,15 +409,16 @@ class KPFCNN(nn.Module):
         """Kernel influence of every neighbour set, computed once per forward."""
         geometry = {}
         for level in range(pyramid.num_levels):
-            pts = pyramid.points[level]
-            idx = pyramid.neighbors[level]
-            geometry[_geometry_key(level, False)] = _Geometry(idx, kp_influence(
-                pts, pts, idx, self.kernel_points[level], self.sigmas[level]))
+            sets = [(_geometry_key(level, False), pyramid.points[level],
+                     pyramid.neighbors[level], level)]
             if level > 0:
-                idx = pyramid.subsampling[level - 1]
-                geometry[_geometry_key(level, True)] = _Geometry(idx, kp_influence(
-                    pts, pyramid.points[level - 1], idx, self.kernel_points[level - 1],
-                    self.sigmas[level - 1]))
+                sets.append((_geometry_key(level, True), pyramid.points[level - 1],
+                             pyramid.subsampling[level - 1], level - 1))
+            for key, support, idx, kernel_level in sets:
+                influence = kp_influence(pyramid.points[level], support, idx,
+                                         self.kernel_points[kernel_level],
+                                         self.sigmas[kernel_level])
+                geometry[key] = _Geometry(idx, idx.clamp_max(support.shape[0] - 1), influence)
         return geometry
 
     def forward(self, pyramid: PointPyramid) -> tuple[torch.Tensor, torch.Tensor]:

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -189,13 +190,20 @@ def parse_frames(text: str | None):
     return range(start, end)
 
 
+def synthetic_layout(root: str | Path) -> str:
+    """Raw layout of an ``a2si-synth`` folder: rgbdv2 when it has imgs/ and pc/, else 7scenes."""
+    root = Path(root)
+    return "rgbdv2" if (root / "imgs").is_dir() and (root / "pc").is_dir() else "7scenes"
+
+
 def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
-               cache_root: Path | None, progress: bool):
+               cache_root: Path | None, progress: bool, fragment_frames: int | None = None):
     """One --data entry -> a PairDataset.
 
-    ``dataset:root`` reads a raw 7scenes / rgbdv2 root (prepared once into ``cache_root``) or
-    a synthetic folder (``synthetic:DIR``, as written by ``a2si-synth``); anything else is a
-    prepared manifest (file or folder).
+    ``dataset:root`` reads a raw 7scenes / rgbdv2 root, or ``synthetic:DIR`` a folder written
+    by ``a2si-synth`` (either layout), prepared once into ``cache_root``; anything else is a
+    prepared manifest (file or folder). ``fragment_frames`` (raw roots only): depth frames
+    fused per cloud (None = the paper's 25).
     """
     from a2si_core.data.prepare import PairDataset
 
@@ -203,23 +211,23 @@ def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
     if ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic"):
         dataset, root = spec.split(":", 1)
         if dataset == "synthetic":
-            return open_synthetic(root, split, progress)
+            dataset = synthetic_layout(root)
+        if not Path(root).is_dir():
+            raise ValueError(f"data root '{root}' does not exist")
         cache = None
         if cache_root is not None:
-            tag = f"{dataset}-{Path(root).resolve().name}-s{image_stride}-{split}"
+            resolved = Path(root).resolve()
+            digest = hashlib.sha1(str(resolved).encode()).hexdigest()[:8]
+            tag = f"{dataset}-{resolved.name}-{digest}-s{image_stride}-{split}"
+            if fragment_frames is not None:
+                tag += f"-w{fragment_frames}"
             if rng is not None:
                 tag += f"-f{rng.start}-{rng.stop}"
             cache = cache_root / tag
         return PairDataset(root, dataset=dataset, split=split, image_stride=image_stride,
-                           frames=rng, cache_dir=cache, progress=progress)
+                           frames=rng, cache_dir=cache, progress=progress,
+                           fragment_frames=fragment_frames)
     return PairDataset(spec, split=split, frames=rng, progress=progress)
-
-
-def open_synthetic(root: str, split: str, progress: bool):
-    """A folder written by ``a2si-synth`` -> a PairDataset over its pairs."""
-    from a2si_core.data.synthetic import open_synthetic_pairs
-
-    return open_synthetic_pairs(root, split=split, progress=progress)
 
 
 class ConcatPairs:

@@ -1,0 +1,302 @@
+"""``a2si-eval``: registration metrics of a checkpoint over a dataset, in the paper's Table 1 layout.
+
+    a2si-eval --dataset 7scenes|rgbdv2|synthetic --root DIR [--split train|val|test|all]
+              [--frames START:END] [--image-stride N] [--checkpoint PATH] [--variant V]
+              --json OUT.json [--out-dir DIR] [--max-pairs N] [--pictures 4]
+
+Every pair goes through ``Registrar.register`` (image, K, cloud only; no depth, no GT). The GT
+depth and pose are used afterwards, for the metrics of ``a2si_core.metrics``: IR, FMR, RR, PIR,
+RRE, RTE per pair, per scene and their mean. PIR needs the coarse patch pairs, which the
+registration result does not carry: they are recomputed from the forward pass's outputs
+(captured with a forward hook) with the model's own ``coarse_matching``.
+
+Outputs: the table on stdout; ``--json`` with {"mean", "scenes", "pairs", "checkpoint",
+"config", "dataset"}; with ``--out-dir``: ``corr_<k>.png`` correspondence pictures of a few
+pairs (image left, the cloud seen from the GT camera right, green lines = matches within the
+IR threshold, red = wrong) and ``rmse.png`` (per-pair RMSE, log scale, RR threshold marked).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from a2si_core.config import ModelConfig, make_config
+from a2si_core.geometry import project, transform_points
+from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
+                               evaluate_pair, format_table1)
+from a2si_core.model.matching import coarse_matching
+from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
+
+log = logging.getLogger("a2si.eval")
+
+MAX_LINES = 150             # correspondences drawn per picture
+
+
+class _Capture:
+    """Keeps the last forward pass's inputs and outputs of a model (hooks, removable)."""
+
+    def __init__(self, model: torch.nn.Module):
+        self.inputs = None
+        self.outputs = None
+        self._handles = [model.register_forward_pre_hook(self._pre),
+                         model.register_forward_hook(self._post)]
+
+    def _pre(self, module, args):
+        self.inputs = args[0]
+
+    def _post(self, module, args, output):
+        self.outputs = output
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return _json_safe(value.item())
+    return value
+
+
+def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device="cpu",
+                   max_pairs: int = 0, progress: bool = True, pictures: int = 0,
+                   out_dir: str | Path | None = None, pir_pixel_stride: int = 2) -> dict:
+    """Register every pair of ``dataset`` and aggregate the metrics.
+
+    Args:
+        model_or_registrar: a Registrar, or an A2SI module (wrapped with ``cfg``).
+        dataset: indexable of PairSample (PairDataset, ConcatPairs).
+        max_pairs: evaluate at most this many pairs, evenly spread (0 = all).
+        pictures: correspondence pictures to save into ``out_dir`` (evenly spread pairs).
+        pir_pixel_stride: pixel stride of the GT patch overlaps behind PIR.
+
+    Returns:
+        ``a2si_core.metrics.aggregate`` output plus "seconds" (wall time per pair, mean).
+    """
+    from a2si_core.train.train import network_depth, patch_overlap_matrix
+
+    reg = (model_or_registrar if isinstance(model_or_registrar, Registrar)
+           else Registrar(model_or_registrar, cfg, device))
+    n = len(dataset)
+    if n == 0:
+        raise ValueError("the evaluation set has no pairs (check --root, --split, --frames)")
+    idx = np.arange(n) if not max_pairs or max_pairs >= n else np.unique(
+        np.linspace(0, n - 1, max_pairs).round().astype(int))
+    pic_idx = set(idx[np.unique(np.linspace(0, len(idx) - 1, pictures).round().astype(int))]
+                  .tolist()) if pictures else set()
+    out_dir = Path(out_dir) if out_dir is not None else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    cap = _Capture(reg.model)
+    records, times, pic_count = [], [], 0
+    try:
+        for i in tqdm(idx, desc="a2si-eval", disable=not progress, mininterval=5.0):
+            s = dataset[int(i)]
+            t0 = time.perf_counter()
+            res = reg.register(s.image, s.K, s.points)
+            times.append(time.perf_counter() - t0)
+            outputs, inputs = cap.outputs, cap.inputs
+            coarse = coarse_matching(outputs.img_feats_c, outputs.pcd_feats_c,
+                                     outputs.pcd_patch_mask, reg.cfg.matching)
+            overlap = patch_overlap_matrix(outputs, network_depth(s.depth, outputs.image_size),
+                                           inputs.K, s.T_cam_from_cloud,
+                                           reg.cfg.interaction.image_levels, pir_pixel_stride)
+            pairs = torch.stack([coarse.img_indices, coarse.pcd_indices], 1).cpu().numpy()
+            rec = evaluate_pair(s.scene, s.name, s.T_cam_from_cloud, s.points,
+                                T_est=res.T_cam_from_cloud if res.registered else None,
+                                pixels=res.pixels, corr_points=res.points, depth=s.depth, K=s.K,
+                                patch_pairs=pairs, patch_overlap=overlap)
+            rec.update(num_inliers=int(res.num_inliers), reason=res.reason,
+                       time_ms=1000.0 * times[-1])
+            records.append(rec)
+            if int(i) in pic_idx and out_dir is not None:
+                pic_count += 1
+                save_correspondence_picture(out_dir / f"corr_{pic_count}.png", s, res.pixels,
+                                            res.points, rec)
+    finally:
+        cap.close()
+    result = aggregate(records)
+    result["seconds_per_pair"] = float(np.mean(times))
+    if out_dir is not None:
+        save_rmse_plot(out_dir / "rmse.png", records)
+    return result
+
+
+def save_correspondence_picture(path: Path, sample, pixels: np.ndarray, points: np.ndarray,
+                                record: dict, threshold: float = IR_THRESHOLD) -> None:
+    """Image (left) and the cloud rendered from the GT camera (right), matches as lines."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    img = sample.image
+    h, w = img.shape[:2]
+    cam = transform_points(sample.T_cam_from_cloud, sample.points.astype(np.float64))
+    uv, z = project(sample.K, cam)
+    vis = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    fig, ax = plt.subplots(figsize=(12, 4.8), dpi=90)
+    ax.imshow(img, extent=(0, w, h, 0))
+    ax.set_facecolor("black")
+    ax.add_patch(plt.Rectangle((w, 0), w, h, color="black"))
+    ax.scatter(uv[vis, 0] + w, uv[vis, 1], c=z[vis], s=1.0, cmap="viridis", linewidths=0)
+    if len(pixels):
+        err = correspondence_errors(pixels, points, sample.depth, sample.K, sample.T_cam_from_cloud)
+        puv, pz = project(sample.K, transform_points(sample.T_cam_from_cloud,
+                                                     np.asarray(points, np.float64)))
+        ok = np.isfinite(puv).all(axis=1) & (pz > 0)
+        sel = np.flatnonzero(ok)
+        if len(sel) > MAX_LINES:
+            sel = sel[np.linspace(0, len(sel) - 1, MAX_LINES).round().astype(int)]
+        for k in sel:
+            good = np.isfinite(err[k]) and err[k] < threshold
+            ax.plot([pixels[k, 0], puv[k, 0] + w], [pixels[k, 1], puv[k, 1]], lw=0.6,
+                    color="lime" if good else "red", alpha=0.8)
+    ax.set_xlim(0, 2 * w)
+    ax.set_ylim(h, 0)
+    ax.axis("off")
+    rmse = record["RMSE"]
+    ax.set_title(f"{record['scene']} {record['name']}: IR {100 * record['IR']:.1f}%, "
+                 f"{record['num_corr']} matches, RMSE "
+                 f"{'-' if not math.isfinite(rmse) else f'{100 * rmse:.1f} cm'}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def save_rmse_plot(path: Path, records: list[dict], threshold: float = RR_THRESHOLD) -> None:
+    """Per-pair RMSE (log scale), unregistered pairs drawn at the top in grey."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rmse = np.array([r["RMSE"] for r in records], dtype=np.float64)
+    finite = np.isfinite(rmse)
+    top = max(float(rmse[finite].max()) * 2 if finite.any() else 1.0, 10 * threshold)
+    fig, ax = plt.subplots(figsize=(10, 4), dpi=90)
+    x = np.arange(len(rmse))
+    ok = finite & (rmse < threshold)
+    bad = finite & ~ok
+    ax.scatter(x[ok], rmse[ok], s=12, color="tab:green", label=f"RMSE < {100 * threshold:.0f} cm")
+    ax.scatter(x[bad], rmse[bad], s=12, color="tab:red", label="registered, too far")
+    ax.scatter(x[~finite], np.full((~finite).sum(), top), s=12, marker="x", color="grey",
+               label="not registered")
+    ax.axhline(threshold, color="black", lw=0.8, ls="--")
+    ax.set_yscale("log")
+    ax.set_xlabel("pair")
+    ax.set_ylabel("RMSE (m)")
+    ax.set_title(f"per-pair RMSE: RR {100 * ok.mean():.1f}% of {len(rmse)} pairs")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
+                      image_stride: int, cache_dir: str | None, progress: bool,
+                      fragment_frames: int | None = None):
+    from a2si_core.train.train import open_pairs
+
+    spec = root if dataset == "manifest" else f"{dataset}:{root}"
+    return open_pairs(spec, split, frames, image_stride,
+                      Path(cache_dir) if cache_dir else None, progress, fragment_frames)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="a2si-eval", description=(
+        "Evaluate a checkpoint (default: the shipped one) on a dataset: IR, FMR, RR, PIR, RRE, "
+        "RTE per scene and their mean, in the layout of the paper's Table 1."))
+    ap.add_argument("--dataset", required=True, choices=["7scenes", "rgbdv2", "synthetic",
+                                                         "manifest"],
+                    help="raw layout of --root ('synthetic': a folder from a2si-synth; "
+                         "'manifest': a prepared manifest from a2si-prepare)")
+    ap.add_argument("--root", required=True)
+    ap.add_argument("--split", default="all", choices=["train", "val", "test", "all"])
+    ap.add_argument("--frames", default=None, metavar="START:END",
+                    help="frame range, END exclusive (e.g. 450:600)")
+    ap.add_argument("--image-stride", type=int, default=25)
+    ap.add_argument("--fragment-frames", type=int, default=None,
+                    help="depth frames fused per cloud (raw roots; default the paper's 25)")
+    ap.add_argument("--checkpoint", default=None, help=f"default: {DEFAULT_CHECKPOINT}")
+    ap.add_argument("--variant", default=None, help="expected variant of the checkpoint "
+                    "(M1-M8); with --random-weights, the variant to build")
+    ap.add_argument("--preset", default="live", choices=["paper", "live"],
+                    help="with --random-weights only")
+    ap.add_argument("--random-weights", action="store_true",
+                    help="evaluate an untrained model (a floor for comparison, smoke tests)")
+    ap.add_argument("--json", required=True, help="output JSON")
+    ap.add_argument("--out-dir", default=None, help="pictures and the RMSE plot")
+    ap.add_argument("--pictures", type=int, default=4, help="correspondence pictures to save")
+    ap.add_argument("--max-pairs", type=int, default=0, help="0 = all")
+    ap.add_argument("--cache-dir", default=None, help="where raw roots are prepared (reused)")
+    ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--model-name", default=None, help="row label of the table")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S")
+    try:
+        if args.threads:
+            torch.set_num_threads(args.threads)
+        if args.random_weights:
+            if args.checkpoint:
+                raise ValueError("--random-weights and --checkpoint exclude each other")
+            reg = Registrar.from_config(make_config(args.preset, args.variant or "M8"), args.device)
+            source = "random"
+        else:
+            path = args.checkpoint or DEFAULT_CHECKPOINT
+            if not Path(path).is_file():
+                raise ValueError(f"checkpoint '{path}' not found (train one with a2si-train, or "
+                                 "pass --random-weights)")
+            reg = Registrar.from_checkpoint(path, args.device)
+            source = str(path)
+            if args.variant and reg.cfg.variant != args.variant:
+                raise ValueError(f"{path} is variant {reg.cfg.variant}, not {args.variant}")
+        data = open_eval_dataset(args.dataset, args.root, args.split, args.frames,
+                                 args.image_stride, args.cache_dir, not args.quiet,
+                                 args.fragment_frames)
+        res = evaluate_pairs(reg, None, data, device=args.device, max_pairs=args.max_pairs,
+                             progress=not args.quiet,
+                             pictures=args.pictures if args.out_dir else 0,
+                             out_dir=args.out_dir)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"a2si-eval: error: {exc}", file=sys.stderr)
+        return 2
+    name = args.model_name or f"A2SI-{reg.cfg.variant}"
+    print(format_table1(res, name))
+    payload = {"mean": res["mean"], "scenes": res["scenes"], "pairs": res["pairs"],
+               "seconds_per_pair": res["seconds_per_pair"], "checkpoint": source,
+               "preset": reg.cfg.preset, "variant": reg.cfg.variant,
+               "dataset": {"dataset": args.dataset, "root": str(args.root), "split": args.split,
+                           "frames": args.frames, "image_stride": args.image_stride,
+                           "fragment_frames": args.fragment_frames,
+                           "max_pairs": args.max_pairs},
+               "config": reg.cfg.to_dict()}
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(_json_safe(payload), indent=1))
+    print(f"wrote {out}" + (f" and pictures in {args.out_dir}" if args.out_dir else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,103 @@
+# register_node parameters (a2si_ros). Load with
+#   register_node --ros-args --params-file config/register_node.yaml
+# Every value below is the built-in default; ranges are enforced (out-of-range values are
+# refused at start-up and on `set_parameters`). "read-only" parameters can only be set at
+# start-up. See docs/ros.md for topics, frames and the covariance definition.
+register_node:
+  ros__parameters:
+    # ---------------------------------------------------------------- model (read-only)
+    # fragment: Image + CameraInfo + local PointCloud2 paired by time; map: latched map + prior.
+    mode: fragment
+    # Checkpoint path; "" = the shipped a2si_core/weights/a2si_live.pt (random weights and a
+    # warning while none is shipped).
+    checkpoint: ""
+    # "" = use the checkpoint; live / paper = that preset with RANDOM weights (tests, benchmarks).
+    preset: ""
+    # Paper variant M1..M8, used only together with preset.
+    variant: M8
+    # Torch device: cpu, cuda or cuda:N (refused at start-up when CUDA is unavailable).
+    device: cpu
+    # ---------------------------------------------------------------- topics (read-only)
+    # sensor_msgs/Image input (rgb8, bgr8, rgba8, bgra8, mono8, mono16), sensor-data QoS.
+    image_topic: image
+    # sensor_msgs/CameraInfo input (K; D undistorted with OpenCV), sensor-data QoS.
+    camera_info_topic: camera_info
+    # Fragment mode: the local sensor_msgs/PointCloud2, sensor-data QoS.
+    cloud_topic: cloud
+    # Map mode: the map PointCloud2, reliable + transient-local (latched), depth 1.
+    map_topic: map_cloud
+    # Map mode: geometry_msgs/PoseStamped prior camera pose in the map frame.
+    prior_pose_topic: prior_pose
+    # Map mode: geometry_msgs/PoseWithCovarianceStamped prior (RViz "2D Pose Estimate").
+    initialpose_topic: initialpose
+    # Output geometry_msgs/PoseStamped: camera pose in the cloud's/map's frame.
+    pose_topic: pose
+    # Output geometry_msgs/PoseWithCovarianceStamped (covariance from the PnP inliers).
+    pose_cov_topic: pose_with_covariance
+    # Output sensor_msgs/Image (rgb8) with inliers green, outliers red (publish_match_image).
+    match_image_topic: match_image
+    # ---------------------------------------------------------------- frames (read-only)
+    # Frame of the published poses; "" = the cloud's/map's header frame_id. When set, clouds,
+    # maps and priors stamped with another non-empty frame are rejected (diagnostic).
+    frame_id: ""
+    # Expected frame_id of images and CameraInfo; "" = accept any (they must still agree).
+    camera_frame_id: ""
+    # optical: pose of the camera optical frame (z forward, x right, y down); body: of a REP-103
+    # body frame at the same origin (x forward, y left, z up). Priors are read the same way.
+    pose_convention: optical
+    # ---------------------------------------------------------------- synchronisation
+    # Max stamp spread (s) inside one image/camera_info/cloud set, [0, 10].
+    sync_slop: 0.05
+    # Messages kept per stream while waiting for a partner (read-only), [1, 100].
+    sync_queue_size: 10
+    # true: CameraInfo joins the synchronised set; false: the latest CameraInfo is used (read-only).
+    sync_camera_info: true
+    # Images older, or further in the future, than this (s, node clock) are rejected; 0 = off.
+    max_image_age: 1.0
+    # ---------------------------------------------------------------- input limits
+    # Larger images are rejected with a diagnostic.
+    max_image_pixels: 16777216
+    # Larger clouds/maps (height*width) are rejected with a diagnostic.
+    max_cloud_points: 2000000
+    # Clouds, maps and map crops with fewer finite points are rejected.
+    min_cloud_points: 50
+    # ---------------------------------------------------------------- acceptance
+    # Fewer PnP inliers: rejected, only a diagnostic is published.
+    min_inliers: 15
+    # Lower inlier ratio (inliers / correspondences): rejected, [0, 1].
+    min_inlier_ratio: 0.0
+    # Metres the camera may move between accepted poses (within jump_timeout); 0 = off.
+    max_translation_jump: 1.0
+    # Degrees the camera may turn between accepted poses (within jump_timeout); 0 = off.
+    max_rotation_jump: 45.0
+    # An accepted pose older than this (s, by image stamp) no longer constrains jumps.
+    jump_timeout: 2.0
+    # ---------------------------------------------------------------- map mode
+    # Nearest camera depth (m) kept in the prior-frustum crop.
+    crop_depth_min: 0.1
+    # Farthest camera depth (m) kept; must exceed crop_depth_min.
+    crop_depth_max: 6.0
+    # Frustum margin per side as a fraction of the image size (absorbs prior error).
+    crop_margin: 0.25
+    # Without a prior (or with an empty prior crop): register against map crops, best inliers win.
+    global_search: true
+    # Global search: side (m) of each cubic map crop.
+    global_crop_size: 4.0
+    # Global search: pitch (m) of the crop-centre grid (< crop size gives overlap).
+    global_stride: 2.0
+    # Global search: at most this many crops (the most populated), i.e. this many inferences.
+    global_max_crops: 50
+    # ---------------------------------------------------------------- PnP (read-only)
+    # RANSAC reprojection threshold in network-input pixels; 0 = the model config's.
+    pnp_reprojection_error: 0.0
+    # RANSAC iterations; 0 = the model config's.
+    pnp_iterations: 0
+    # RANSAC confidence; 0 = the model config's.
+    pnp_confidence: 0.0
+    # ---------------------------------------------------------------- outputs
+    # Floor (px) of the reprojection noise in the pose covariance (no over-confident poses).
+    covariance_min_pixel_sigma: 1.0
+    # Publish the match visualisation image.
+    publish_match_image: false
+    # Seconds between periodic /diagnostics (events are reported at once too; read-only).
+    diagnostics_period: 1.0

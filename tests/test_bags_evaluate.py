@@ -1,0 +1,125 @@
+"""Bag replay (rclpy, serialized bytes as-is) and a2si-bag-eval offline vs live."""
+from __future__ import annotations
+
+import csv
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from a2si_core.checkpoint import save_checkpoint
+from a2si_core.config import make_config
+from a2si_core.registrar import Registrar
+from bags import convert, evaluate
+from bags.replay import Replayer, _messages
+from _bags import write_tiny_7scenes
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def ros_env(monkeypatch, tmp_path, request):
+    """Loopback-only discovery, a fresh domain id per test (40-69), logs in tmp."""
+    ids = {"test_replay_publishes_bytes_as_is_at_rate": 47,
+           "test_offline_and_live_agree": 48}
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(ids[request.node.name]))
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "roslog"))
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory) -> Path:
+    """5 images (every 10th of 50 frames), each with its 25-frame fragment (~9k points)."""
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_7scenes(root, num_frames=50)
+    out = tmp_path_factory.mktemp("bag") / "tiny"
+    convert.convert("7scenes", root, out, clouds="fragments", stride=10, progress=False)
+    return out
+
+
+def test_replay_publishes_bytes_as_is_at_rate(ros_env, tiny_bag):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import Image, PointCloud2
+    expected = {t: [bytes(raw) for _, _, raw in _messages(tiny_bag, [t])]
+                for t in ("/camera/image_raw", "/cloud/fragment")}
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node("replay_test", context=ctx)
+        got = {t: [] for t in expected}
+        for topic, cls in (("/camera/image_raw", Image), ("/cloud/fragment", PointCloud2)):
+            node.create_subscription(cls, topic, lambda b, t=topic: got[t].append(bytes(b)),
+                                     QoSProfile(depth=50), raw=True)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        spin = threading.Thread(target=ex.spin, daemon=True)
+        spin.start()
+        rep = Replayer(node, tiny_bag, rate=2.0)
+        assert "/tf_static" in rep.skipped               # tf2_msgs has no rclpy package here
+        assert rep.wait_for_subscribers(["/camera/image_raw", "/cloud/fragment"], 10.0)
+        t0 = time.monotonic()
+        sent = rep.run()
+        elapsed = time.monotonic() - t0
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and any(len(got[t]) < len(expected[t]) for t in got):
+            time.sleep(0.05)
+        ex.shutdown(timeout_sec=1.0)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    assert sent == sum(len(v) for v in expected.values()) + 2 * 5      # + camera_info, GT
+    assert got == expected                                             # byte for byte, in order
+    bag_span = 4 * 10 / 30                                             # 5 images, 10 frames apart
+    assert bag_span / 2 * 0.9 <= elapsed <= bag_span / 2 + 1.0
+
+
+def _read_csv(path: Path) -> list[dict]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_offline_and_live_agree(ros_env, tiny_bag, tmp_path):
+    # Random (seeded) live weights with permissive matching and PnP, so frames do register and
+    # the comparison is not all-failed; both paths load this one checkpoint.
+    cfg = make_config("live", "M8")
+    cfg.matching.fine_min_similarity = -1.0
+    cfg.pnp.reprojection_error = 60.0
+    cfg.pnp.iterations = 500
+    ckpt = save_checkpoint(tmp_path / "permissive.pt", Registrar.from_config(cfg).model, cfg)
+    off = evaluate.run_evaluation(tiny_bag, tmp_path / "off" / "off.json", checkpoint=str(ckpt),
+                                  progress=False)
+    # The node's plausibility gates (inlier floor, jump limits) are off: offline has none.
+    gates = ["-p", "min_inliers:=0", "-p", "max_translation_jump:=0.0",
+             "-p", "max_rotation_jump:=0.0"]
+    live = evaluate.run_evaluation(tiny_bag, tmp_path / "live" / "live.json", live=True,
+                                   rate=0.1, checkpoint=str(ckpt), node_args=gates,
+                                   progress=False)
+    for s, d in ((off, "off"), (live, "live")):
+        written = json.loads((tmp_path / d / f"{d}.json").read_text())
+        for key in ("frames", "registered", "RR", "RRE_median", "RTE_median"):
+            assert key in written
+        assert written["frames"] == 5
+        for key in ("csv", "trajectory_plot", "error_plot"):
+            assert Path(s[key]).stat().st_size > 1000
+    assert "latency_ms_median" in live and "dropped" in live
+    assert live["node_exit_code"] == 0                      # stopped cleanly by SIGINT
+    rows_off = _read_csv(Path(off["csv"]))
+    rows_live = _read_csv(Path(live["csv"]))
+    assert [r["stamp_ns"] for r in rows_off] == [r["stamp_ns"] for r in rows_live]
+    assert off["registered"] > 0                            # the comparison is not vacuous
+    # Dropping depends on this machine's load; what the node did answer must agree.
+    answered = [(a, b) for a, b in zip(rows_off, rows_live) if b["status"] != "dropped"]
+    assert answered and len(answered) + live["dropped"] == 5
+    assert live["node_counts"]["dropped.busy"] <= live["dropped"]
+    for a, b in answered:
+        assert (a["status"] == "registered") == (b["status"] == "registered"), (a, b)
+        if a["status"] == "registered":
+            for k in ("est_x", "est_y", "est_z"):
+                assert abs(float(a[k]) - float(b[k])) < 1e-3
+            assert int(b["num_inliers"]) == int(a["num_inliers"])
+    assert all(float(b["latency_ms"]) > 0 for _, b in answered)

@@ -1,0 +1,115 @@
+"""The node's output path in-process (real rclpy, real Registrar object): a registration
+result is published as the camera pose in the cloud frame (T_cam_from_cloud inverted), in the
+optical or REP-103 body convention, with an SPD covariance and the match image; implausible
+jumps and too few inliers are rejected with only a diagnostic.
+
+The RegistrationResult here is built from the known pose, because a random-weight model
+cannot register; the end-to-end tests in test_ros_node.py use the real registration."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _ros import ros, wait_for  # noqa: F401
+
+rclpy = pytest.importorskip("rclpy")
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
+
+from a2si_core.geometry import invert_transform, make_transform, project, transform_points  # noqa: E402
+from a2si_core.registrar import RegistrationResult  # noqa: E402
+from a2si_ros.conversions import image_to_numpy, ns_to_stamp, pose_to_matrix  # noqa: E402
+from a2si_ros.register_node import T_OPTICAL_FROM_BODY, Frame, RegisterNode  # noqa: E402
+
+K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
+
+
+def _result(T_cam_from_cloud, n=80, seed=0):
+    rng = np.random.default_rng(seed)
+    pts_cam = np.stack([rng.uniform(-1, 1, n), rng.uniform(-1, 1, n), rng.uniform(2, 4, n)], 1)
+    pts = transform_points(invert_transform(T_cam_from_cloud), pts_cam)
+    uv, _ = project(K, pts_cam)
+    inl = np.ones(n, bool)
+    inl[:5] = False
+    return RegistrationResult(True, T_cam_from_cloud, uv + rng.normal(0, 0.5, uv.shape), pts,
+                              np.ones(n), inl, int(inl.sum()), inl.mean(), {"total": 1.0}, "")
+
+
+def _frame(ns):
+    return Frame(ns, ns_to_stamp(ns), np.zeros((120, 160, 3), np.uint8), "cam", K, np.zeros(0),
+                 "plumb_bob", (160, 120), "cam", None, "world")
+
+
+@pytest.fixture
+def node_and_client(ros):
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros.domain, signal_handler_options=SignalHandlerOptions.NO)
+    node = RegisterNode(context=ctx, parameter_overrides=[
+        Parameter("preset", value="live"), Parameter("publish_match_image", value=True),
+        Parameter("min_inliers", value=20)])
+    client = rclpy.create_node("collector", context=ctx)
+    got = {"pose": [], "cov": [], "diag": [], "match": []}
+    for key, typ, topic in (("pose", PoseStamped, "pose"), ("cov", PoseWithCovarianceStamped,
+                            "pose_with_covariance"), ("diag", DiagnosticArray, "/diagnostics"),
+                            ("match", Image, "match_image")):
+        client.create_subscription(typ, topic, got[key].append, 10)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(client)
+
+    def spin_until(pred, timeout=10.0):
+        return wait_for(lambda: (ex.spin_once(timeout_sec=0.02), pred())[1], timeout, 0.0)
+    yield node, got, spin_until
+    ex.shutdown()
+    client.destroy_node()
+    node.destroy_node()
+    rclpy.try_shutdown(context=ctx)
+
+
+def test_pose_is_camera_in_cloud_frame_with_covariance(node_and_client):
+    node, got, spin_until = node_and_client
+    R = make_transform(np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]), [0.3, -0.2, 1.5])
+    res = _result(R)
+    node._publish_pose(_frame(5_000_000_123), np.zeros((120, 160, 3), np.uint8), res, "world")
+    assert spin_until(lambda: got["pose"] and got["cov"] and got["match"])
+    pose = got["pose"][0]
+    assert pose.header.frame_id == "world"
+    assert (pose.header.stamp.sec, pose.header.stamp.nanosec) == (5, 123)
+    assert np.allclose(pose_to_matrix(pose.pose), invert_transform(R), atol=1e-9)
+    C = np.reshape(got["cov"][0].pose.covariance, (6, 6))
+    assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
+    assert np.all(np.diag(C)[:3] < 0.01), "75 inliers at 0.5 px should pin the position to cm"
+    vis = image_to_numpy(got["match"][0])
+    assert vis.shape == (120, 160, 3) and (vis[..., 1] == 255).sum() > 0
+
+
+def test_body_convention_rotates_axes(node_and_client):
+    node, got, spin_until = node_and_client
+    node.set_parameters([Parameter("pose_convention", value="body")])
+    T = make_transform(np.eye(3), [0, 0, 2.0])
+    node._publish_pose(_frame(1), np.zeros((120, 160, 3), np.uint8), _result(T), "world")
+    assert spin_until(lambda: got["pose"])
+    T_world_from_body = pose_to_matrix(got["pose"][0].pose)
+    assert np.allclose(T_world_from_body, invert_transform(T) @ T_OPTICAL_FROM_BODY, atol=1e-9)
+    # body x (forward) is the optical z axis
+    assert np.allclose(T_world_from_body[:3, 0], invert_transform(T)[:3, 2])
+
+
+def test_rejections_only_diagnose(node_and_client):
+    node, got, spin_until = node_and_client
+    T0 = make_transform(np.eye(3), [0, 0, 2.0])
+    node.accepted = (1_000_000_000, T0, "world")
+    far = make_transform(np.eye(3), [5.0, 0, 2.0])
+    reason = node._rejection(_frame(1_500_000_000), _result(far), "world")
+    assert "implausible jump" in reason
+    # once the reference is older than jump_timeout the same pose is accepted
+    assert node._rejection(_frame(9_000_000_000), _result(far), "world") == ""
+    few = _result(T0, n=22)   # 17 inliers < min_inliers 20
+    assert "inliers < min_inliers" in node._rejection(_frame(1_100_000_000), few, "world")
+    node._outcome(_frame(2), 1, f"rejected: {reason}", few, 0.1)
+    assert spin_until(lambda: any("implausible" in d.status[0].message for d in got["diag"]))
+    assert not got["pose"]
