@@ -19,7 +19,8 @@ patches_total, image [H, W], input_image [H0, W0], total_ms (median wall), cpu_m
 process CPU time of one registration: the work done, whatever the machine's load),
 stages_ms {stage: median wall},
 coarse_interaction_ms, peak_rss_mb, params, repeats}],
-"interaction_scaling": [{variant, device, d_model, tokens, ms}], "slopes": {variant: slope},
+"interaction_scaling": [{variant, device, d_model, tokens, ms, cpu_ms}],
+"slopes": {variant: slope of log time vs log tokens}, "slope_time": which time the slope used,
 "env": {...}}.
 """
 from __future__ import annotations
@@ -139,24 +140,27 @@ def interaction_scaling(preset: str, device: str, tokens: tuple[int, ...], repea
                     return model.interaction(img, pcd, agents, bias)
                 return model.interaction(img, pcd)
 
-            times = []
+            times, cpu = [], []
             with torch.no_grad():
                 step()
                 for _ in range(repeats):
                     if device.startswith("cuda"):
                         torch.cuda.synchronize()
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     step()
                     if device.startswith("cuda"):
                         torch.cuda.synchronize()
                     times.append(1000.0 * (time.perf_counter() - t0))
+                    cpu.append(1000.0 * (time.process_time() - c0))
             rows.append({"variant": variant, "device": device, "preset": preset, "d_model": d,
-                         "tokens": n, "ms": statistics.median(times)})
+                         "tokens": n, "ms": statistics.median(times),
+                         "cpu_ms": statistics.median(cpu)})
     return rows
 
 
-def _slope(rows: list[dict], variant: str) -> float:
-    pts = [(np.log(r["tokens"]), np.log(r["ms"])) for r in rows if r["variant"] == variant]
+def _slope(rows: list[dict], variant: str, key: str) -> float:
+    """Least-squares slope of log(time) vs log(tokens): ~1 linear, ~2 quadratic."""
+    pts = [(np.log(r["tokens"]), np.log(r[key])) for r in rows if r["variant"] == variant]
     x, y = np.array(pts).T
     return float(np.polyfit(x, y, 1)[0])
 
@@ -187,12 +191,12 @@ def _table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _scaling_table(rows: list[dict], slopes: dict[str, float]) -> str:
+def _scaling_table(rows: list[dict], slopes: dict[str, float], key: str) -> str:
     tokens = sorted({r["tokens"] for r in rows})
-    lines = [f"{'tokens':>8} " + " ".join(f"{t:>8}" for t in tokens) + "   slope"]
+    lines = [f"{'tokens':>10} " + " ".join(f"{t:>8}" for t in tokens) + "   slope"]
     for variant in ("M1", "M8"):
-        ms = {r["tokens"]: r["ms"] for r in rows if r["variant"] == variant}
-        lines.append(f"{variant + ' ms':>8} " + " ".join(f"{ms[t]:>8.1f}" for t in tokens)
+        ms = {r["tokens"]: r[key] for r in rows if r["variant"] == variant}
+        lines.append(f"{variant + ' ' + key:>10} " + " ".join(f"{ms[t]:>8.1f}" for t in tokens)
                      + f"   {slopes[variant]:.2f}")
     return "\n".join(lines)
 
@@ -253,16 +257,19 @@ def main(argv: list[str] | None = None) -> int:
     scaling, slopes = [], {}
     if args.tokens:
         scaling = interaction_scaling(args.preset[0], args.device, tuple(args.tokens), args.repeats)
-        slopes = {v: _slope(scaling, v) for v in ("M1", "M8")}
+        # CPU: process time measures the work whatever else runs on the machine; CUDA: wall.
+        key = "ms" if args.device.startswith("cuda") else "cpu_ms"
+        slopes = {v: _slope(scaling, v, key) for v in ("M1", "M8")}
         print(f"\ncoarse interaction alone ({args.preset[0]} preset, {args.device}), "
-              f"tokens = image patches + superpoints:")
-        print(_scaling_table(scaling, slopes))
+              f"tokens = image patches + superpoints, slope of log time vs log tokens:")
+        print(_scaling_table(scaling, slopes, key))
     if args.json:
         env = {"torch": torch.__version__, "threads": torch.get_num_threads(),
                "cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "loadavg_1m": os.getloadavg()[0]}
         with open(args.json, "w") as f:
             json.dump({"results": rows, "interaction_scaling": scaling, "slopes": slopes,
+                       "slope_time": key if args.tokens else None,
                        "env": env}, f, indent=2)
     return 0
 

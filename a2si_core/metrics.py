@@ -73,7 +73,7 @@ def correspondence_errors(pixels: np.ndarray, points: np.ndarray, depth: np.ndar
 
 def inlier_ratio(pixels, points, depth, K, T_cam_from_cloud_gt, threshold: float = IR_THRESHOLD
                  ) -> tuple[float, int]:
-    """(IR, number of judged matches): fraction of matches with valid depth and error < threshold."""
+    """(IR, number of judged matches): share of valid-depth matches with error < threshold."""
     errors = correspondence_errors(pixels, points, depth, K, T_cam_from_cloud_gt)
     judged = np.isfinite(errors)
     n = int(judged.sum())
@@ -123,6 +123,8 @@ def evaluate_pair(scene: str, name: str, T_gt, points, *, T_est=None, pixels=Non
     T_gt = _check_transform(T_gt, "T_gt")
     rec = {"scene": str(scene), "name": str(name)}
     if pixels is not None:
+        if corr_points is None:
+            raise ValueError("predicted pixels need their corr_points (M,3)")
         if depth is None or K is None:
             raise ValueError("IR needs the GT depth and K with the predicted pixels")
         ir, judged = inlier_ratio(pixels, corr_points, depth, K, T_gt, ir_threshold)

@@ -73,7 +73,7 @@ _INFINITE = QosTime(sec=0, nsec=0)      # rosbag2 / rclpy read 0 as "default = i
 # Streams: reliable keep-last so both reliable and best-effort subscribers can match on replay.
 QOS_STREAM = Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE,
                  _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
-# Latched: late subscribers (the node starting after the replay) still get the map and the tf.
+# Latched: a subscriber that joins after the map or tf was published still receives it.
 QOS_LATCHED = Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
                   _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False)
 
@@ -318,7 +318,8 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
         raise ValueError(f"sequence {seq.scene}/{seq.name} has no frames in the selection")
     if clouds not in CLOUDS:
         raise ValueError(f"clouds must be one of {CLOUDS}, got '{clouds}'")
-    stride = stride or (FRAGMENT_FRAMES if clouds == "fragments" else 1)
+    if stride is None:
+        stride = FRAGMENT_FRAMES if clouds == "fragments" else 1
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     custom = dict(custom or {})
@@ -351,10 +352,14 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
                                @ frame.T_world_from_cam, fragment_frame_id(frag), frag.points)
         return plan, images()
 
-    fused = fuse_fragment(list(tqdm(frames, desc="map: fusing depth", unit="frame",
-                                    disable=not progress)), voxel_size=map_voxel)
-    world = transform_points(fused.T_world_from_fragment, fused.points.astype(np.float64))
-    map_cloud = voxel_downsample(world, map_voxel)
+    # Fused window by window (bounded memory, visible progress), merged in the world frame.
+    chunks = [frames[i:i + FRAGMENT_FRAMES] for i in range(0, len(frames), FRAGMENT_FRAMES)]
+    parts = []
+    for chunk in tqdm(chunks, desc="map: fusing depth", unit="window", disable=not progress):
+        fused = fuse_fragment(chunk, voxel_size=map_voxel)
+        parts.append(transform_points(fused.T_world_from_fragment,
+                                      fused.points.astype(np.float64)))
+    map_cloud = voxel_downsample(np.concatenate(parts), map_voxel)
     picked = frames[::stride]
     custom["a2si.map_voxel_m"] = f"{map_voxel:g}"
     plan = BagPlan("map", rate_hz, len(picked), {}, map_cloud=map_cloud, custom=custom)

@@ -312,9 +312,6 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
-    frames = list(read_frames(bag, info))
-    if not frames:
-        raise ValueError(f"bag '{bag}' has no complete (image, camera_info, cloud) input")
     context = rclpy.Context()
     rclpy.init(context=context)
     proc = None
@@ -322,7 +319,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     try:
         node = rclpy.create_node("a2si_bag_eval", context=context)
         recorder = _Recorder(node, pose_topic)
-        replayer = Replayer(node, bag, rate=rate, on_publish=recorder.on_publish)
+        replayer = Replayer(node, bag, rate=rate)
         for topic in replayer.skipped:
             print(f"[a2si-bag-eval] {topic} ({info.topics[topic]}) is not replayed: its "
                   "message package is not installed for rclpy (the node does not use it)")
@@ -338,8 +335,8 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         _wait_for_node(proc, replayer, [TOPIC_IMAGE, TOPIC_CAMERA_INFO, info.cloud_topic],
                        log_path)
         t_start = time.time()
-        bar = tqdm(total=len(frames), desc=f"live x{rate:g}", unit="img", disable=not progress)
-        last = [0]
+        bar = tqdm(total=info.num_images, desc=f"live x{rate:g}", unit="img",
+                   disable=not progress)
 
         def tick(topic, ns, wall):
             recorder.on_publish(topic, ns, wall)
@@ -350,15 +347,15 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         bar.close()
         # Drain: the last images may still be in inference.
         # Done when every published image is answered or counted as dropped by the node.
-        deadline = time.time() + DRAIN_TIMEOUT_S
+        deadline, last_done = time.time() + DRAIN_TIMEOUT_S, 0
         while time.time() < deadline and proc.poll() is None:
             with recorder.lock:
                 done = (len(set(recorder.poses) | set(_outcomes(recorder.diagnostics)))
                         + _image_drops(recorder.diagnostics))
             if done >= len(recorder.published):
                 break
-            if done != last[0]:
-                last[0], deadline = done, time.time() + DRAIN_TIMEOUT_S
+            if done != last_done:          # still answering: keep waiting
+                last_done, deadline = done, time.time() + DRAIN_TIMEOUT_S
             time.sleep(0.1)
         replay_s = time.time() - t_start
         if proc.poll() is not None:
@@ -377,9 +374,10 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         diagnostics = list(recorder.diagnostics)
     failed = _outcomes(diagnostics)
     reports = _reports(diagnostics)
-    t0 = frames[0].stamp_ns
-    records = []
-    for i, f in enumerate(frames):
+    # Scored in a second pass over the bag, so a long bag is never held in memory.
+    records, t0 = [], None
+    for i, f in enumerate(read_frames(bag, info)):
+        t0 = f.stamp_ns if t0 is None else t0
         T_map_from_cloud = map_from_cloud(static, f.cloud_frame)
         got = poses.get(f.stamp_ns)
         if got is not None:
@@ -605,6 +603,8 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                                         progress=progress)
     else:
         records, extras = evaluate_offline(bag, checkpoint=checkpoint, progress=progress), {}
+    if not records:
+        raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)
     stem = json_path.stem
     csv_path = out_dir / f"{stem}_frames.csv"

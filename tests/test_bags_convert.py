@@ -240,3 +240,51 @@ def test_synthetic_rendered_on_the_spot(tmp_path):
     cam = np.stack([(u[pick] - K[0, 2]) * z / K[0, 0], (v[pick] - K[1, 2]) * z / K[1, 1], z], 1)
     world = cam @ seq.frames[1].T_world_from_cam[:3, :3].T + seq.frames[1].T_world_from_cam[:3, 3]
     assert np.median(cKDTree(got[0].points).query(world)[0]) < 0.025
+
+
+def test_sigterm_during_conversion_leaves_no_output(tiny, tmp_path, monkeypatch):
+    import os
+    import signal
+    out = tmp_path / "never"
+    real = convert.fuse_fragment
+    calls = []
+
+    def terminated(frames, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGTERM)      # as `kill PID` would
+        return real(frames, *a, **k)
+    monkeypatch.setattr(convert, "fuse_fragment", terminated)
+    previous = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit):
+        convert.convert("7scenes", tiny, out, clouds="fragments", stride=5, progress=False)
+    assert signal.getsignal(signal.SIGTERM) == previous      # handler restored
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_rgbdv2_layout(tmp_path):
+    from a2si_core.data.readers import RGBDV2_K
+    from a2si_core.data.synthetic import make_scene
+    make_scene(tmp_path / "v2", layout="rgbdv2", frames=3, scene=11)
+    out = tmp_path / "v2bag"
+    convert.convert("rgbdv2", tmp_path / "v2", out, scene="scene_11", clouds="map", stride=1,
+                    progress=False)
+    info = inspect_bag(out)
+    assert info.custom["a2si.scene"] == "scene_11" and info.num_images == 3
+    got = list(read_frames(out))
+    np.testing.assert_array_equal(got[0].K, RGBDV2_K)
+    np.testing.assert_allclose(got[0].T_cam_from_cloud_gt, np.eye(4), atol=1e-9)  # frame 0 = world
+
+
+def test_real_redkitchen_fragment(shared_data, tmp_path):
+    out = tmp_path / "rk"
+    convert.convert("7scenes", shared_data / "7scenes", out, scene="redkitchen",
+                    frames="100:125", progress=False)
+    (seq,) = list(open_reader("7scenes", shared_data / "7scenes", scenes=["redkitchen"],
+                              frames=(100, 125)).sequences())
+    (g,) = list(read_frames(out))
+    f = seq.frames[0]
+    assert np.array_equal(g.image, f.load_color()) and g.image.shape == (480, 640, 3)
+    assert g.cloud_frame == "fragment_000100" and len(g.points) > 10000
+    T_gt = invert_transform(f.T_world_from_cam) @ seq.frames[12].T_world_from_cam
+    np.testing.assert_allclose(g.T_cam_from_cloud_gt, T_gt, atol=1e-9)

@@ -1,6 +1,4 @@
 """Synthetic scenes through the real readers, preparation and supervision (small, tmp_path)."""
-import json
-
 import numpy as np
 import pytest
 

@@ -1,4 +1,5 @@
 """Feature extractors: image ResNet-FPN, phase map, positional encodings, KPFCNN and its pyramid."""
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,13 @@ def test_image_backbone_shapes(preset):
     assert torch.isfinite(img_feats_c).all() and torch.isfinite(img_feats_f).all()
     (img_feats_c.mean() + img_feats_f.mean()).backward()
     assert model.stem[0].weight.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("fine_stride", [1, 4, 8])
+def test_image_backbone_fine_strides(fine_stride):
+    cfg = dataclasses.replace(make_config("live").image, fine_stride=fine_stride)
+    _, img_feats_f = ImageBackbone(cfg)(torch.randn(1, 1, 32, 48))
+    assert img_feats_f.shape == (1, cfg.fine_channels, 32 // fine_stride, 48 // fine_stride)
 
 
 def test_image_backbone_rejects_bad_input():

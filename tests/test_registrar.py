@@ -221,3 +221,21 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path, monkeypatch):
     torch.save({"state_dict": {}}, tmp_path / "foreign.pt")
     with pytest.raises(ValueError, match="not an A2SI checkpoint"):
         load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_bench_smoke(tmp_path):
+    import json
+
+    from a2si_core.bench import main
+    out = tmp_path / "bench.json"
+    assert main(["--preset", "live", "--variant", "M8", "--points", "2000", "--repeats", "1",
+                 "--warmup", "0", "--threads", "1", "--tokens", "200", "400",
+                 "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    (row,) = data["results"]
+    for key in ("preset", "variant", "device", "points", "image", "total_ms", "stages_ms",
+                "peak_rss_mb", "params", "coarse_interaction_ms", "patches_total"):
+        assert key in row
+    assert row["image"] == [240, 320] and row["points"] == 2000 and row["total_ms"] > 0
+    assert {r["variant"] for r in data["interaction_scaling"]} == {"M1", "M8"}
+    assert set(data["slopes"]) == {"M1", "M8"}

@@ -123,11 +123,14 @@ class Harness:
         return got
 
 
-def _check_pose(kind, got, h, ns, truth, frame):
+def _check_answer(kind, got, h, ns, frame):
+    """A pose with the image's stamp, the cloud's frame and an SPD covariance, or an outcome
+    diagnostic saying why the image was not registered."""
     assert kind in ("pose", "diag")
     if kind == "diag":
         assert got["_level"] in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
         assert got["reason"].startswith(("not registered", "rejected", "global search")), got
+        assert int(got["inliers"]) >= 0 and float(got["inference_ms"]) > 0
         return None
     assert stamp_to_ns(got.header.stamp) == ns
     assert got.header.frame_id == frame
@@ -138,28 +141,41 @@ def _check_pose(kind, got, h, ns, truth, frame):
     C = np.asarray(cov[0].pose.covariance).reshape(6, 6)
     assert cov[0].header.frame_id == frame
     assert np.allclose(C, C.T) and np.all(np.linalg.eigvalsh(C) > 0)
-    if SHIPPED_MODEL.is_file():
-        T_est = invert_transform(T_world_from_cam)
-        assert rotation_error_deg(T_est[:3, :3], truth[:3, :3]) < ROT_TOL_DEG
-        assert translation_error(T_world_from_cam[:3, 3], invert_transform(truth)[:3, 3]) < TRANS_TOL_M
     return T_world_from_cam
 
 
-def test_fragment_mode_pose_stamp_frames(ros):
+def _check_tolerance(kind, got, truth):
+    assert kind == "pose", f"the shipped model did not register the same-view pair: {got}"
+    T_est = invert_transform(pose_to_matrix(got.pose))
+    assert rotation_error_deg(T_est[:3, :3], truth[:3, :3]) < ROT_TOL_DEG
+    assert translation_error(invert_transform(T_est)[:3, 3],
+                             invert_transform(truth)[:3, 3]) < TRANS_TOL_M
+
+
+needs_shipped = pytest.mark.skipif(not SHIPPED_MODEL.is_file(),
+                                   reason=f"pose tolerance needs the shipped model "
+                                          f"{SHIPPED_MODEL.name}, which does not exist yet")
+
+
+def _fragment(ros):
     scene = make_scene()
     h = Harness(ros, {"min_inliers": 6})
-    ns, kind, got = h.process(scene)
-    _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
-    if kind == "diag":
-        assert int(got["inliers"]) >= 0 and float(got["inference_ms"]) > 0
-    if SHIPPED_MODEL.is_file():
-        assert kind == "pose", f"shipped model did not register the same-view pair: {got}"
-    else:
-        pytest.skip(f"outcome '{kind}' checked (stamp, frames); pose tolerance needs the "
-                    f"shipped model {SHIPPED_MODEL.name}, which does not exist yet")
+    return scene, h, *h.process(scene)
 
 
-def test_map_mode_with_prior(ros):
+def test_fragment_mode_answers_with_image_stamp_and_frames(ros):
+    scene, h, ns, kind, got = _fragment(ros)
+    _check_answer(kind, got, h, ns, WORLD)
+
+
+@needs_shipped
+def test_fragment_mode_pose_within_tolerance(ros):
+    scene, h, ns, kind, got = _fragment(ros)
+    _check_answer(kind, got, h, ns, WORLD)
+    _check_tolerance(kind, got, scene.T_cam_from_cloud)
+
+
+def _map_with_prior(ros):
     scene = make_scene(frames=(0, 10, 20), max_points=12000)
     h = Harness(ros, {"mode": "map", "min_inliers": 6, "crop_depth_max": 8.0}, map_mode=True)
     # the map: the scene plus a copy 20 m away that the prior frustum must exclude
@@ -171,22 +187,27 @@ def test_map_mode_with_prior(ros):
     T_world_from_cam = invert_transform(scene.T_cam_from_cloud)
     dR = Rotation.from_euler("xyz", [3, 0, 0], degrees=True).as_matrix()
     prior = T_world_from_cam @ make_transform(dR, [0.05, 0, 0])
-    assert wait_for(lambda: h.pub_prior.get_subscription_count() > 0, 10)
     h.pub_prior.publish(make_pose_stamped(prior, WORLD, h.c.now_stamp()))
     assert wait_for(lambda: [v for _, a in h.diags if (v := diag_values(a))
                              .get("has_prior") == "True" and v.get("map_points") != "0"], 15), \
         "node never reported the map and the prior"
-    ns, kind, got = h.process(scene, cloud_msg=False)
-    _check_pose(kind, got, h, ns, scene.T_cam_from_cloud, WORLD)
+    return scene, h, *h.process(scene, cloud_msg=False)
+
+
+def test_map_mode_with_prior_crops_and_answers(ros):
+    scene, h, ns, kind, got = _map_with_prior(ros)
+    _check_answer(kind, got, h, ns, WORLD)
     reason = h.diag_with("image_stamp", str(ns))["reason"]
     match = re.search(r"prior from topic, crop of (\d+) points", reason)
     assert match, f"the prior's frustum crop was not used: {reason}"
     assert 0 < int(match.group(1)) <= len(scene.points)
-    if kind == "diag":
-        if SHIPPED_MODEL.is_file():
-            pytest.fail(f"shipped model did not register with a prior: {got}")
-        pytest.skip("map-mode outcome checked (stamp, frames, crop used); pose tolerance "
-                    "needs the shipped model")
+
+
+@needs_shipped
+def test_map_mode_pose_within_tolerance(ros):
+    scene, h, ns, kind, got = _map_with_prior(ros)
+    _check_answer(kind, got, h, ns, WORLD)
+    _check_tolerance(kind, got, scene.T_cam_from_cloud)
 
 
 def test_map_mode_global_search_without_prior(ros):
@@ -303,11 +324,16 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
 
 
 def test_out_of_range_parameters_are_refused(ros):
-    bad = ros.start_node({**MODEL_PARAMS, "sync_slop": 99.0})
-    assert bad.wait(60) != 0
-    assert "sync_slop" in bad.output()
-    wrong_choice = ros.start_node({**MODEL_PARAMS, "mode": "teleport"})
-    assert wrong_choice.wait(60) != 0 and "mode" in wrong_choice.output()
+    import torch
+    refused = {"sync_slop": {**MODEL_PARAMS, "sync_slop": 99.0},          # out of range
+               "mode": {**MODEL_PARAMS, "mode": "teleport"},               # not a choice
+               "file does not exist": {"checkpoint": str(ros.tmp / "no_such_model.pt")}}
+    if not torch.cuda.is_available():
+        refused["CUDA is not available"] = {**MODEL_PARAMS, "device": "cuda"}
+    started = {text: ros.start_node(params) for text, params in refused.items()}  # in parallel
+    for text, node in started.items():
+        assert node.wait(90) == 2, node.output()[-2000:]
+        assert text in node.output()
 
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters

@@ -16,11 +16,12 @@ rclpy = pytest.importorskip("rclpy")
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import Image  # noqa: E402
+from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
 
 from a2si_core.geometry import invert_transform, make_transform, project, transform_points  # noqa: E402
 from a2si_core.registrar import RegistrationResult  # noqa: E402
-from a2si_ros.conversions import image_to_numpy, ns_to_stamp, pose_to_matrix  # noqa: E402
+from a2si_ros.conversions import (image_to_numpy, ns_to_stamp, numpy_to_cloud,  # noqa: E402
+                                  numpy_to_image, pose_to_matrix)
 from a2si_ros.register_node import T_OPTICAL_FROM_BODY, Frame, RegisterNode  # noqa: E402
 
 K = np.array([[200.0, 0, 80], [0, 200.0, 60], [0, 0, 1]])
@@ -43,7 +44,12 @@ def _frame(ns):
 
 
 @pytest.fixture
-def node_and_client(ros):
+def extra_params():
+    return []
+
+
+@pytest.fixture
+def node_and_client(ros, extra_params):
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -51,7 +57,7 @@ def node_and_client(ros):
     rclpy.init(context=ctx, domain_id=ros.domain, signal_handler_options=SignalHandlerOptions.NO)
     node = RegisterNode(context=ctx, parameter_overrides=[
         Parameter("preset", value="live"), Parameter("publish_match_image", value=True),
-        Parameter("min_inliers", value=20)])
+        Parameter("min_inliers", value=20), *extra_params])
     client = rclpy.create_node("collector", context=ctx)
     got = {"pose": [], "cov": [], "diag": [], "match": []}
     for key, typ, topic in (("pose", PoseStamped, "pose"), ("cov", PoseWithCovarianceStamped,
@@ -113,3 +119,25 @@ def test_rejections_only_diagnose(node_and_client):
     node._outcome(_frame(2), 1, f"rejected: {reason}", few, 0.1)
     assert spin_until(lambda: any("implausible" in d.status[0].message for d in got["diag"]))
     assert not got["pose"]
+
+
+@pytest.mark.parametrize("extra_params", [[Parameter("sync_camera_info", value=False)]])
+def test_latest_camera_info_mode_hands_a_converted_set_to_inference(node_and_client):
+    """Subscription path without DDS: bgr8 with padding + a float64 cloud become one Frame
+    (RGB view, K from the latest CameraInfo, finite points), no inference triggered here."""
+    node, got, spin_until = node_and_client
+    stamp = node.get_clock().now().to_msg()
+    rgb = np.random.default_rng(0).integers(0, 255, (120, 160, 3), np.uint8)
+    img = numpy_to_image(rgb, "bgr8", stamp, "cam", step_padding=5)
+    pts = np.random.default_rng(1).normal(0, 1, (300, 3))
+    pts[:7] = np.nan
+    info = CameraInfo(width=160, height=120, distortion_model="plumb_bob")
+    info.k = [float(v) for v in K.reshape(-1)]
+    info.header.frame_id = "cam"
+    node._on_info(info)       # stamp 0: with sync_camera_info false it is simply kept
+    node._on_image(img)
+    assert node.slot.take() is None, "a set without the cloud must not reach inference"
+    node._on_cloud(numpy_to_cloud(pts, "world", stamp, dtype="f8", point_step=40))
+    frame = node.slot.take()
+    assert frame is not None and np.array_equal(frame.image, rgb) and np.allclose(frame.K, K)
+    assert frame.cloud.shape == (293, 3) and frame.cloud_frame == "world"

@@ -1,17 +1,17 @@
 """Training loop: over-fitting, checkpoint round trip, exact resume, tri-stage driving, export."""
+import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 
 from _train import TINY_OVERRIDES, synthetic_pairs
 from a2si_core.checkpoint import load_checkpoint
-from a2si_core.train.train import (AugmentConfig, TrainConfig, Trainer, apply_overrides,
-                                   augment_pair, main as train_main)
 from a2si_core.config import make_config
 from a2si_core.geometry import transform_points
-
-import numpy as np
+from a2si_core.train.train import (AugmentConfig, TrainConfig, Trainer, apply_overrides,
+                                   augment_pair, main as train_main)
 
 
 @pytest.fixture(scope="module")
@@ -26,11 +26,11 @@ def _records(run_dir, kind="train"):
 
 def test_overfit_two_pairs_loss_decreases(pairs, tmp_path):
     torch.set_num_threads(1)
-    tcfg = TrainConfig(variant="M8", overrides=TINY_OVERRIDES, epochs=1, iters_per_epoch=30,
+    tcfg = TrainConfig(variant="M8", overrides=TINY_OVERRIDES, epochs=1, iters_per_epoch=20,
                        lr=1e-3, augment=AugmentConfig(enabled=False), keep_epoch_checkpoints=False)
     Trainer(tcfg, tmp_path / "run", progress=False, train_data=pairs).run()
     losses = [r["loss"] for r in _records(tmp_path / "run")]
-    assert len(losses) == 30
+    assert len(losses) == 20
     assert all(np.isfinite(losses))
     first, last = np.mean(losses[:5]), np.mean(losses[-5:])
     assert last < 0.8 * first, (first, last)
@@ -38,12 +38,12 @@ def test_overfit_two_pairs_loss_decreases(pairs, tmp_path):
     assert all(r["gt_pairs"] > 50 and r["positives"] > 0 for r in recs)
 
 
-def _resume_cfg(**kw):
+def _resume_cfg():
     # epoch 1 is a Stage II epoch: the exactness check covers the Bernoulli actions too
     return TrainConfig(variant="M8", epochs=2, iters_per_epoch=3, lr=1e-3,
                        overrides=TINY_OVERRIDES + ["agents.warmup_epochs=1",
                                                    "agents.stage2_every=1"],
-                       keep_epoch_checkpoints=False, **kw)
+                       keep_epoch_checkpoints=False)
 
 
 def test_checkpoint_round_trip_and_exact_resume(pairs, tmp_path):
@@ -71,7 +71,8 @@ def test_checkpoint_round_trip_and_exact_resume(pairs, tmp_path):
         assert torch.equal(a, b), k
 
     with pytest.raises(ValueError, match="other settings"):
-        Trainer(_resume_cfg(lr=5e-4), tmp_path / "cut", progress=False, train_data=pairs).run()
+        Trainer(dataclasses.replace(_resume_cfg(), lr=5e-4), tmp_path / "cut", progress=False,
+                train_data=pairs).run()
 
 
 def test_tri_stage_schedule_drives_the_epochs(pairs, tmp_path):

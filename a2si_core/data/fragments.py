@@ -74,7 +74,7 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
                      ) -> list[list[Frame]]:
-    """Consecutive complete windows of ``fragment_frames`` frames (an incomplete tail is dropped)."""
+    """Consecutive complete windows of ``fragment_frames`` frames (incomplete tail dropped)."""
     if fragment_frames < 1:
         raise ValueError(f"fragment_frames must be >= 1, got {fragment_frames}")
     n = len(frames) // fragment_frames
@@ -170,6 +170,6 @@ def select_pairs(images: list[Frame], fragments: list[Fragment], min_overlap: fl
         for j, idx in enumerate(indices):
             ov = idx.overlap(world, radius)
             if ov >= min_overlap:
-                pairs.append({"image": frame, "fragment": j, "overlap": ov,
-                              "T_cam_from_cloud": T_cam_from_world @ idx.fragment.T_world_from_fragment})
+                T = T_cam_from_world @ idx.fragment.T_world_from_fragment
+                pairs.append({"image": frame, "fragment": j, "overlap": ov, "T_cam_from_cloud": T})
     return pairs

@@ -188,7 +188,8 @@ class Preparer:
             f, (ref, info) = p["image"], refs[p["fragment"]]
             entries.append({
                 "scene": seq.scene, "seq": seq.name, "split": seq.split,
-                "name": f"{seq.name}/frame-{f.index:06d}~frag-{info['start']:06d}-{info['end']:06d}",
+                "name": (f"{seq.name}/frame-{f.index:06d}"
+                         f"~frag-{info['start']:06d}-{info['end']:06d}"),
                 "image_index": f.index, "color": _rel(f.color_path, reader_root),
                 "depth": _rel(f.depth_path, reader_root), "K": f.K.tolist(),
                 "depth_scale": f.depth_scale, "invalid_depth": list(f.invalid_depth),
@@ -200,7 +201,7 @@ class Preparer:
         return entries
 
     def run(self, reader) -> dict:
-        """Pairs of every sequence of ``reader`` -> the manifest dict (written when ``out`` is set)."""
+        """Every sequence of ``reader`` -> the manifest dict (written when ``out`` is set)."""
         sequences = list(reader.sequences())
         if not sequences:
             raise ValueError(f"no {reader.dataset} sequences under '{reader.root}' for split "

@@ -61,7 +61,8 @@ def load_color(path: str | Path) -> np.ndarray:
 
 def load_depth(path: str | Path, depth_scale: float, invalid_values: tuple[int, ...] = (),
                max_depth: float | None = None) -> np.ndarray:
-    """uint16 depth PNG -> HxW float32 metres; 0, ``invalid_values`` and beyond ``max_depth`` -> 0."""
+    """uint16 depth PNG -> HxW float32 metres; 0, ``invalid_values`` and depths beyond
+    ``max_depth`` become 0 (invalid)."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ValueError(f"cannot read depth image '{path}'")
@@ -305,7 +306,7 @@ class RGBDScenesV2Reader(Reader):
                 continue
             number = int(m.group(1))
             scene = f"scene_{number:02d}"
-            if self.scenes is not None and scene not in self.scenes and scene_dir.name not in self.scenes:
+            if self.scenes is not None and not {scene, scene_dir.name} & self.scenes:
                 continue
             seq_split = self.scene_split(number)
             if not self._keep_split(seq_split):

@@ -108,7 +108,7 @@ def gt_correspondences(depth: np.ndarray, K: np.ndarray, points: np.ndarray,
 class PatchOverlaps:
     """Bilateral patch overlaps, each (num_img_patches, num_pcd_patches) float32."""
     overlap: np.ndarray          # (img_ratio + pcd_ratio) / 2
-    img_ratio: np.ndarray        # share of the image patch's valid pixels covered by the point patch
+    img_ratio: np.ndarray        # share of the image patch's valid pixels the point patch covers
     pcd_ratio: np.ndarray        # share of the point patch's points covered by the image patch
 
 

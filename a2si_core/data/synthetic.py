@@ -57,8 +57,9 @@ TEXTURES = ("blobs", "tiles", "planks", "stripes", "dots", "plain")
 
 def _hash(ix, iy, iz, salt: int) -> np.ndarray:
     """Integer lattice -> pseudo-random float in [0, 1), deterministic."""
-    h = (ix.astype(np.uint64) * np.uint64(73856093)) ^ (iy.astype(np.uint64) * np.uint64(19349663)) \
-        ^ (iz.astype(np.uint64) * np.uint64(83492791)) ^ np.uint64(salt * 2654435761 % 2 ** 63)
+    h = ((ix.astype(np.uint64) * np.uint64(73856093))
+         ^ (iy.astype(np.uint64) * np.uint64(19349663))
+         ^ (iz.astype(np.uint64) * np.uint64(83492791))) ^ np.uint64(salt * 2654435761 % 2 ** 63)
     h ^= h >> np.uint64(13)
     h *= np.uint64(0x5BD1E995)
     h ^= h >> np.uint64(15)
@@ -96,7 +97,7 @@ class Material:
     palette: np.ndarray
     scale: float
     salt: int
-    axis: int = 0                   # stripe / plank direction (object-frame axis)
+    axis: int = 0                   # orients stripes and planks (object-frame axis)
 
     def color(self, p: np.ndarray) -> np.ndarray:
         """(N,3) object-frame points -> (N,3) albedo in [0,1]."""
@@ -126,8 +127,9 @@ class Material:
             seam = ((q[:, across[0]] * 2.0) % 1.0 < 0.05)[:, None]
             col = np.where(seam, c2, (c0 * (1 - tint) + c1 * tint) * (0.75 + 0.5 * grain))
         elif self.kind == "stripes":
-            s = np.sin(2 * np.pi * q[:, self.axis]) + 0.6 * np.sin(2 * np.pi * 3 * q[:, self.axis]
-                                                                     + self.salt % 7)
+            # an oblique direction, so that stripes cross every face of a box
+            x = q @ np.roll([0.8, 0.5, 0.33], self.axis)
+            s = np.sin(2 * np.pi * x) + 0.6 * np.sin(2 * np.pi * 3 * x + self.salt % 7)
             a = (s > 0)[:, None]
             col = np.where(a, c0, c1)
         elif self.kind == "dots":
@@ -242,7 +244,7 @@ class Room:
         for obj in self.objects:
             m = o3d.geometry.TriangleMesh(obj.mesh)
             area = m.get_surface_area()
-            n = max(100, int(area / (voxel_size * voxel_size) * 2))
+            n = max(100, int(area / (voxel_size * voxel_size)))
             o3d.utility.random.seed(seed)
             pc = m.sample_points_uniformly(n)
             pts = np.asarray(pc.points)

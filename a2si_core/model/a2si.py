@@ -345,6 +345,9 @@ class A2SI(nn.Module):
         if image.dim() != 4 or image.shape[0] != 1:
             raise ValueError(f"A2SI takes one image (1, Cin, H, W), got {tuple(image.shape)}")
         height, width = image.shape[-2:]
+        if (height, width) != tuple(self.cfg.image_size):
+            raise ValueError(f"image is {height}x{width}, the model expects image_size "
+                             f"{self.cfg.image_size[0]}x{self.cfg.image_size[1]} (prepare_inputs resizes)")
         timings: dict[str, float] = {}
         timer = _StageTimer(image.device, timings)
 

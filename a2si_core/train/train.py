@@ -794,6 +794,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--max-points", type=int, default=d.augment.max_points,
                     help="random thinning of the training clouds")
+    ap.add_argument("--supervision-stride", type=int, default=d.supervision_pixel_stride,
+                    help="pixel stride of the GT patch overlaps (network input pixels)")
     ap.add_argument("--stop-after", type=int, default=None,
                     help="stop after N iterations of this invocation (saving last.pt)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -808,14 +810,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args) -> TrainConfig:
-    d = TrainConfig()
     return TrainConfig(
         preset=args.preset, variant=args.variant, overrides=list(args.overrides),
         epochs=args.epochs, iters_per_epoch=args.iters_per_epoch, lr=args.lr,
         weight_decay=args.weight_decay, lr_decay=args.lr_decay, grad_clip=args.grad_clip,
         seed=args.seed, checkpoint_every=args.checkpoint_every,
         keep_epoch_checkpoints=not args.no_epoch_checkpoints,
-        supervision_pixel_stride=d.supervision_pixel_stride,
+        supervision_pixel_stride=args.supervision_stride,
         augment=AugmentConfig(enabled=not args.no_augment, max_points=args.max_points),
         data=list(args.data), split=args.split, frames=args.frames,
         image_stride=args.image_stride, val_data=list(args.val_data), val_split=args.val_split,
