@@ -163,6 +163,14 @@ def test_registrar_rejects_a_config_that_does_not_fit_the_model():
     assert Registrar(model, looser).cfg.pnp.method == "usac_magsac"
 
 
+def test_forward_rejects_an_unprepared_image_size():
+    cfg = make_config("live", "M8")
+    inputs = prepare_inputs(IMAGE, K0, CLOUD, cfg)
+    inputs.image = torch.nn.functional.interpolate(inputs.image, size=(120, 160))
+    with pytest.raises(ValueError, match="expects image_size 240x320"):
+        A2SI(cfg)(inputs)
+
+
 def test_grayscale_input_is_accepted(live_registrar):
     _check_result(live_registrar.register(IMAGE[..., 0], K0, CLOUD))
 

@@ -7,7 +7,7 @@ Layout (strides w.r.t. the network input):
     stage2 BasicBlock x n, first stride 2  -> 1/4, stage_channels[1]
     stage3 BasicBlock x n, first stride 2  -> 1/8, stage_channels[2]
 
-    coarse = conv1x1(stage3) + GN + 3x3 smoothing          -> 1/8, coarse_channels
+    coarse = conv1x1(stage3) (linear projection)            -> 1/8, coarse_channels
     top-down: up2(x) + lateral1x1(stage_s), 3x3 smoothing   -> 1/4, 1/2 (fpn_channels wide)
     fine_stride == 1: up2(x) + conv3x3(image), 3x3 smoothing -> 1/1
     fine = conv1x1 of the decoder at fine_stride             -> fine_channels
@@ -92,9 +92,10 @@ class ImageBackbone(nn.Module):
             self.stages.append(nn.Sequential(*blocks))
             in_ch = out_ch
 
-        # Coarse head at 1/8: projection then smoothing, the map the interaction consumes.
-        self.coarse_lateral = conv_gn_act(c3, cfg.coarse_channels, 1, 1, g)
-        self.coarse_smooth = conv_gn_act(cfg.coarse_channels, cfg.coarse_channels, 3, 1, g)
+        # Coarse head at 1/8: a linear projection, like the baseline. The stage already ends in
+        # two 3x3 convs and the interaction projects again, so a smoothing conv here would cost
+        # the most expensive layer of the live preset for little.
+        self.coarse_proj = nn.Conv2d(c3, cfg.coarse_channels, 1)
 
         # Top-down path: only the levels down to fine_stride are built (and run).
         self.fine_levels = [s for s in _FPN_STRIDES[1:] if s >= cfg.fine_stride]
@@ -133,7 +134,7 @@ class ImageBackbone(nn.Module):
             skips[stride] = x                      # (B, c_s, H/s, W/s)
         skips[1] = image
 
-        img_feats_c = self.coarse_smooth(self.coarse_lateral(skips[8]))  # (B, Cc, H/8, W/8)
+        img_feats_c = self.coarse_proj(skips[8])   # (B, Cc, H/8, W/8)
 
         x = self.top_down(img_feats_c)             # (B, Cfpn, H/8, W/8)
         for s in self.fine_levels:

@@ -410,10 +410,11 @@ def init_distributed(device: str) -> DistInfo:
     return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def _all_true(flag: bool, info: DistInfo) -> bool:
+def _all_true(flag: bool, info: DistInfo, device: torch.device) -> bool:
+    """True when ``flag`` holds on every process (NCCL needs the tensor on the GPU)."""
     if not info.enabled:
         return flag
-    t = torch.tensor([1.0 if flag else 0.0])
+    t = torch.tensor([1.0 if flag else 0.0], device=device)
     dist.all_reduce(t, op=dist.ReduceOp.MIN)
     return bool(t.item() > 0.5)
 
@@ -590,7 +591,7 @@ class Trainer:
             full = reinforce_loss(outputs.agents, task, info.alpha, self.cfg.agents)
         terms = total_loss(coarse, fine, full, self.tcfg.loss)
         loss = terms["loss"]
-        ok = _all_true(bool(torch.isfinite(loss)), self.dist)
+        ok = _all_true(bool(torch.isfinite(loss)), self.dist, self.device)
         self.optimizer.zero_grad(set_to_none=True)
         if ok:
             loss.backward()
@@ -716,7 +717,8 @@ class Trainer:
 
     def _finish(self, last: float, interrupted: bool) -> dict:
         if self.dist.enabled:
-            sums = torch.tensor([parameter_checksum(self.model)], dtype=torch.float64)
+            sums = torch.tensor([parameter_checksum(self.model)], dtype=torch.float64,
+                                device=self.device)
             lo, hi = sums.clone(), sums.clone()
             dist.all_reduce(lo, op=dist.ReduceOp.MIN)
             dist.all_reduce(hi, op=dist.ReduceOp.MAX)
