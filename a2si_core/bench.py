@@ -175,7 +175,7 @@ def _parse_image(text: str) -> tuple[int, int]:
 
 def _table(rows: list[dict]) -> str:
     head = (f"{'preset':6} {'var':3} {'dev':4} {'points':>6} {'fine':>5} {'sp':>4} {'image':>8} "
-            f"{'total':>8} {'cpu':>7} {'prep':>6} {'img':>6} {'phase':>6} {'pcd':>6} {'coarse':>6} "
+            f"{'total':>8} {'cpu':>7} {'prep':>6} {'pyr':>6} {'img':>6} {'phase':>6} {'pcd':>6} {'coarse':>6} "
             f"{'match':>6} {'pnp':>5} {'rss MB':>7} {'params':>9}")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -184,7 +184,8 @@ def _table(rows: list[dict]) -> str:
         lines.append(
             f"{r['preset']:6} {r['variant']:3} {r['device'][:4]:4} {r['points']:>6} "
             f"{r['points_fine']:>5} {r['superpoints']:>4} {'x'.join(map(str, r['image'])):>8} "
-            f"{r['total_ms']:>8.1f} {r['cpu_ms']:>7.1f} {s.get('preprocess', 0):>6.1f} {s.get('image_backbone', 0):>6.1f} "
+            f"{r['total_ms']:>8.1f} {r['cpu_ms']:>7.1f} {s.get('preprocess', 0):>6.1f} "
+            f"{s.get('point_pyramid', 0):>6.1f} {s.get('image_backbone', 0):>6.1f} "
             f"{s.get('phase', 0):>6.1f} {s.get('point_backbone', 0):>6.1f} "
             f"{r['coarse_interaction_ms']:>6.1f} {match:>6.1f} {s.get('pnp', 0):>5.1f} "
             f"{r['peak_rss_mb']:>7.0f} {r['params']:>9,}")

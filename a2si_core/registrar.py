@@ -4,9 +4,13 @@
     reg = Registrar.from_config(make_config("live", "M8"), device="cpu")
     res = reg.register(image, K, points)               # RegistrationResult
 
-Stages (``res.timings_ms``): "preprocess" (validation, resize, pyramid), the model's
-"image_backbone", "phase", "point_backbone", "patches", "agents", "interaction", "heads",
-"coarse_matching", "fine_matching", then "pnp" and "total". Pixels come back in the caller's
+Stages (``res.timings_ms``): "preprocess" (validation, grayscale, resize), "point_pyramid"
+(voxelising and neighbour search, numpy/scipy), the model's "image_backbone", "phase",
+"point_backbone", "patches", "agents", "interaction", "heads", "coarse_matching",
+"fine_matching", then "pnp" and "total" (wall time of the whole call). The point pyramid is
+built on a worker thread while the image backbone runs, so on a multi-core machine
+"point_pyramid" overlaps "image_backbone"/"phase" and the stages sum to more than "total".
+Pixels come back in the caller's
 image coordinates: the network works at ``cfg.image_size`` with K scaled to it, and PnP runs
 there (its threshold is in network pixels), so only the reported pixels are mapped back.
 """
@@ -15,6 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,7 +28,8 @@ import torch
 
 from a2si_core.checkpoint import INFERENCE_SECTIONS, load_model
 from a2si_core.config import ModelConfig
-from a2si_core.model.a2si import A2SI, prepare_inputs
+from a2si_core.model.a2si import A2SI, ModelInputs, prepare_image, validate_pair
+from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pnp import solve_pnp
 
 log = logging.getLogger(__name__)
@@ -60,6 +66,8 @@ class Registrar:
         self.model = model.to(self.device).eval()
         self.cfg = cfg
         self.metadata = dict(metadata or {})
+        # numpy/scipy release the GIL: the pyramid really runs beside the image backbone.
+        self._pyramid_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-pyramid")
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, device: str | torch.device = "cpu",
@@ -110,10 +118,16 @@ class Registrar:
                 smaller than the coarse patch grid.
         """
         t0 = time.perf_counter()
-        inputs = prepare_inputs(image, K, points, self.cfg)
+        image, K, points, removed = validate_pair(image, K, points, self.cfg)
+        future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg)
+        img, K_net, scale = prepare_image(image, K, self.cfg)
         timings = {"preprocess": 1000.0 * (time.perf_counter() - t0)}
         with torch.no_grad():
-            outputs = self.model(inputs.to(self.device))
+            image_features = self.model.encode_image(img.to(self.device), timings)
+            pyramid, timings["point_pyramid"] = future.result()
+            inputs = ModelInputs(image=img, K=K_net, pyramid=pyramid, original_size=image.shape[:2],
+                                 scale=scale, num_invalid_points=removed).to(self.device)
+            outputs = self.model(inputs, image_features)
             corr = self.model.match(outputs, self.cfg.matching)
         timings.update(outputs.timings_ms)
 
@@ -137,3 +151,9 @@ class Registrar:
             points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
             inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
             reason=reason, num_invalid_points=inputs.num_invalid_points)
+
+
+def _timed_pyramid(points, cfg: ModelConfig):
+    t0 = time.perf_counter()
+    pyramid = build_point_pyramid(points, cfg.point)
+    return pyramid, 1000.0 * (time.perf_counter() - t0)

@@ -1,10 +1,16 @@
-"""a2si-prepare on the real 7-Scenes frames in ../shared/data (a 150-frame slice)."""
+"""a2si-prepare on the real 7-Scenes frames in ../shared/data (a 150-frame slice), and the
+reproducibility of the fragment fusion it runs."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from a2si_core.data.fragments import VOXEL_SIZE, fuse_fragment, voxel_downsample
 from a2si_core.data.prepare import PairDataset, main
+from a2si_core.data.readers import open_reader
 from a2si_core.data.supervision import gt_correspondences
 from a2si_core.geometry import is_rigid
 
@@ -47,3 +53,48 @@ def test_prepare_reports_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--dataset", "7scenes", "--root", str(tmp_path), "--out", str(tmp_path / "o"),
               "--frames", "9:3"])
+
+
+def test_voxel_downsample_centroids_in_voxel_order():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.2, 0.2, (5000, 3))
+    voxel = 0.05
+    out = voxel_downsample(pts, voxel)
+    cells = {}
+    for p in pts:
+        cells.setdefault(tuple(np.floor(p / voxel).astype(int)), []).append(p)
+    keys = sorted(cells)                                     # x, then y, then z index
+    assert out.dtype == np.float32 and out.shape == (len(keys), 3)
+    np.testing.assert_allclose(out, [np.mean(cells[k], axis=0) for k in keys], atol=1e-7)
+    assert np.array_equal(voxel_downsample(pts, voxel), out)
+    assert voxel_downsample(np.zeros((0, 3)), voxel).shape == (0, 3)
+    with pytest.raises(ValueError, match="NaN"):
+        voxel_downsample(np.array([[0.0, np.nan, 0.0]]), voxel)
+    with pytest.raises(ValueError, match="positive"):
+        voxel_downsample(pts, 0.0)
+
+
+_FUSE_SCRIPT = """
+import sys
+import numpy as np
+from a2si_core.data.fragments import fuse_fragment
+from a2si_core.data.readers import open_reader
+seq = next(open_reader("7scenes", sys.argv[1], scenes=["redkitchen"], frames=range(25)).sequences())
+np.save(sys.argv[2], fuse_fragment(seq.frames).points)
+"""
+
+
+def test_fuse_fragment_is_bit_reproducible(shared_data, tmp_path):
+    """The same frames fused twice (and in a fresh process, with fresh Frame objects) give
+    identical arrays, so converted bags and prepared datasets are byte-reproducible."""
+    root = shared_data / "7scenes"
+    frames = next(open_reader("7scenes", root, scenes=["redkitchen"], frames=range(25))
+                  .sequences()).frames
+    first = fuse_fragment(frames)
+    assert first.points.dtype == np.float32 and 10000 < len(first.points) < 60000
+    assert np.array_equal(fuse_fragment(frames).points, first.points)
+    subprocess.run([sys.executable, "-c", _FUSE_SCRIPT, str(root), str(tmp_path / "p.npy")],
+                   check=True, cwd=Path(__file__).resolve().parents[1])
+    assert np.array_equal(np.load(tmp_path / "p.npy"), first.points)
+    cells = np.floor(first.points.astype(np.float64) / VOXEL_SIZE).astype(np.int64)
+    assert len(np.unique(cells, axis=0)) >= 0.999 * len(cells)   # about one point per voxel

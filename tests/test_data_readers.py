@@ -1,4 +1,6 @@
-"""Raw readers on the real 7-Scenes / RGB-D Scenes v2 samples in ../shared/data."""
+"""Raw readers: the real 7-Scenes / RGB-D Scenes v2 samples in ../shared/data, and small fake
+layouts with malformed pose / intrinsics files."""
+import cv2
 import numpy as np
 import pytest
 
@@ -78,3 +80,109 @@ def test_rgbdv2_real_pose_files(shared_data):
     assert np.median(steps) < 0.05                              # hand-held, smooth
     q = quaternion_pose(np.cos(0.25), 0, 0, np.sin(0.25), 1, 2, 3)   # 0.5 rad about z
     assert q[0, 0] == pytest.approx(np.cos(0.5)) and q[1, 0] == pytest.approx(np.sin(0.5))
+
+
+# --- malformed files: every parse failure is a ValueError naming the file (and line) ---------
+
+GOOD_POSE = "1 0 0 0.5\n0 1 0 0\n0 0 1 0\n0 0 0 1\n"
+GOOD_K = "585 0 320\n0 585 240\n0 0 1\n"
+
+
+def _fake_7scenes(root, pose=GOOD_POSE, intrinsics=GOOD_K):
+    """A one-frame 7-Scenes scene under ``root`` whose pose / intrinsics text is given."""
+    seq = root / "kitchen" / "seq-01"
+    seq.mkdir(parents=True)
+    cv2.imwrite(str(seq / "frame-000000.color.png"), np.zeros((4, 4, 3), np.uint8))
+    cv2.imwrite(str(seq / "frame-000000.depth.png"), np.full((4, 4), 1000, np.uint16))
+    (seq / "frame-000000.pose.txt").write_text(pose)
+    if intrinsics is not None:
+        (root / "kitchen" / "camera-intrinsics.txt").write_text(intrinsics)
+    return seq
+
+
+def _read_7scenes(root):
+    return [f for s in open_reader("7scenes", root).sequences() for f in s.frames]
+
+
+def test_7scenes_fake_layout_reads(tmp_path):
+    _fake_7scenes(tmp_path, pose="1.00001 0 0 0.5\n0 1 0 0\n\n0 0 1 0\n0 0 0 1\n")
+    (f,) = _read_7scenes(tmp_path)
+    assert is_rigid(f.T_world_from_cam, atol=1e-12) and f.T_world_from_cam[0, 3] == 0.5
+    np.testing.assert_array_equal(f.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("pose, problem", [
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "3 non-blank lines, expected the 4 rows"),
+    ("1 0 0 0\n0 1 0\n0 0 1 0\n0 0 0 1\n", ":2: 3 values, expected 4"),
+    ("1 0 0 0\n0 1 0 0\n0 0 1 x0\n0 0 0 1\n", ":3: 'x0' is not a number"),
+    ("1 0 0 nan\n0 1 0 0\n0 0 1 0\n0 0 0 1\n", ":1: non-finite"),
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 inf\n", ":4: non-finite"),
+    ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 1 1\n", "last row of a rigid transform"),
+    ("2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n", "no rotation"),              # scaled
+    ("1 0 0 0\n0 1 0 0\n0 0 -1 0\n0 0 0 1\n", "no rotation"),             # mirrored
+    ("", "0 non-blank lines"),
+])
+def test_7scenes_bad_pose_file_is_named(tmp_path, pose, problem):
+    _fake_7scenes(tmp_path, pose=pose)
+    with pytest.raises(ValueError) as err:
+        _read_7scenes(tmp_path)
+    assert "frame-000000.pose.txt" in str(err.value) and problem in str(err.value)
+
+
+def test_7scenes_binary_pose_file_is_named(tmp_path):
+    seq = _fake_7scenes(tmp_path)
+    (seq / "frame-000000.pose.txt").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match=r"frame-000000\.pose\.txt: not a text file"):
+        _read_7scenes(tmp_path)
+
+
+@pytest.mark.parametrize("intrinsics, problem", [
+    ("585 0 320\n0 585 240\n", "2 non-blank lines, expected the 3 rows"),
+    ("585 0 320 1\n0 585 240\n0 0 1\n", ":1: 4 values, expected 3"),
+    ("585 0 320\n0 five 240\n0 0 1\n", ":2: 'five' is not a number"),
+    ("585 0 320\n0 585 240\n0 0 -inf\n", ":3: non-finite"),
+    ("585 0 320\n0 585 240\n0 0 2\n", "not a pinhole K"),
+    ("585 0 320\n0 -585 240\n0 0 1\n", "focal lengths must be positive"),
+])
+def test_7scenes_bad_intrinsics_file_is_named(tmp_path, intrinsics, problem):
+    _fake_7scenes(tmp_path, intrinsics=intrinsics)
+    with pytest.raises(ValueError) as err:
+        _read_7scenes(tmp_path)
+    assert "camera-intrinsics.txt" in str(err.value) and problem in str(err.value)
+
+
+def _fake_rgbdv2(root, pose_text):
+    scene = root / "imgs" / "scene_01"
+    scene.mkdir(parents=True)
+    for i in range(2):
+        cv2.imwrite(str(scene / f"{i:05d}-color.png"), np.zeros((4, 4, 3), np.uint8))
+        cv2.imwrite(str(scene / f"{i:05d}-depth.png"), np.full((4, 4), 10000, np.uint16))
+    (root / "pc").mkdir()
+    (root / "pc" / "01.pose").write_text(pose_text)
+
+
+IDENTITY_LINE = "1 0 0 0 -0 -0 -0 \n"
+
+
+def test_rgbdv2_fake_layout_reads(tmp_path):
+    _fake_rgbdv2(tmp_path, IDENTITY_LINE + "\n0.999999 0 0 0.001 0.1 0.2 0.3\n")
+    (seq,) = list(open_reader("rgbdv2", tmp_path).sequences())
+    assert [f.index for f in seq.frames] == [0, 1]
+    np.testing.assert_array_equal(seq.frames[0].T_world_from_cam, np.eye(4))
+    np.testing.assert_allclose(seq.frames[1].T_world_from_cam[:3, 3], [0.1, 0.2, 0.3])
+
+
+@pytest.mark.parametrize("second, problem", [
+    ("1 0 0 0 0 0\n", ":2: 6 values, expected 7 (qw qx qy qz tx ty tz)"),
+    ("1 0 0 0 0 0 0 0\n", ":2: 8 values, expected 7"),
+    ("1 0 0 0 0,1 0 0\n", ":2: '0,1' is not a number"),
+    ("1 0 0 0 0 nan 0\n", ":2: non-finite"),
+    ("1 0 0 0 0 0 1e999\n", ":2: non-finite"),
+    ("0 0 0 0 0 0 0\n", ":2: quaternion norm 0 is not 1"),
+    ("2 0 0 0 0 0 0\n", ":2: quaternion norm 2 is not 1"),
+])
+def test_rgbdv2_bad_pose_line_is_named(tmp_path, second, problem):
+    _fake_rgbdv2(tmp_path, IDENTITY_LINE + second)
+    with pytest.raises(ValueError) as err:
+        list(open_reader("rgbdv2", tmp_path).sequences())
+    assert "01.pose" in str(err.value) and problem in str(err.value)

@@ -68,7 +68,7 @@ def _check_result(res: RegistrationResult):
         # returned points are voxel centroids of the input cloud, in its frame
         dist, _ = cKDTree(CLOUD).query(res.points)
         assert dist.max() < 0.1
-    for stage in ("preprocess", "image_backbone", "point_backbone", "interaction",
+    for stage in ("preprocess", "point_pyramid", "image_backbone", "point_backbone", "interaction",
                   "coarse_matching", "fine_matching", "pnp", "total"):
         assert stage in res.timings_ms and res.timings_ms[stage] >= 0
     assert res.timings_ms["total"] >= res.timings_ms["preprocess"]

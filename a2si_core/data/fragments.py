@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 from a2si_core.data.readers import Frame
@@ -57,19 +56,40 @@ class Fragment:
         return f"{self.seq}/frag-{self.start:06d}-{self.end:06d}"
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """(N,3) -> (M,3) float32, one point (the centroid) per occupied voxel (open3d), sorted
-    by voxel (x, then y, then z index)."""
+def _voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N,3) -> (M,3) float64 centroids of the occupied voxels, sorted by voxel (x, then y,
+    then z index); each voxel's points are summed in input order, so equal input gives equal
+    bits (open3d's threaded hash-map reduction does not)."""
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    points = np.ascontiguousarray(points, dtype=np.float32)
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (N,3), got shape {points.shape}")
     if len(points) == 0:
         return points.reshape(0, 3)
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points))
-    out = cloud.voxel_down_sample(voxel_size).point.positions.numpy().astype(np.float32)
-    # open3d's threaded output order varies run to run; sort by voxel for reproducible files
-    cell = np.floor(out / voxel_size).astype(np.int64)
-    return np.ascontiguousarray(out[np.lexsort((cell[:, 2], cell[:, 1], cell[:, 0]))])
+    if not np.isfinite(points).all():
+        raise ValueError("points contain NaN or Inf; they have no voxel")
+    cell = np.floor(points / voxel_size).astype(np.int64)
+    lo = cell.min(axis=0)
+    cell -= lo
+    span = cell.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0 ** 62:
+        raise ValueError(f"cloud spans {span.tolist()} voxels of {voxel_size} m: too many for "
+                         f"one int64 voxel key")
+    key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+    # stable: the summation order inside a voxel is the input order on every numpy build
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    starts = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1])))
+    sums = np.add.reduceat(points[order], starts, axis=0)
+    counts = np.diff(np.append(starts, len(key)))
+    return sums / counts[:, None]
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N,3) -> (M,3) float32, one point (the centroid, computed in float64) per occupied
+    voxel, sorted by voxel (x, then y, then z index); bit-reproducible for equal input."""
+    return np.ascontiguousarray(_voxel_centroids(points, voxel_size), dtype=np.float32)
 
 
 def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
@@ -96,8 +116,9 @@ def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
     parts = []
     for f in frames:
         pts, _ = backproject_depth(f.load_depth(max_depth=max_depth), f.K, stride=pixel_stride)
-        # voxelising each frame first bounds memory; the second pass merges the frames
-        pts = voxel_downsample(pts, voxel_size)
+        # voxelising each frame first bounds memory; the second pass merges the frames.
+        # float64 until the end, so only the final centroids are rounded to float32
+        pts = _voxel_centroids(pts, voxel_size)
         parts.append(_transform(T_frag_from_world @ f.T_world_from_cam, pts))
     points = voxel_downsample(np.concatenate(parts, axis=0), voxel_size)
     return Fragment(anchor.scene, anchor.seq, frames[0].index, frames[-1].index, anchor.index,

@@ -23,6 +23,9 @@ least two training sequences and ``train`` = the other training sequences. A sce
 split files belongs to every split (``all`` sequences). RGB-D v2: scenes 1-8 train, 9-10 val,
 11-14 test (the paper's protocol).
 
+Malformed pose or intrinsics files raise a ValueError naming the file, the line and what is
+wrong (count of values, a non-number, NaN/Inf, a block that is no rotation).
+
 Frame selection. ``frames`` keeps the frames whose index (the number in the file name) is in
 it: a ``range``, any iterable of ints, a ``slice`` or a ``(start, end)`` pair (end exclusive).
 """
@@ -49,6 +52,12 @@ SEVEN_SCENES_INVALID_DEPTH = 65535     # Kinect "no reading" code, besides 0
 RGBDV2_K = np.array([[570.3, 0.0, 320.0], [0.0, 570.3, 240.0], [0.0, 0.0, 1.0]])
 RGBDV2_DEPTH_SCALE = 1e-4              # metres per depth unit (0.1 mm)
 RGBDV2_SPLITS = {"train": range(1, 9), "val": range(9, 11), "test": range(11, 15)}
+# Largest entry change re-orthonormalisation may make to a 7-Scenes pose rotation: the real
+# files drift by <= 1.3e-4 (printed to 8 digits); a scaled, sheared or mirrored block is far off.
+POSE_ROTATION_TOL = 1e-2
+# Largest |norm - 1| of an RGB-D v2 quaternion (printed to 6 digits: real ones are within 2e-5);
+# beyond it the line is corrupt rather than rounded.
+QUATERNION_NORM_TOL = 1e-2
 
 
 def load_color(path: str | Path) -> np.ndarray:
@@ -169,6 +178,45 @@ def parse_frame_range(text: str) -> slice:
     return slice(start, stop)
 
 
+def _data_lines(path: Path) -> list[tuple[int, str]]:
+    """(1-based line number, line) of the non-blank lines of a text file."""
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a text file ({e.reason} at byte {e.start})") from None
+    return [(n, line) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+
+
+def _parse_numbers(path: Path, lineno: int, line: str, count: int, layout: str) -> np.ndarray:
+    """One whitespace-separated line of exactly ``count`` finite numbers, or a ValueError
+    naming the file, the line and what is wrong."""
+    values = line.split()
+    if len(values) != count:
+        raise ValueError(f"{path}:{lineno}: {len(values)} values, expected {count} "
+                         f"({layout}): '{line.strip()}'")
+    numbers = np.empty(count, dtype=np.float64)
+    for i, value in enumerate(values):
+        try:
+            numbers[i] = float(value)
+        except ValueError:
+            raise ValueError(f"{path}:{lineno}: '{value}' is not a number: "
+                             f"'{line.strip()}'") from None
+    if not np.all(np.isfinite(numbers)):
+        raise ValueError(f"{path}:{lineno}: non-finite value (NaN or Inf): '{line.strip()}'")
+    return numbers
+
+
+def read_matrix(path: Path, rows: int, cols: int) -> np.ndarray:
+    """A text file holding a rows x cols matrix of finite numbers (one row a line, blank lines
+    ignored) -> float64 array; any other content is a ValueError naming the file and line."""
+    lines = _data_lines(path)
+    if len(lines) != rows:
+        raise ValueError(f"{path}: {len(lines)} non-blank lines, expected the {rows} rows of a "
+                         f"{rows}x{cols} matrix")
+    return np.stack([_parse_numbers(path, n, line, cols, f"a row of a {rows}x{cols} matrix")
+                     for n, line in lines])
+
+
 _SEQ_DIR = re.compile(r"seq-(\d+)$")
 _7S_FRAME = re.compile(r"frame-(\d+)\.depth\.png$")
 
@@ -213,17 +261,28 @@ class SevenScenesReader(Reader):
         path = scene_dir / "camera-intrinsics.txt"
         if not path.is_file():
             return SEVEN_SCENES_K.copy()
-        K = np.loadtxt(path, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"{path} holds a {K.shape} matrix, expected 3x3")
+        K = read_matrix(path, 3, 3)
+        if not np.array_equal(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
+            raise ValueError(f"{path}: not a pinhole K, expected rows [fx s cx], [0 fy cy], "
+                             f"[0 0 1], got {K.tolist()}")
+        if K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise ValueError(f"{path}: focal lengths must be positive, got fx={K[0, 0]:g}, "
+                             f"fy={K[1, 1]:g}")
         return K
 
     @staticmethod
     def read_pose(path: Path) -> np.ndarray:
-        T = np.loadtxt(path, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"pose file {path} is not a finite 4x4 matrix")
-        return make_transform(orthonormalize(T[:3, :3]), T[:3, 3])
+        T = read_matrix(path, 4, 4)
+        if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ValueError(f"{path}: the last row of a rigid transform must be 0 0 0 1, got "
+                             f"{' '.join(f'{v:g}' for v in T[3])}")
+        R = orthonormalize(T[:3, :3])
+        drift = float(np.abs(R - T[:3, :3]).max())
+        if drift > POSE_ROTATION_TOL:
+            raise ValueError(f"{path}: the 3x3 block is no rotation (re-orthonormalising it moves "
+                             f"an entry by {drift:.3g} > {POSE_ROTATION_TOL:g}; det "
+                             f"{np.linalg.det(T[:3, :3]):.3g})")
+        return make_transform(R, T[:3, 3])
 
     def sequences(self) -> Iterator[Sequence]:
         for scene_dir in self.scene_dirs():
@@ -277,14 +336,16 @@ def quaternion_pose(qw: float, qx: float, qy: float, qz: float, tx: float, ty: f
 
 
 def read_rgbdv2_poses(path: Path) -> list[np.ndarray]:
+    """``pc/XX.pose`` -> one 4x4 camera-to-world transform per non-blank line; a malformed line
+    is a ValueError naming the file and the line."""
     poses = []
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        values = line.split()
-        if len(values) != 7:
-            raise ValueError(f"{path}:{lineno}: expected 'qw qx qy qz tx ty tz', got '{line}'")
-        poses.append(quaternion_pose(*map(float, values)))
+    for lineno, line in _data_lines(path):
+        values = _parse_numbers(path, lineno, line, 7, "qw qx qy qz tx ty tz")
+        norm = float(np.linalg.norm(values[:4]))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOL:
+            raise ValueError(f"{path}:{lineno}: quaternion norm {norm:.6g} is not 1 (within "
+                             f"{QUATERNION_NORM_TOL:g}), no rotation: '{line.strip()}'")
+        poses.append(quaternion_pose(*values))
     return poses
 
 

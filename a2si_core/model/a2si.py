@@ -125,6 +125,45 @@ def validate_points(points) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(points[finite], dtype=np.float32), removed
 
 
+def validate_pair(image, K, points, cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Check one pair; -> (image, K float64, finite points float32, NaN/Inf rows removed).
+
+    Raises:
+        ValueError naming the problem for every malformed input.
+    """
+    image = validate_image(image)
+    K = validate_intrinsics(K)
+    points, removed = validate_points(points)
+    h0, w0 = image.shape[:2]
+    rows, cols = finest_grid(cfg)
+    if h0 < rows or w0 < cols:
+        raise ValueError(f"image {h0}x{w0} is smaller than the coarse patch grid {rows}x{cols}")
+    return image, K, points, removed
+
+
+def prepare_image(image: np.ndarray, K: np.ndarray, cfg: ModelConfig
+                  ) -> tuple[torch.Tensor, np.ndarray, tuple[float, float]]:
+    """Validated image -> network input (1, Cin, H, W), K at that resolution, (sx, sy)."""
+    h0, w0 = image.shape[:2]
+    h, w = cfg.image_size
+    if cfg.image.in_channels == 1 and image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    elif cfg.image.in_channels == 3 and image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if (h0, w0) != (h, w):
+        shrink = h < h0 or w < w0
+        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    sx, sy = w / w0, h / h0
+    # Pixel-centre convention: original pixel u maps to (u + 0.5) * s - 0.5.
+    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+    img = torch.from_numpy(np.ascontiguousarray(image)).float().div_(255.0)
+    img = img[None] if img.dim() == 2 else img.permute(2, 0, 1)                 # (Cin, H, W)
+    # Per-image mean subtraction (the baseline's "mean subtracted" input): a global
+    # brightness offset does not reach the network.
+    img = (img - img.mean(dim=(1, 2), keepdim=True))[None]                       # (1, Cin, H, W)
+    return img, S @ K, (sx, sy)
+
+
 def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: ModelConfig
                    ) -> ModelInputs:
     """Validate and pre-process one pair on the CPU.
@@ -141,35 +180,11 @@ def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: Mo
     Raises:
         ValueError naming the problem for every malformed input.
     """
-    image = validate_image(image)
-    K = validate_intrinsics(K)
-    points, removed = validate_points(points)
-    h0, w0 = image.shape[:2]
-    rows, cols = finest_grid(cfg)
-    if h0 < rows or w0 < cols:
-        raise ValueError(f"image {h0}x{w0} is smaller than the coarse patch grid {rows}x{cols}")
-
-    h, w = cfg.image_size
-    if cfg.image.in_channels == 1 and image.ndim == 3:
-        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    elif cfg.image.in_channels == 3 and image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if (h0, w0) != (h, w):
-        shrink = h < h0 or w < w0
-        image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    sx, sy = w / w0, h / h0
-    # Pixel-centre convention: original pixel u maps to (u + 0.5) * s - 0.5.
-    S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
-    K_net = S @ K
-
-    img = torch.from_numpy(np.ascontiguousarray(image)).float().div_(255.0)
-    img = img[None] if img.dim() == 2 else img.permute(2, 0, 1)                 # (Cin, H, W)
-    # Per-image mean subtraction (the baseline's "mean subtracted" input): a global
-    # brightness offset does not reach the network.
-    img = (img - img.mean(dim=(1, 2), keepdim=True))[None]                       # (1, Cin, H, W)
+    image, K, points, removed = validate_pair(image, K, points, cfg)
+    img, K_net, scale = prepare_image(image, K, cfg)
     pyramid = build_point_pyramid(points, cfg.point)
-    return ModelInputs(image=img, K=K_net, pyramid=pyramid, original_size=(h0, w0),
-                       scale=(sx, sy), num_invalid_points=removed)
+    return ModelInputs(image=img, K=K_net, pyramid=pyramid, original_size=image.shape[:2],
+                       scale=scale, num_invalid_points=removed)
 
 
 # --------------------------------------------------------------------------------------------
@@ -329,7 +344,34 @@ class A2SI(nn.Module):
                 torch.cat(levels), torch.cat(cells), boxes_t, centers, coords_f))
         return self._patch_cache[key]
 
-    def forward(self, inputs: ModelInputs) -> ModelOutputs:
+    def encode_image(self, image: torch.Tensor, timings: dict[str, float] | None = None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Image backbone (+ phase fusion); lets a caller overlap it with the point pyramid.
+
+        Args:
+            image: (1, Cin, H, W) float32 network input (``cfg.image_size``).
+            timings: optional dict receiving "image_backbone" and "phase" (ms).
+
+        Returns:
+            img_feats_c: (1, Cc, H/8, W/8) coarse map (phase-fused when Phase is on).
+            img_feats_f: (1, Cf, H/fine_stride, W/fine_stride) fine map.
+        """
+        if image.dim() != 4 or image.shape[0] != 1:
+            raise ValueError(f"A2SI takes one image (1, Cin, H, W), got {tuple(image.shape)}")
+        height, width = image.shape[-2:]
+        if (height, width) != tuple(self.cfg.image_size):
+            raise ValueError(f"image is {height}x{width}, the model expects image_size "
+                             f"{self.cfg.image_size[0]}x{self.cfg.image_size[1]} (prepare_inputs resizes)")
+        timer = _StageTimer(image.device, timings if timings is not None else {})
+        img_feats_c, img_feats_f = self.image_backbone(image)   # (1,Cc,H/8,W/8), (1,Cf,Hf,Wf)
+        timer.mark("image_backbone")
+        if self.phase is not None:
+            img_feats_c = self.phase(image, img_feats_c)
+            timer.mark("phase")
+        return img_feats_c, img_feats_f
+
+    def forward(self, inputs: ModelInputs,
+                image_features: tuple[torch.Tensor, torch.Tensor] | None = None) -> ModelOutputs:
         """Features, agents and interaction for one pair.
 
         Args:
@@ -337,25 +379,18 @@ class A2SI(nn.Module):
                 image (1, Cin, H, W) float32; pyramid with ``point.num_stages`` levels
                 (level l: points (N_l, 3), neighbours, subsampling, upsampling indices).
                 ``K`` and the original size are not used here (PnP and the caller need them).
+            image_features: ``encode_image(inputs.image)`` if the caller already ran it.
 
         Returns:
             ModelOutputs (see its docstring for every field's shape).
         """
         image, pyramid = inputs.image, inputs.pyramid
-        if image.dim() != 4 or image.shape[0] != 1:
-            raise ValueError(f"A2SI takes one image (1, Cin, H, W), got {tuple(image.shape)}")
-        height, width = image.shape[-2:]
-        if (height, width) != tuple(self.cfg.image_size):
-            raise ValueError(f"image is {height}x{width}, the model expects image_size "
-                             f"{self.cfg.image_size[0]}x{self.cfg.image_size[1]} (prepare_inputs resizes)")
         timings: dict[str, float] = {}
+        if image_features is None:
+            image_features = self.encode_image(image, timings)
+        img_feats_c, img_feats_f = image_features
+        height, width = image.shape[-2:]
         timer = _StageTimer(image.device, timings)
-
-        img_feats_c, img_feats_f = self.image_backbone(image)   # (1,Cc,H/8,W/8), (1,Cf,Hf,Wf)
-        timer.mark("image_backbone")
-        if self.phase is not None:
-            img_feats_c = self.phase(image, img_feats_c)
-            timer.mark("phase")
         pcd_feats_c, pcd_feats_f = self.point_backbone(pyramid)   # (N_c, Cc'), (N_f, Cf)
         timer.mark("point_backbone")
 
