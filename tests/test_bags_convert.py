@@ -43,8 +43,7 @@ FUSED: dict[int, object] = {}     # the fragments the converter fused, by window
 @pytest.fixture(scope="module")
 def frag_bag(tiny, tmp_path_factory) -> Path:
     """Converted with a wrapper that keeps the fragments the converter fused, so the bag's
-    clouds can be compared bit for bit (open3d's voxel fusion is not bit-reproducible
-    across calls: point order and last-ulp centroids vary)."""
+    clouds can be compared bit for bit with exactly what was written."""
     out = tmp_path_factory.mktemp("bags") / "frag"
     real = convert.fuse_fragment
 
@@ -80,10 +79,8 @@ def test_round_trip_fragments_bit_exact(tiny, frag_bag):
     windows = fragment_windows(seq.frames)
     fragments = FUSED
     assert sorted(fragments) == [w[0].index for w in windows] == [0, 25]
-    # An independent fusion of the same window gives the same cloud (up to order / 1 ulp).
-    again = fuse_fragment(windows[1]).points
-    assert again.shape == fragments[25].points.shape
-    assert cKDTree(again).query(fragments[25].points)[0].max() < 1e-5
+    # Fusion is deterministic: an independent fusion of the same window is bit-identical.
+    assert np.array_equal(fuse_fragment(windows[1]).points, fragments[25].points)
     frames = read_frames(frag_bag)
     picked = [f for f in seq.frames if f.index % 10 == 0]      # stride 10, 2 full windows
     got = list(frames)
