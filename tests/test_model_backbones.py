@@ -19,10 +19,20 @@ DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 MODEL_DIR = Path(__file__).resolve().parents[1] / "a2si_core" / "model"
 
 
-def _room(n: int, seed: int = 0) -> np.ndarray:
-    """Three orthogonal 1.2 m planes (floor + two walls), jittered: a tiny indoor-like cloud."""
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine, busy-waiting OpenMP workers make these
+    small ops several times slower with two threads (measured 20-37 s vs 7 s for this file)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def _room(n: int, seed: int = 0, size: float = 1.2) -> np.ndarray:
+    """Three orthogonal square planes (floor + two walls), jittered: a tiny indoor-like cloud."""
     rng = np.random.default_rng(seed)
-    a = rng.uniform(0.0, 1.2, (n, 2))
+    a = rng.uniform(0.0, size, (n, 2))
     k = n // 3
     pts = np.concatenate([
         np.c_[a[:k, 0], a[:k, 1], np.zeros(k)],
@@ -239,7 +249,9 @@ def test_kpconv_matches_naive_formula():
 def test_kpfcnn_forward_backward(preset):
     torch.manual_seed(0)
     cfg = _small_point_cfg(preset, max_points=1200)
-    pyramid = build_point_pyramid(_room(8000), cfg)
+    # A small room keeps the wide upper stages of the paper preset cheap (few superpoints).
+    pyramid = build_point_pyramid(_room(6000, size=0.7), cfg)
+    assert all(len(p) >= 8 for p in pyramid.points)
     model = KPFCNN(cfg)
     pcd_feats_c, pcd_feats_f = model(pyramid)
     assert pcd_feats_c.shape == (len(pyramid.points[-1]), cfg.coarse_channels)
@@ -251,6 +263,21 @@ def test_kpfcnn_forward_backward(preset):
         assert p.grad is not None and torch.isfinite(p.grad).all(), name
     assert model.encoders[0][0].conv.weight.grad.abs().sum() > 0
     assert model.encoders[-1][-1].conv.weight.grad.abs().sum() > 0
+
+
+def test_kpfcnn_finite_under_autocast():
+    """Half-precision autocast must not turn padded neighbours into NaN (geometry stays fp32)."""
+    torch.manual_seed(0)
+    cfg = _small_point_cfg("live", max_points=800)
+    pyramid = build_point_pyramid(_room(3000), cfg)
+    assert any((nb == len(p)).any() for nb, p in zip(pyramid.neighbors, pyramid.points))
+    model = KPFCNN(cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        pcd_feats_c, pcd_feats_f = model(pyramid)
+    reference_c, _ = model(pyramid)
+    assert torch.isfinite(pcd_feats_c.float()).all() and torch.isfinite(pcd_feats_f.float()).all()
+    cos = torch.nn.functional.cosine_similarity(pcd_feats_c.float(), reference_c, dim=1)
+    assert cos.mean() > 0.95
 
 
 def test_kpfcnn_rejects_wrong_pyramid():
