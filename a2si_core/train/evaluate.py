@@ -88,7 +88,7 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
     Returns:
         ``a2si_core.metrics.aggregate`` output plus "seconds" (wall time per pair, mean).
     """
-    from a2si_core.train.train import network_depth, patch_overlap_matrix
+    from a2si_core.train.train import network_depth, patch_overlap_matrix   # (circular)
 
     reg = (model_or_registrar if isinstance(model_or_registrar, Registrar)
            else Registrar(model_or_registrar, cfg, device))

@@ -55,6 +55,7 @@ from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patc
 from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
 from a2si_core.model.a2si import A2SI, ModelOutputs, prepare_inputs
 from a2si_core.model.agents import STAGE_REINFORCE, TriStageSchedule, reinforce_loss
+from a2si_core.train.evaluate import evaluate_pairs
 from a2si_core.train.losses import (LossConfig, coarse_matching_loss, fine_matching_loss,
                                     sample_pairs, total_loss)
 
@@ -610,12 +611,31 @@ class Trainer:
 
     def validate(self) -> dict:
         """Registration metrics of the current weights on the validation pairs (rank 0)."""
-        from a2si_core.train.evaluate import evaluate_pairs
-
         model = copy.deepcopy(self.model)
         res = evaluate_pairs(model, self.cfg, self.val_data, device=self.device,
                              max_pairs=self.tcfg.val_max_pairs, progress=False)
         return res["mean"]
+
+    def _validate_and_keep_best(self) -> dict | None:
+        """Validate after an epoch; the best (RR, then IR) epoch becomes best.pt.
+
+        A failing validation is logged and skipped: it must not end a long run.
+        """
+        try:
+            val = self.validate()
+        except Exception:  # noqa: BLE001 - any evaluation failure; training goes on
+            log.exception("validation after epoch %d failed; training continues", self.epoch - 1)
+            return None
+        self._log({"kind": "val", "epoch": self.epoch - 1, "step": self.global_step,
+                   **{k: v for k, v in val.items() if isinstance(v, (int, float))}})
+        key = (val["RR"], val["IR"])
+        if self.best is None or key > (self.best["RR"], self.best["IR"]):
+            self.best = {"epoch": self.epoch - 1, "step": self.global_step,
+                         **{k: val[k] for k in ("IR", "FMR", "RR", "PIR", "RRE", "RTE")}}
+            self.save("best.pt")
+        # last.pt again, so that a resume knows the best epoch so far
+        self.save("last.pt")
+        return val
 
     # -- loop ---------------------------------------------------------------------------------
 
@@ -692,21 +712,13 @@ class Trainer:
             self.scheduler.step()
             summary = {k: v / sums["n"] for k, v in sums.items() if k != "n"} if sums else {}
             val = None
-            if (self.val_data is not None and len(self.val_data) and self.tcfg.val_every
-                    and self.epoch % self.tcfg.val_every == 0 and self.dist.main):
-                val = self.validate()
-                self._log({"kind": "val", "epoch": self.epoch - 1, "step": self.global_step,
-                           **{k: v for k, v in val.items() if isinstance(v, (int, float))}})
-                key = (val["RR"], val["IR"])
-                if self.best is None or key > (self.best["RR"], self.best["IR"]):
-                    self.best = {"epoch": self.epoch - 1, "step": self.global_step,
-                                 **{k: val[k] for k in ("IR", "FMR", "RR", "PIR", "RRE", "RTE")}}
             if self.dist.main:
                 self.save("last.pt")
                 if self.tcfg.keep_epoch_checkpoints:
                     self.save(f"epoch_{self.epoch - 1:03d}.pt")
-                if val is not None and self.best["epoch"] == self.epoch - 1:
-                    self.save("best.pt")
+            if (self.val_data is not None and len(self.val_data) and self.tcfg.val_every
+                    and self.epoch % self.tcfg.val_every == 0 and self.dist.main):
+                val = self._validate_and_keep_best()
                 msg = " ".join(f"{k} {v:.4f}" for k, v in summary.items())
                 if val is not None:
                     msg += (f" | val RR {100 * val['RR']:.1f} IR {100 * val['IR']:.1f} "
