@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
-from a2si_core.localization import frustum_mask, global_search, grid_crops
+from a2si_core.localization import frustum_mask, global_search, grid_crops, pose_jump
 from a2si_core.metrics import RR_THRESHOLD, evaluate_pair
 from bags.convert import (MAP_FRAME, TOPIC_CAMERA_INFO, TOPIC_IMAGE)
 from bags.replay import (BagFrame, BagInfo, Replayer, inspect_bag, read_frames,
@@ -51,6 +51,7 @@ FASTDDS_PROFILE = REPO / "config" / "fastdds.xml"
 NODE_POSE_TOPIC = "/a2si/pose"   # set on the node through its pose_topic parameter
 DIAGNOSTICS_TOPIC = "/diagnostics"
 NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
+DISCOVERY_SETTLE_S = 1.0         # after the node subscribes: let discovery finish both ways
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
 RMSE_DEPTH_RANGE = (0.1, 6.0)     # map mode: the GT-frustum crop the RMSE is taken over (m)
 
@@ -136,14 +137,29 @@ def _record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status: str,
 
 
 # ----------------------------------------------------------------------------- offline
-class MapLocalizer:
-    """Map mode offline, the node's way (a2si_ros/register_node.py, its default parameters):
-    register against the map crop in the frustum of the last estimate; without one (or with
-    an empty crop), search grid crops of the map and keep the best registration."""
+def node_parameters(node_args: list[str] | None) -> dict:
+    """The node's parameter defaults with the ``-p name:=value`` pairs of ``node_args``
+    applied (values parsed as the node's YAML would), so offline runs use the live settings."""
+    import yaml
+    from a2si_ros.register_node import PARAMETERS
+    params = {k: v[0] for k, v in PARAMETERS.items()}
+    args = list(node_args or [])
+    for i, arg in enumerate(args):
+        if arg in ("-p", "--param") and i + 1 < len(args) and ":=" in args[i + 1]:
+            name, value = args[i + 1].split(":=", 1)
+            if name not in params:
+                raise ValueError(f"--node-arg: register_node has no parameter '{name}'")
+            params[name] = yaml.safe_load(value)
+    return params
 
-    def __init__(self, registrar, points: np.ndarray):
-        from a2si_ros.register_node import PARAMETERS
-        self.p = {k: v[0] for k, v in PARAMETERS.items()}
+
+class MapLocalizer:
+    """Map mode offline, the node's way (a2si_ros/register_node.py, its parameters):
+    register against the map crop in the frustum of the last accepted estimate; without one
+    (or with an empty crop), search grid crops of the map and keep the best registration."""
+
+    def __init__(self, registrar, points: np.ndarray, params: dict):
+        self.p = params
         self.reg, self.points = registrar, points
         self.prior: np.ndarray | None = None
         self.crops: list[np.ndarray] | None = None
@@ -156,41 +172,83 @@ class MapLocalizer:
                                 p["crop_depth_max"], p["crop_margin"])
             if mask.sum() >= p["min_cloud_points"]:
                 res = self.reg.register(image, K, pts[mask])
-        if res is None:
+        if res is None and p["global_search"]:
             if self.crops is None:
                 self.crops = grid_crops(pts, p["global_crop_size"], p["global_stride"],
                                         p["min_cloud_points"], p["global_max_crops"])
             res = global_search(lambda c: self.reg.register(image, K, c), self.crops, pts,
                                 time.monotonic).result
-        if res is not None and res.registered:
-            self.prior = res.T_cam_from_cloud
         return res
+
+    def accept(self, T_cam_from_map: np.ndarray) -> None:
+        """An accepted estimate becomes the next prior, as the node's last good estimate."""
+        self.prior = T_cam_from_map
+
+
+class AcceptanceGate:
+    """The node's acceptance test (``register_node._rejection``, its parameters):
+    enough inliers, a high enough inlier ratio, no implausible jump from the last accepted
+    pose in the same cloud frame. Offline applies it so both modes count the same frames as
+    registered."""
+
+    def __init__(self, params: dict):
+        self.p = params
+        self.accepted: tuple[int, np.ndarray, str] | None = None
+
+    def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
+        p = self.p
+        if res.num_inliers < p["min_inliers"]:
+            return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
+        if res.inlier_ratio < p["min_inlier_ratio"]:
+            return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
+        ref = self.accepted
+        if (ref is not None and ref[2] == cloud_frame
+                and (stamp_ns - ref[0]) * 1e-9 <= p["jump_timeout"]):
+            dt, dr = pose_jump(ref[1], res.T_cam_from_cloud)
+            if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
+                return (f"implausible jump of {dt:.2f} m > max_translation_jump "
+                        f"{p['max_translation_jump']}")
+            if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
+                return (f"implausible turn of {dr:.1f} deg > max_rotation_jump "
+                        f"{p['max_rotation_jump']}")
+        self.accepted = (stamp_ns, res.T_cam_from_cloud, cloud_frame)
+        return ""
 
 
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
-                     progress: bool = True) -> list[FrameRecord]:
-    """Run the Registrar on every synchronised input of the bag."""
+                     progress: bool = True, node_args: list[str] | None = None
+                     ) -> list[FrameRecord]:
+    """Run the Registrar on every synchronised input of the bag and accept its results as
+    the node would (``AcceptanceGate``) with the node's parameters (``node_args``'
+    ``-p name:=value`` pairs over its defaults)."""
+    params = node_parameters(node_args)
     from a2si_core.registrar import Registrar
     info = inspect_bag(bag)
     static = read_static_transforms(bag)
     reg = Registrar.from_checkpoint(checkpoint, device=device)
-    records, t0, localizer = [], None, None
+    records, t0, localizer, gate = [], None, None, AcceptanceGate(params)
     frames = read_frames(bag, info)
     for i, f in enumerate(tqdm(frames, total=info.num_images, desc="offline", unit="img",
                                disable=not progress)):
         t0 = f.stamp_ns if t0 is None else t0
         start = time.perf_counter()
         if info.clouds == "map":
-            localizer = localizer or MapLocalizer(reg, f.points)
+            localizer = localizer or MapLocalizer(reg, f.points, params)
             res = localizer.register(f.image, f.K)
         else:
             res = reg.register(f.image, f.K, f.points)
         latency = (time.perf_counter() - start) * 1e3
         ok = res is not None and res.registered
+        reason = "no map crop registered" if res is None else res.reason
+        if ok:
+            reject = gate.rejection(f.stamp_ns, res, f.cloud_frame)
+            if reject:
+                ok, reason = False, f"rejected: {reject}"
+            elif localizer is not None:
+                localizer.accept(res.T_cam_from_cloud)
         records.append(_record(i, f, t0, res.T_cam_from_cloud if ok else None,
                                "registered" if ok else "failed", latency,
-                               int(res.num_inliers) if res is not None else 0,
-                               "no map crop registered" if res is None else res.reason,
+                               int(res.num_inliers) if res is not None else 0, reason,
                                map_from_cloud(static, f.cloud_frame)))
     return records
 
@@ -391,7 +449,9 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         elif f.stamp_ns in failed:
             wall, reason = failed[f.stamp_ns]
             latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
-            records.append(_record(i, f, t0, None, "failed", latency, 0, reason,
+            inliers = reports.get(f.stamp_ns, {}).get("inliers", "0")
+            records.append(_record(i, f, t0, None, "failed", latency,
+                                   int(inliers) if inliers.isdigit() else 0, reason,
                                    T_map_from_cloud))
         else:
             records.append(_record(i, f, t0, None, "dropped", math.nan, 0,
@@ -425,6 +485,9 @@ def _wait_for_node(proc, replayer: Replayer, topics: list[str], log_path: Path) 
             raise RuntimeError(f"register_node exited with code {proc.returncode} before "
                                f"subscribing; its log: {log_path}\n{_tail(log_path)}")
         if replayer.wait_for_subscribers(topics, timeout_s=0.5):
+            # The replayer sees the node's readers before the node has matched the
+            # replayer's writers; a message sent in that gap is lost (seen: frame 0).
+            time.sleep(DISCOVERY_SETTLE_S)
             return
     raise RuntimeError(f"register_node did not subscribe to {topics} within "
                        f"{NODE_START_TIMEOUT_S:.0f} s; its log: {log_path}\n{_tail(log_path)}")
@@ -507,6 +570,9 @@ def _top_view_axes(records: list[FrameRecord]) -> tuple[np.ndarray, list[str]]:
     return Vt[:2].T, ["trajectory axis 1 (m)", "trajectory axis 2 (m)"]
 
 
+TRAJECTORY_MARGIN_M = 1.0     # trajectory plot: view = ground-truth extent + this margin
+
+
 def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[Path, Path]:
     import matplotlib
     matplotlib.use("Agg")
@@ -517,17 +583,33 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     ok = np.array([r.success for r in records])
     has = np.array([r.status == "registered" for r in records])
 
+    # The view follows the ground truth (plus a margin): one estimate tens of metres off
+    # must not shrink the true path to a dot. Estimates outside are drawn on the border.
+    centre = (gt.min(0) + gt.max(0)) / 2
+    half = max(float(np.max(gt.max(0) - gt.min(0))) / 2 + TRAJECTORY_MARGIN_M,
+               TRAJECTORY_MARGIN_M)
+    lo, hi = centre - half, centre + half
+    outside = has & np.any((est < lo) | (est > hi), axis=1)
+    shown = np.where(has[:, None], np.clip(est, lo, hi), np.nan)
+
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(gt[:, 0], gt[:, 1], "-", color="0.3", lw=1.5, label="ground truth")
     ax.scatter(gt[:, 0], gt[:, 1], s=8, color="0.3")
     for i in np.flatnonzero(has):
-        ax.plot([gt[i, 0], est[i, 0]], [gt[i, 1], est[i, 1]], "-", color="0.75", lw=0.6)
-    ax.scatter(est[ok, 0], est[ok, 1], s=18, color="tab:green", label="estimate (RMSE < 10 cm)")
-    ax.scatter(est[has & ~ok, 0], est[has & ~ok, 1], s=18, color="tab:red", marker="x",
-               label="estimate (wrong)")
+        ax.plot([gt[i, 0], shown[i, 0]], [gt[i, 1], shown[i, 1]], "-", color="0.75", lw=0.6)
+    ax.scatter(shown[ok, 0], shown[ok, 1], s=18, color="tab:green",
+               label="estimate (RMSE < 10 cm)")
+    ax.scatter(shown[has & ~ok & ~outside, 0], shown[has & ~ok & ~outside, 1], s=18,
+               color="tab:red", marker="x", label="estimate (wrong)")
+    if outside.any():
+        ax.scatter(shown[outside, 0], shown[outside, 1], s=30, color="tab:red", marker="D",
+                   facecolors="none", clip_on=False, zorder=3,
+                   label=f"estimate off the view ({int(outside.sum())}), on the border")
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.set_xlabel(labels[0])
     ax.set_ylabel(labels[1])
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal")
     ax.set_title(f"{title}: top view")
     ax.legend(loc="best", fontsize=8)
     traj = out_dir / "trajectory.png"
@@ -602,7 +684,8 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                                         node_args=node_args, domain_id=domain_id,
                                         progress=progress)
     else:
-        records, extras = evaluate_offline(bag, checkpoint=checkpoint, progress=progress), {}
+        records, extras = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
+                                      node_args=node_args), {}
     if not records:
         raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)
@@ -610,7 +693,11 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     csv_path = out_dir / f"{stem}_frames.csv"
     write_csv(records, csv_path)
     traj, errors = write_plots(records, out_dir, Path(bag).name)
-    summary.update(bag=str(bag), checkpoint=checkpoint or "shipped default", csv=str(csv_path),
+    if checkpoint is None:
+        from a2si_core.registrar import DEFAULT_CHECKPOINT
+        checkpoint = (f"shipped default ({DEFAULT_CHECKPOINT})" if DEFAULT_CHECKPOINT.is_file()
+                      else "none: random weights (no shipped checkpoint)")
+    summary.update(bag=str(bag), checkpoint=str(checkpoint), csv=str(csv_path),
                    trajectory_plot=str(traj), error_plot=str(errors))
     json_path.write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
     print_summary(summary)

@@ -1,7 +1,7 @@
 """Helpers for the a2si_ros tests: ROS environment per test, the node as a subprocess, an
 in-process rclpy client, and a test scene (real 7-Scenes frames when present, else synthetic).
 
-Every test that touches DDS gets a fresh ROS_DOMAIN_ID from 10-39, discovery limited to
+Every test that touches DDS gets a fresh ROS_DOMAIN_ID (10-39, or A2SI_TEST_DOMAINS), discovery limited to
 localhost, the project's Fast DDS profile and ROS_LOG_DIR in its tmp folder.
 """
 from __future__ import annotations
@@ -25,10 +25,17 @@ SHIPPED_MODEL = REPO / "a2si_core" / "weights" / "a2si_live.pt"
 SHARED_DATA = Path(os.environ.get("A2SI_SHARED_DATA", REPO.parent / "shared" / "data"))
 FASTDDS = Path(sys.executable).parent / "fastdds"
 
+# A2SI_TEST_DOMAINS="LO-HI" (inclusive) gives a session its own ids on a shared machine.
 # Start where the process id points, so two pytest processes rarely begin on the same id.
-_DOMAINS = itertools.cycle(range(10, 40))
-for _ in range(os.getpid() % 30):
+_LO, _HI = (int(v) for v in os.environ.get("A2SI_TEST_DOMAINS", "10-39").split("-"))
+_DOMAINS = itertools.cycle(range(_LO, _HI + 1))
+for _ in range(os.getpid() % (_HI - _LO + 1)):
     next(_DOMAINS)
+
+
+def next_domain() -> int:
+    """A fresh ROS_DOMAIN_ID for one test."""
+    return next(_DOMAINS)
 
 # Small and fast: the live preset; random weights unless the shipped model exists.
 MODEL_PARAMS = ({"checkpoint": str(SHIPPED_MODEL)} if SHIPPED_MODEL.is_file()
@@ -185,7 +192,7 @@ class RosSession:
 def ros(tmp_path, monkeypatch):
     """A fresh domain and environment; every node started through it is stopped (killed if
     it will not stop) at teardown and every client context shut down."""
-    domain = next(_DOMAINS)
+    domain = next_domain()
     log_dir = tmp_path / "roslog"
     log_dir.mkdir()
     env = ros_env(domain, log_dir)

@@ -16,17 +16,16 @@ from a2si_core.registrar import Registrar
 from bags import convert, evaluate
 from bags.replay import Replayer, _messages
 from _bags import write_tiny_7scenes
+from _ros import next_domain
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
 def ros_env(monkeypatch, tmp_path, request):
-    """Loopback-only discovery, a fresh domain id per test (40-69), logs in tmp."""
-    ids = {"test_replay_publishes_bytes_as_is_at_rate": 47,
-           "test_offline_and_live_agree": 48}
+    """Loopback-only discovery, a fresh domain id per test (tests/_ros.py), logs in tmp."""
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(ids[request.node.name]))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(next_domain()))
     monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "roslog"))
     monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
 
@@ -91,11 +90,13 @@ def test_offline_and_live_agree(ros_env, tiny_bag, tmp_path):
     cfg.pnp.reprojection_error = 60.0
     cfg.pnp.iterations = 500
     ckpt = save_checkpoint(tmp_path / "permissive.pt", Registrar.from_config(cfg).model, cfg)
-    off = evaluate.run_evaluation(tiny_bag, tmp_path / "off" / "off.json", checkpoint=str(ckpt),
-                                  progress=False)
-    # The node's plausibility gates (inlier floor, jump limits) are off: offline has none.
+    # The node's plausibility gates (inlier floor, jump limits) are off in both runs (offline
+    # applies the node's gates with the same -p values): a frame live drops would otherwise
+    # change the jump reference of the frames after it.
     gates = ["-p", "min_inliers:=0", "-p", "max_translation_jump:=0.0",
              "-p", "max_rotation_jump:=0.0"]
+    off = evaluate.run_evaluation(tiny_bag, tmp_path / "off" / "off.json", checkpoint=str(ckpt),
+                                  node_args=gates, progress=False)
     live = evaluate.run_evaluation(tiny_bag, tmp_path / "live" / "live.json", live=True,
                                    rate=0.1, checkpoint=str(ckpt), node_args=gates,
                                    progress=False)
@@ -123,3 +124,27 @@ def test_offline_and_live_agree(ros_env, tiny_bag, tmp_path):
                 assert abs(float(a[k]) - float(b[k])) < 1e-3
             assert int(b["num_inliers"]) == int(a["num_inliers"])
     assert all(float(b["latency_ms"]) > 0 for _, b in answered)
+
+
+class _Result:
+    def __init__(self, inliers, ratio, x):
+        self.num_inliers, self.inlier_ratio = inliers, ratio
+        self.T_cam_from_cloud = np.eye(4)
+        self.T_cam_from_cloud[0, 3] = -x              # camera centre at x in the cloud
+
+
+def test_offline_gate_is_the_nodes():
+    params = evaluate.node_parameters(["-p", "min_inliers:=10", "-p", "max_translation_jump:=0.5"])
+    assert params["min_inliers"] == 10 and params["max_translation_jump"] == 0.5
+    assert params["max_rotation_jump"] == 45.0                     # untouched default
+    with pytest.raises(ValueError, match="no parameter 'min_inlier'"):
+        evaluate.node_parameters(["-p", "min_inlier:=3"])
+    gate, s = evaluate.AcceptanceGate(params), 10**9
+    assert gate.rejection(0, _Result(9, 0.5, 0.0), "f") == "9 inliers < min_inliers 10"
+    assert gate.rejection(s, _Result(20, 0.5, 0.0), "f") == ""     # first accepted pose
+    assert gate.rejection(s + s // 5, _Result(20, 0.5, 0.8), "f") == (
+        "implausible jump of 0.80 m > max_translation_jump 0.5")
+    assert gate.rejection(s + s // 2, _Result(20, 0.5, 0.3), "f") == ""   # small step: accepted
+    assert gate.rejection(10 * s, _Result(20, 0.5, 9.0), "f") == ""  # older than jump_timeout
+    assert gate.rejection(10 * s + 1, _Result(20, 0.5, -5.0), "g") == ""  # other cloud frame
+    assert gate.rejection(10 * s + 2, _Result(20, 0.5, 0.0), "g").startswith("implausible")

@@ -175,3 +175,32 @@ def test_rai_agent_weight_suppresses_an_agent():
     # an agent with ~zero weight is never read back, so the tokens equal a 3-agent run
     assert torch.allclose(muted[0], three[0], atol=1e-4)
     assert torch.allclose(muted[1], three[1], atol=1e-4)
+
+
+# Paper Table 2: (Phase, RAI, Tri-stage, Top-k) check marks per variant.
+TABLE_2 = {"M1": (0, 0, 0, 0), "M2": (1, 0, 0, 0), "M3": (0, 1, 0, 0), "M4": (0, 1, 0, 1),
+           "M5": (0, 1, 1, 0), "M6": (1, 1, 0, 0), "M7": (1, 1, 0, 1), "M8": (1, 1, 1, 0)}
+
+
+@pytest.mark.parametrize("variant", sorted(TABLE_2))
+def test_variants_map_to_table_2_flags_and_modules(variant):
+    from a2si_core.model.a2si import A2SI
+    from a2si_core.model.phase import PhaseMapExtractor
+    phase, rai, tri, topk = map(bool, TABLE_2[variant])
+    for preset in ("live", "paper"):
+        cfg = make_config(preset, variant)
+        assert cfg.variant == variant and cfg.phase.enabled == phase
+        assert cfg.interaction.kind == ("rai" if rai else "transformer")
+        if rai:
+            assert cfg.agents.selection == ("tri_stage" if tri else "topk" if topk else "fixed")
+    model = A2SI(make_config("live", variant))
+    assert isinstance(model.phase, PhaseMapExtractor) == phase
+    assert isinstance(model.interaction, ReliableAgentsInteraction) == rai
+    assert isinstance(model.interaction, BaselineTransformer) == (not rai)
+    if rai:
+        pool = model.agents.pool_size
+        assert pool == (model.cfg.agents.pool_size if (tri or topk) else model.cfg.agents.num_agents)
+    else:
+        assert model.agents is None
+    with pytest.raises(ValueError, match="unknown variant 'M9'"):
+        make_config("live", "M9")

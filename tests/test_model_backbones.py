@@ -344,3 +344,33 @@ def test_outputs_follow_input_device(device):
     uv = normalize_pixel_coords(torch.zeros(4, 2, device=device), 32, 48)
     for t in (img_feats_f, fused, pcd_feats_c, pcd_feats_f, patch_indices, patch_mask, pos, uv):
         assert t.device.type == device
+
+
+def test_superpoint_tree_and_dense_paths_agree():
+    """CPU uses a KD-tree, accelerators the dense distance matrix: same owners and distances."""
+    from a2si_core.model.point_backbone import _nearest_superpoint
+    torch.manual_seed(5)
+    points_f, points_c = torch.rand(2000, 3), torch.rand(70, 3)
+    d_tree, i_tree = _nearest_superpoint(points_f, points_c, use_tree=True)
+    d_dense, i_dense = _nearest_superpoint(points_f, points_c, use_tree=False)
+    assert i_tree.dtype == i_dense.dtype == torch.long
+    assert torch.equal(i_tree, i_dense)
+    assert torch.allclose(d_tree, d_dense, atol=2e-5)   # cdist uses |a|^2 + |b|^2 - 2ab
+    for use_tree in (True, False):   # no fine points: empty, not an error
+        d, i = _nearest_superpoint(points_f[:0], points_c, use_tree=use_tree)
+        assert d.shape == i.shape == (0,)
+
+
+def test_gather_rows_matches_advanced_indexing_with_gradients():
+    from a2si_core.model.point_backbone import gather_rows
+    torch.manual_seed(6)
+    base = torch.randn(8, 50)
+    index = torch.randint(0, 50, (30, 7))
+    grads = []
+    for fn in (lambda x: x[index], lambda x: gather_rows(x, index)):
+        x = base.clone().t().requires_grad_(True)
+        out = fn(x)                                    # x is a transposed (non-contiguous) view
+        assert out.shape == (30, 7, 8)
+        (out * torch.arange(8.0)).sum().backward()
+        grads.append((out.detach(), x.grad))
+    assert torch.equal(grads[0][0], grads[1][0]) and torch.allclose(grads[0][1], grads[1][1])

@@ -140,3 +140,46 @@ def test_pnp_pure_noise_is_not_registered_with_enough_inliers_required():
     uv, pts, K, _, _ = _pnp_problem(1.0, n=200)
     res = solve_pnp(uv, pts, K, PnPConfig(min_inliers=60, iterations=2000))
     assert not res.registered and res.reason
+
+
+def _reference_fine_matching(img_f, pcd_f, pix_idx, pix_mask, pcd_patches, coarse, cfg):
+    """Per pair, plain loops: mutual top-k over the real entries only, threshold, dedup."""
+    best = {}
+    for i, p in zip(coarse.img_indices.tolist(), coarse.pcd_indices.tolist()):
+        pix = pix_idx[i][pix_mask[i]]
+        pts = pcd_patches[p][pcd_patches[p] < pcd_f.shape[0]]
+        sim = img_f[pix] @ pcd_f[pts].T
+        keep = mutual_topk_mask(sim, cfg.fine_topk) & (sim > cfg.fine_min_similarity)
+        for a, b in torch.nonzero(keep).tolist():
+            key = (int(pix[a]), int(pts[b]))
+            best[key] = max(best.get(key, -9.0), float(sim[a, b]))
+    return best
+
+
+@pytest.mark.parametrize("threshold", [-1.0, 0.0, 0.3])
+def test_fine_matching_equals_a_per_pair_reference(threshold):
+    """Batched fine matching (padding, -inf masking only below 0, top-1 by max) = plain loops."""
+    torch.manual_seed(7)
+    dim, n_pix, n_pts = 8, 60, 40
+    img_f = F.normalize(torch.randn(n_pix, dim), dim=1)
+    pcd_f = F.normalize(torch.randn(n_pts, dim), dim=1)
+    counts = [5, 12, 20, 3]                                  # patches of unequal pixel counts
+    pix_idx = torch.full((4, 20), n_pix, dtype=torch.long)
+    pix_mask = torch.zeros(4, 20, dtype=torch.bool)
+    for r, c in enumerate(counts):
+        pix_idx[r, :c] = torch.randperm(n_pix)[:c]
+        pix_mask[r, :c] = True
+    pcd_patches = torch.full((3, 10), n_pts, dtype=torch.long)
+    for r, c in enumerate([10, 4, 7]):
+        pcd_patches[r, :c] = torch.randperm(n_pts)[:c]
+    coarse = CoarseMatches(torch.tensor([0, 1, 2, 3, 2, 1]), torch.tensor([0, 1, 2, 0, 1, 2]),
+                           torch.ones(6))
+    for topk in (1, 2):
+        cfg = MatchingConfig(fine_topk=topk, fine_min_similarity=threshold, fine_batch=4)
+        m = fine_matching(img_f, pcd_f, pix_idx, pix_mask, pcd_patches, coarse, cfg)
+        ref = _reference_fine_matching(img_f, pcd_f, pix_idx, pix_mask, pcd_patches, coarse, cfg)
+        got = {(a, b): s for a, b, s in zip(m.pixel_indices.tolist(), m.point_indices.tolist(),
+                                           m.scores.tolist())}
+        assert len(got) == m.scores.numel() and got.keys() == ref.keys() and ref
+        assert all(abs(got[k] - ref[k]) < 1e-6 for k in ref)
+        assert (m.pixel_indices < n_pix).all() and (m.point_indices < n_pts).all()

@@ -89,17 +89,7 @@ def test_registrar_pipeline_recovers_pose_from_oracle_matches(monkeypatch):
     h, w = reg.cfg.image_size
     sx, sy = w / W0, h / H0
     K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
-
-    def oracle(outputs, cfg=None):
-        pts = outputs.pcd_points_f.double().numpy()
-        uv, z = project(K_net, transform_points(T_CAM_FROM_CLOUD, pts))
-        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-        idx = torch.from_numpy(np.nonzero(ok)[0])
-        empty = torch.zeros(0, dtype=torch.long)
-        return Correspondences(torch.from_numpy(uv[ok]).float(), outputs.pcd_points_f[idx], idx,
-                               idx, torch.ones(len(idx)), CoarseMatches(empty, empty, torch.zeros(0)))
-
-    monkeypatch.setattr(reg.model, "match", oracle)
+    monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, T_CAM_FROM_CLOUD, (h, w)))
     res = reg.register(IMAGE, K0, CLOUD)
     assert res.registered, res.reason
     assert rotation_error_deg(res.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
@@ -107,6 +97,63 @@ def test_registrar_pipeline_recovers_pose_from_oracle_matches(monkeypatch):
     uv0, _ = project(K0, transform_points(T_CAM_FROM_CLOUD, res.points))
     assert np.abs(res.pixels - uv0).max() < 0.05          # original image coordinates
     assert res.inlier_ratio > 0.95
+
+
+def _oracle_match(K_net, T, size):
+    """A stand-in for ``A2SI.match`` returning the true projections of the fine points."""
+    h, w = size
+
+    def oracle(outputs, cfg=None):
+        pts = outputs.pcd_points_f.double().numpy()
+        uv, z = project(K_net, transform_points(T, pts))
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+        idx = torch.from_numpy(np.nonzero(ok)[0])
+        empty = torch.zeros(0, dtype=torch.long)
+        return Correspondences(torch.from_numpy(uv[ok]).float(), outputs.pcd_points_f[idx], idx,
+                               idx, torch.ones(len(idx)), CoarseMatches(empty, empty, torch.zeros(0)))
+    return oracle
+
+
+@pytest.mark.parametrize("size", [(120, 160), (200, 500), (480, 640)])
+def test_any_image_size_is_resized_with_K_scaled(monkeypatch, size):
+    """Up- and down-scaling, other aspect ratios: the pose and the original-pixel mapping hold."""
+    h0, w0 = size
+    sx0, sy0 = w0 / W0, h0 / H0
+    K_in = np.array([[sx0, 0, 0.5 * sx0 - 0.5], [0, sy0, 0.5 * sy0 - 0.5], [0, 0, 1]]) @ K0
+    image = cv2.resize(IMAGE, (w0, h0), interpolation=cv2.INTER_LINEAR)
+    reg = Registrar.from_config(make_config("live", "M8"))
+    h, w = reg.cfg.image_size
+    sx, sy = w / w0, h / h0
+    K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K_in
+    monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, T_CAM_FROM_CLOUD, (h, w)))
+    res = reg.register(image, K_in, CLOUD)
+    assert res.registered, res.reason
+    assert rotation_error_deg(res.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
+    uv0, _ = project(K_in, transform_points(T_CAM_FROM_CLOUD, res.points))
+    assert np.abs(res.pixels - uv0).max() < 0.05
+    assert res.pixels[:, 0].max() <= w0 - 0.5 and res.pixels[:, 1].max() <= h0 - 0.5
+
+
+def test_too_few_correspondences_is_a_normal_unregistered_result(monkeypatch):
+    reg = Registrar.from_config(make_config("live", "M8"))
+    h, w = reg.cfg.image_size
+    sx, sy = w / W0, h / H0
+    K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
+    full = _oracle_match(K_net, T_CAM_FROM_CLOUD, (h, w))
+
+    def three(outputs, cfg=None):
+        c = full(outputs, cfg)
+        return Correspondences(c.pixels[:3], c.points[:3], c.point_indices[:3],
+                               c.pixel_indices[:3], c.scores[:3], c.coarse)
+
+    monkeypatch.setattr(reg.model, "match", three)
+    cloud = CLOUD.copy()
+    cloud[:4] = np.nan
+    res = reg.register(IMAGE, K0, cloud)
+    assert not res.registered and np.array_equal(res.T_cam_from_cloud, np.eye(4))
+    assert "too few correspondences for PnP: 3 < 6" in res.reason
+    assert "4 NaN/Inf points removed" in res.reason and res.num_invalid_points == 4
+    assert len(res.pixels) == 3 and not res.inliers.any() and res.inlier_ratio == 0.0
 
 
 def test_prepare_inputs_scales_K_and_removes_invalid_points(caplog):
@@ -140,6 +187,13 @@ BAD_INPUTS = [
     ("K-shape", lambda: (IMAGE, K0[:2], CLOUD), "3x3"),
     ("K-singular", lambda: (IMAGE, np.diag([330.0, 0.0, 1.0]), CLOUD), "singular"),
     ("K-nan", lambda: (IMAGE, np.where(np.eye(3) > 0, np.nan, K0), CLOUD), "NaN"),
+    ("K-dtype", lambda: (IMAGE, K0.astype(str), CLOUD), "K must be real numbers"),
+    ("K-focal", lambda: (IMAGE, np.diag([-330.0, 330.0, 1.0]), CLOUD), "non-positive focal"),
+    ("K-last-row", lambda: (IMAGE, K0 + np.array([[0, 0, 0], [0, 0, 0], [0.1, 0, 0]]), CLOUD),
+     "last row"),
+    ("points-3d", lambda: (IMAGE, K0, CLOUD[None]), "Nx3"),
+    ("image-list", lambda: (IMAGE.tolist(), K0, CLOUD), "numpy array"),
+    ("image-narrow", lambda: (IMAGE[:, :15], K0, CLOUD), "smaller than the coarse patch grid"),
 ]
 
 

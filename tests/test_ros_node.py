@@ -224,6 +224,9 @@ def test_map_mode_global_search_without_prior(ros):
         assert got.header.frame_id == WORLD
 
 
+HUGE_CLOUD = 20_000        # points: over the test's max_cloud_points, above the scene's 3000
+
+
 def _bad_inputs(scene):
     """(name, kind of message, builder(stamp) -> message, expected reason text)."""
     h, w = scene.image.shape[:2]
@@ -280,6 +283,9 @@ def _bad_inputs(scene):
         ("cloud", lambda s: numpy_to_cloud(nan, WORLD, s), "finite points"),
         ("cloud", lambda s: PointCloud2(header=numpy_to_cloud(nan, WORLD, s).header), "empty point cloud"),
         ("cloud", lambda s: numpy_to_cloud(scene.points, "elsewhere", s), "mismatched frame_id"),
+        ("cloud", lambda s: numpy_to_cloud(np.zeros((HUGE_CLOUD, 3), np.float32), WORLD, s),
+         "point cloud too large"),
+        ("info", lambda s: CameraInfo(header=camera_info(scene.K, w, h, s).header), "focal length"),
         ("info", lambda s: camera_info(np.zeros((3, 3)), w, h, s), "focal length"),
         ("info_sync", lambda s: camera_info(scene.K, w + 8, h, s), "mismatched size"),
         ("info_sync", lambda s: camera_info(scene.K, w, h, s, D=[0.1, 0, 0, 0, 0], model="weird"),
@@ -289,7 +295,8 @@ def _bad_inputs(scene):
 
 def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
     scene = make_scene(max_points=3000)
-    h = Harness(ros, {"min_inliers": 6, "max_image_pixels": 400_000, "frame_id": WORLD,
+    h = Harness(ros, {"min_inliers": 6, "max_image_pixels": 400_000,
+                      "max_cloud_points": HUGE_CLOUD - 1, "frame_id": WORLD,
                       "camera_frame_id": CAM_FRAME, "max_image_age": 5.0})
     # one good set first so 'out-of-order' below has a reference
     h.process(scene)

@@ -60,6 +60,17 @@ class PrepareSettings:
     def resolved(self) -> "PrepareSettings":
         if self.dataset not in DATASETS:
             raise ValueError(f"unknown dataset '{self.dataset}', expected one of {DATASETS}")
+        # Checked here, before any output folder is touched, so a typo costs no work.
+        for name in ("image_stride", "fragment_frames"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        for name in ("voxel_size", "overlap_radius", "max_depth"):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value <= 0:
+                raise ValueError(f"{name} must be a finite number > 0 (metres), got {value!r}")
+        if self.min_overlap is not None and not 0.0 <= self.min_overlap <= 1.0:
+            raise ValueError(f"min_overlap must lie in [0, 1], got {self.min_overlap!r}")
         if self.min_overlap is None:
             return PrepareSettings(**{**self.__dict__, "min_overlap": MIN_OVERLAP[self.dataset]})
         return self
@@ -177,6 +188,7 @@ class Preparer:
             if cached.get("key") == cache_key and all(
                     (self.out / p["cloud"]).is_file() for p in cached["pairs"]):
                 self.stats["sequences_reused"] += 1
+                self.stats["fragments_reused"] += len(windows)
                 bar.update(len(windows))
                 return cached["pairs"]
         refs = [self._fragment(w, bar) for w in windows]
@@ -346,6 +358,14 @@ class PairDataset:
             image_index=int(p.get("image_index", -1)))
 
 
+def frame_range_arg(text: str) -> slice:
+    """``parse_frame_range`` for argparse, so a bad range prints its reason."""
+    try:
+        return parse_frame_range(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="a2si-prepare", description=(
         "Turn a raw 7-Scenes or RGB-D Scenes v2 download into image/point-cloud pairs: "
@@ -355,7 +375,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (fragments/, manifest.json)")
     ap.add_argument("--split", default="all", choices=SPLITS)
     ap.add_argument("--scenes", nargs="*", default=None, help="scene names to keep")
-    ap.add_argument("--frames", type=parse_frame_range, default=None, metavar="START:END",
+    ap.add_argument("--frames", type=frame_range_arg, default=None, metavar="START:END",
                     help="frame-index range, END exclusive (e.g. 0:450)")
     ap.add_argument("--image-stride", type=int, default=FRAGMENT_FRAMES,
                     help="one image every N frames (paper: 25)")

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import re
 import sys
 import time
 from dataclasses import dataclass, field
@@ -437,6 +438,14 @@ def make_scene(out_dir: str | Path, layout: str = "7scenes", seed: int = 0, fram
         folder = out / "imgs" / scene_name
         T_room_from_world = poses_room[0].copy()      # world = first camera, as the real poses
     folder.mkdir(parents=True, exist_ok=True)
+    # A rerun with fewer frames must not leave the previous run's tail behind: the readers
+    # would mix it in (7-Scenes) or find more images than poses (RGB-D v2).
+    pattern = re.compile(r"frame-(\d{6})\.(color\.png|depth\.png|pose\.txt)" if layout == "7scenes"
+                         else r"(\d{5})-(color|depth)\.png")
+    for stale in folder.iterdir():
+        m = pattern.fullmatch(stale.name)
+        if m is not None and int(m.group(1)) >= frames:
+            stale.unlink()
     T_world_from_room = invert_transform(T_room_from_world)
     poses_world = [T_world_from_room @ T for T in poses_room]
     noise_rng = np.random.default_rng([seed, sequence, 0xD0153])
@@ -490,10 +499,11 @@ def main(argv=None) -> int:
     ap.add_argument("--split", choices=("train", "test"), default=None,
                     help="7scenes: add the sequence to TrainSplit.txt / TestSplit.txt")
     ap.add_argument("--no-noise", action="store_true", help="exact depth and colour")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     try:
         res = make_scene(args.out, args.layout, args.seed, args.frames, args.scene,
-                         args.sequence, args.split, noise=not args.no_noise, progress=True)
+                         args.sequence, args.split, noise=not args.no_noise, progress=not args.quiet)
     except ValueError as exc:
         print(f"a2si-synth: error: {exc}", file=sys.stderr)
         return 2

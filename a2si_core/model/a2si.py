@@ -44,6 +44,8 @@ from a2si_core.model.positional import (FourierPositionalEncoding, center_points
 
 log = logging.getLogger(__name__)
 
+_NORMALIZE_EPS = 1e-12   # F.normalize's default: only guards an all-zero feature vector
+
 
 # --------------------------------------------------------------------------------------------
 # Inputs
@@ -246,6 +248,15 @@ class Correspondences:
     coarse: CoarseMatches        # the patch pairs they came from
 
 
+def _normalize_channels(x: torch.Tensor) -> torch.Tensor:
+    """``F.normalize(x, dim=0)`` (same epsilon) for a (C, H, W) map, 6x faster on CPU.
+
+    ``F.normalize``'s vector norm over the outer dimension of a large map is a strided
+    reduction; a sum of squares over dim 0 is a contiguous one. Equal up to float rounding.
+    """
+    return x / x.square().sum(dim=0, keepdim=True).sqrt().clamp_min(_NORMALIZE_EPS)
+
+
 class _StageTimer:
     """Wall time per stage; synchronises CUDA so GPU stages are not under-counted."""
 
@@ -418,7 +429,7 @@ class A2SI(nn.Module):
         timer.mark("interaction")
         img_c = F.normalize(self.img_out_proj(img_c), dim=-1)
         pcd_c = F.normalize(self.pcd_out_proj(pcd_c), dim=-1)
-        img_f = F.normalize(img_feats_f[0], dim=0)                            # (Cf, Hf, Wf)
+        img_f = _normalize_channels(img_feats_f[0])                           # (Cf, Hf, Wf)
         pcd_f = F.normalize(pcd_feats_f, dim=-1)                              # (N_f, Cf)
         timer.mark("heads")
         return ModelOutputs(

@@ -66,6 +66,7 @@ class FeedForward(nn.Module):
                                  nn.Dropout(dropout), nn.Linear(ffn_dim, d_model))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (L, C) -> (L, C)."""
         return self.net(x)
 
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from a2si_core.config import MatchingConfig
+from a2si_core.model.point_backbone import gather_rows
 
 
 @dataclass
@@ -147,10 +148,15 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
         pix_mask = img_patch_pixel_mask[img_idx, :width]                 # (B, P_i)
         pts = pcd_patch_indices[pcd_idx]                                 # (B, P_p)
         pts_mask = pts < num_points
-        sim = torch.bmm(img_pad[pix], pcd_pad[pts].transpose(1, 2))      # (B, P_i, P_p)
-        valid = pix_mask[:, :, None] & pts_mask[:, None, :]
-        sim = sim.masked_fill(~valid, -2.0)
-        keep = _batched_mutual_topk(sim, cfg.fine_topk) & valid & (sim > cfg.fine_min_similarity)
+        sim = torch.bmm(gather_rows(img_pad, pix),
+                        gather_rows(pcd_pad, pts).transpose(1, 2))       # (B, P_i, P_p)
+        if cfg.fine_min_similarity < 0.0:
+            # Padded rows and columns (zero features, similarity 0) could pass a negative
+            # threshold: give them -inf. With a threshold >= 0 they can neither pass it nor
+            # displace a match that passes it, so the masking is skipped.
+            sim.masked_fill_(~pix_mask[:, :, None], float("-inf"))
+            sim.masked_fill_(~pts_mask[:, None, :], float("-inf"))
+        keep = _batched_mutual_topk(sim, cfg.fine_topk) & (sim > cfg.fine_min_similarity)
         b, i, j = torch.nonzero(keep, as_tuple=True)
         pix_all.append(pix[b, i])
         pts_all.append(pts[b, j])
@@ -173,8 +179,13 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
 def _batched_mutual_topk(sim: torch.Tensor, k: int) -> torch.Tensor:
     """(B, A, C) -> (B, A, C) bool mutual top-k within every batch entry."""
     _, a, c = sim.shape
+    if k == 1:
+        # Equality with the max is ~2x cheaper than topk(1) (a max over the middle dimension
+        # vectorises, an arg-reduction does not); it differs only on exact ties of two
+        # similarities, where it keeps both.
+        return (sim == sim.amax(dim=2, keepdim=True)).logical_and_(sim == sim.amax(dim=1, keepdim=True))
     row = torch.zeros_like(sim, dtype=torch.bool)
     col = torch.zeros_like(sim, dtype=torch.bool)
     row.scatter_(2, sim.topk(min(k, c), dim=2).indices, True)
     col.scatter_(1, sim.topk(min(k, a), dim=1).indices, True)
-    return row & col
+    return row.logical_and_(col)

@@ -48,6 +48,18 @@ from a2si_core.config import PointBackboneConfig
 _LEAKY_SLOPE = 0.1
 
 
+def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[index]`` for a long ``index`` of any shape: (N, *F) -> (*index.shape, *F).
+
+    ``index_select`` of contiguous rows on the flattened index is 5-15x faster on CPU than
+    advanced indexing with a multi-dimensional index tensor, and gives the same values (and
+    gradients). Point features leave ``PointGroupNorm`` channel-major (a transposed view), so
+    they are made row-contiguous first: one copy of (N, C), far cheaper than gathering
+    (M*H, C) strided rows.
+    """
+    return x.contiguous().index_select(0, index.reshape(-1)).view(*index.shape, *x.shape[1:])
+
+
 # --------------------------------------------------------------------------------------------
 # Pre-processing: voxel grids, neighbours, the pyramid
 # --------------------------------------------------------------------------------------------
@@ -243,15 +255,17 @@ def kp_influence(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indice
     num_support = s_points.shape[0]
     valid = neighbor_indices < num_support                                    # (M, H)
     with torch.autocast(device_type=q_points.device.type, enabled=False):
-        rel = (s_points.float()[neighbor_indices.clamp_max(num_support - 1)]
+        rel = (gather_rows(s_points.float(), neighbor_indices.clamp_max(num_support - 1))
                - q_points.float().unsqueeze(1))                               # (M, H, 3)
         kp = kernel_points.float()
-        # |r - k|^2 = |r|^2 + |k|^2 - 2 r.k, the matmul fused into the sum (fewer passes).
-        sq = torch.baddbmm(rel.square().sum(-1, keepdim=True) + kp.square().sum(-1), rel,
-                           kp.t().expand(rel.shape[0], 3, kp.shape[0]), alpha=-2.0)
+        # |r - k|^2 = |r|^2 + |k|^2 - 2 r.k as one (M*H, 3) x (3, Kp) product: a single
+        # matmul is far cheaper than M batched (H, 3) x (3, Kp) ones.
+        flat = rel.view(-1, 3)                                                # (M*H, 3)
+        sq = torch.addmm(flat.square().sum(-1, keepdim=True) + kp.square().sum(-1), flat,
+                         kp.t(), alpha=-2.0).view(*rel.shape[:2], kp.shape[0])
         dist = sq.clamp_min_(0.0).sqrt_()                                     # (M, H, Kp)
         scale = valid.float() / (sigma * valid.sum(dim=1, keepdim=True).clamp_min(1).float())
-        return (sigma - dist).clamp_min_(0.0).mul_(scale.unsqueeze(-1))
+        return dist.neg_().add_(sigma).clamp_min_(0.0).mul_(scale.unsqueeze(-1))
 
 
 class KPConv(nn.Module):
@@ -275,7 +289,7 @@ class KPConv(nn.Module):
         Returns:
             (M, Cout)
         """
-        nb_feats = s_feats[gather_indices]                                     # (M, H, Cin)
+        nb_feats = gather_rows(s_feats, gather_indices)                        # (M, H, Cin)
         weighted = influence.to(nb_feats.dtype).transpose(1, 2) @ nb_feats     # (M, Kp, Cin)
         return weighted.flatten(1) @ self.weight.flatten(0, 1).to(weighted.dtype)  # (M, Cout)
 
@@ -299,6 +313,7 @@ class PointGroupNorm(nn.Module):
         self.norm = nn.GroupNorm(groups, channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, C) -> (N, C), normalised per group over all N points (a channel-major view)."""
         return self.norm(x.t().unsqueeze(0)).squeeze(0).t()
 
 
@@ -312,6 +327,7 @@ class UnaryBlock(nn.Module):
         self.act = act
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (N, Cin) -> (N, Cout)."""
         x = self.norm(self.linear(x))
         return F.leaky_relu(x, _LEAKY_SLOPE) if self.act else x
 
@@ -369,7 +385,7 @@ class ResidualBlock(nn.Module):
         if self.strided:
             padded = torch.cat([feats, feats.new_zeros((1, feats.shape[1]))], dim=0)
             # Neighbour-major gather: reducing over the leading dim is ~3x faster on CPU.
-            skip = padded[geo.indices.t()].amax(dim=0)                         # (N_q, Cin)
+            skip = gather_rows(padded, geo.indices.t()).amax(dim=0)            # (N_q, Cin)
         return F.leaky_relu(x + self.shortcut(skip), _LEAKY_SLOPE)
 
 
@@ -448,7 +464,7 @@ class KPFCNN(nn.Module):
 
         for decoder in self.decoders:
             level = len(skips) - 2
-            up = feats[pyramid.upsampling[level][:, 0]]                        # (N_l, C_{l+1})
+            up = feats.index_select(0, pyramid.upsampling[level][:, 0])        # (N_l, C_{l+1})
             feats = decoder(torch.cat([up, skips[level]], dim=1))              # (N_l, C_l)
             skips.pop()
         pcd_feats_f = self.fine_head(feats)                                    # (N_f, Cf)
@@ -460,6 +476,33 @@ class KPFCNN(nn.Module):
 # --------------------------------------------------------------------------------------------
 
 _CDIST_BLOCK = 1 << 22  # distance-matrix entries per chunk (bounds memory, not results)
+
+
+def _nearest_superpoint(points_f: torch.Tensor, points_c: torch.Tensor,
+                        use_tree: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance (N_f,) float and index (N_f,) long of every fine point's nearest superpoint.
+
+    On CPU a KD-tree over the superpoints (O(N_f log N_c)) is ~4x cheaper than the dense
+    (N_f, N_c) distance matrix; on an accelerator the chunked dense matrix is the fast path
+    (``use_tree=None`` picks by device). Both give the same nearest superpoint (up to exact
+    distance ties) and distances equal up to float32 rounding.
+    """
+    if use_tree is None:
+        use_tree = points_f.device.type == "cpu"
+    if use_tree:
+        dist, owner = cKDTree(points_c.detach().double().numpy()).query(
+            points_f.detach().double().numpy(), k=1, workers=torch.get_num_threads())
+        return (torch.from_numpy(np.asarray(dist, dtype=np.float32)).to(points_f.dtype),
+                torch.from_numpy(np.asarray(owner, dtype=np.int64)))
+    chunk = max(1, _CDIST_BLOCK // points_c.shape[0])
+    nearest_dist, nearest = [], []
+    for start in range(0, points_f.shape[0], chunk):
+        d, i = torch.cdist(points_f[start:start + chunk], points_c).min(dim=1)
+        nearest_dist.append(d)
+        nearest.append(i)
+    if not nearest:
+        return points_f.new_zeros(0), torch.zeros(0, dtype=torch.long, device=points_f.device)
+    return torch.cat(nearest_dist), torch.cat(nearest)
 
 
 def superpoint_patches(points_f: torch.Tensor, points_c: torch.Tensor, max_points: int,
@@ -488,14 +531,7 @@ def superpoint_patches(points_f: torch.Tensor, points_c: torch.Tensor, max_point
         raise ValueError(f"max_points must be >= 1, got {max_points}")
     num_f, num_c = points_f.shape[0], points_c.shape[0]
     device = points_f.device
-    chunk = max(1, _CDIST_BLOCK // num_c)
-    nearest_dist, nearest = [], []
-    for start in range(0, num_f, chunk):
-        d, i = torch.cdist(points_f[start:start + chunk], points_c).min(dim=1)
-        nearest_dist.append(d)
-        nearest.append(i)
-    dist = torch.cat(nearest_dist) if nearest_dist else points_f.new_zeros(0)
-    owner = torch.cat(nearest) if nearest else torch.zeros(0, dtype=torch.long, device=device)
+    dist, owner = _nearest_superpoint(points_f, points_c)                     # (N_f,), (N_f,)
 
     # Sort by (owner, distance): stable sort on distance, then stable sort on owner.
     order = torch.sort(dist, stable=True).indices
