@@ -22,6 +22,9 @@ from collections import Counter, deque
 from typing import Any
 
 
+DROP_REASONS = ("out_of_order", "unmatched")
+
+
 class ApproximateSync:
     """One deque per stream; ``add`` returns the newest complete set within ``slop`` or None.
 
@@ -100,9 +103,11 @@ class ApproximateSync:
         return sum(len(q) for q in self._queues.values())
 
     def drop_counts(self) -> dict[str, int]:
-        """{'<stream>.<reason>': count} for the diagnostics."""
+        """{'<stream>.<reason>': count} for the diagnostics, zeros included, so a monitor sees
+        every counter from the first report on."""
         with self._lock:
-            return {f"{s}.{r}": n for (s, r), n in sorted(self.dropped.items())}
+            return {f"{s}.{r}": self.dropped[(s, r)]
+                    for s in self.streams for r in DROP_REASONS}
 
 
 class LatestSlot:

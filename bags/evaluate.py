@@ -54,6 +54,7 @@ NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
 DISCOVERY_SETTLE_S = 1.0         # after the node subscribes: let discovery finish both ways
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
 RMSE_DEPTH_RANGE = (0.1, 6.0)     # map mode: the GT-frustum crop the RMSE is taken over (m)
+TRAJECTORY_MARGIN_M = 1.0         # trajectory plot: view = ground-truth extent + this margin
 
 
 @dataclass
@@ -570,7 +571,24 @@ def _top_view_axes(records: list[FrameRecord]) -> tuple[np.ndarray, list[str]]:
     return Vt[:2].T, ["trajectory axis 1 (m)", "trajectory axis 2 (m)"]
 
 
-TRAJECTORY_MARGIN_M = 1.0     # trajectory plot: view = ground-truth extent + this margin
+def trajectory_view(gt: np.ndarray, est: np.ndarray):
+    """The top view's box and where to draw each estimate: (lo (2,), hi (2,), shown (N,2),
+    outside (N,) bool). The box follows the ground truth (plus a margin), so one estimate
+    tens of metres off does not shrink the true path to a dot; an estimate outside it is
+    drawn where the segment ground truth -> estimate leaves the box (direction kept).
+    ``est`` rows of NaN (no pose) stay NaN."""
+    centre = (gt.min(0) + gt.max(0)) / 2
+    half = float(np.max(gt.max(0) - gt.min(0))) / 2 + TRAJECTORY_MARGIN_M
+    lo, hi = centre - half, centre + half
+    with np.errstate(invalid="ignore"):
+        outside = np.any((est < lo) | (est > hi), axis=1)
+    shown = est.copy()
+    for i in np.flatnonzero(outside):
+        d = est[i] - gt[i]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(d > 0, (hi - gt[i]) / d, np.where(d < 0, (lo - gt[i]) / d, np.inf))
+        shown[i] = gt[i] + min(float(t.min()), 1.0) * d
+    return lo, hi, shown, outside
 
 
 def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[Path, Path]:
@@ -583,14 +601,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     ok = np.array([r.success for r in records])
     has = np.array([r.status == "registered" for r in records])
 
-    # The view follows the ground truth (plus a margin): one estimate tens of metres off
-    # must not shrink the true path to a dot. Estimates outside are drawn on the border.
-    centre = (gt.min(0) + gt.max(0)) / 2
-    half = max(float(np.max(gt.max(0) - gt.min(0))) / 2 + TRAJECTORY_MARGIN_M,
-               TRAJECTORY_MARGIN_M)
-    lo, hi = centre - half, centre + half
-    outside = has & np.any((est < lo) | (est > hi), axis=1)
-    shown = np.where(has[:, None], np.clip(est, lo, hi), np.nan)
+    lo, hi, shown, outside = trajectory_view(gt, np.where(has[:, None], est, np.nan))
 
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(gt[:, 0], gt[:, 1], "-", color="0.3", lw=1.5, label="ground truth")
@@ -684,8 +695,9 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                                         node_args=node_args, domain_id=domain_id,
                                         progress=progress)
     else:
-        records, extras = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
-                                      node_args=node_args), {}
+        records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
+                                   node_args=node_args)
+        extras = {}
     if not records:
         raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)

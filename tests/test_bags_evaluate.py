@@ -148,3 +148,17 @@ def test_offline_gate_is_the_nodes():
     assert gate.rejection(10 * s, _Result(20, 0.5, 9.0), "f") == ""  # older than jump_timeout
     assert gate.rejection(10 * s + 1, _Result(20, 0.5, -5.0), "g") == ""  # other cloud frame
     assert gate.rejection(10 * s + 2, _Result(20, 0.5, 0.0), "g").startswith("implausible")
+
+
+def test_trajectory_view_keeps_the_path_visible():
+    gt = np.array([[0.0, 0.0], [0.5, 0.0], [1.0, 0.2]])
+    est = np.array([[0.1, 0.1], [40.5, 80.0], [np.nan, np.nan]])
+    lo, hi, shown, outside = evaluate.trajectory_view(gt, est)
+    np.testing.assert_allclose(lo, [0.5 - 1.5, 0.1 - 1.5])        # GT extent 1 m + 1 m margin
+    np.testing.assert_allclose(hi, [0.5 + 1.5, 0.1 + 1.5])
+    assert outside.tolist() == [False, True, False]
+    np.testing.assert_allclose(shown[0], est[0])                    # inside: where it is
+    assert shown[1][1] == pytest.approx(hi[1])                      # on the border it crosses
+    d_est, d_shown = est[1] - gt[1], shown[1] - gt[1]               # in the estimate's direction
+    assert abs(d_est[0] * d_shown[1] - d_est[1] * d_shown[0]) < 1e-9 and d_shown @ d_est > 0
+    assert np.isnan(shown[2]).all()

@@ -53,6 +53,17 @@ def test_prepare_reports_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--dataset", "7scenes", "--root", str(tmp_path), "--out", str(tmp_path / "o"),
               "--frames", "9:3"])
+    assert "frame range '9:3' is empty" in capsys.readouterr().err
+    # Bad settings are refused before the output folder is touched (no half-made --out).
+    raw = tmp_path / "raw" / "scene" / "seq-01"
+    raw.mkdir(parents=True)
+    for option, value, problem in (("--image-stride", "0", "image_stride must be an integer >= 1"),
+                                   ("--voxel-size", "-1", "voxel_size must be a finite number > 0"),
+                                   ("--min-overlap", "2", "min_overlap must lie in [0, 1]")):
+        assert main(["--dataset", "7scenes", "--root", str(tmp_path / "raw"), "--out",
+                     str(tmp_path / "o"), option, value, "--quiet"]) == 2
+        assert problem in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_voxel_downsample_centroids_in_voxel_order():

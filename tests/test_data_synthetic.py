@@ -137,6 +137,13 @@ def test_synth_deterministic_by_seed(tmp_path):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     color = "imgs/scene_01/00000-color.png"
     assert (tmp_path / "a" / color).read_bytes() != (tmp_path / "c" / color).read_bytes()
+    # A rerun with fewer frames leaves no frame of the longer run behind; frame 0 is the same.
+    assert synthetic.main(["--layout", "rgbdv2", "--seed", "7", "--frames", "1", "--quiet",
+                           "--out", str(tmp_path / "a")]) == 0
+    assert sorted(p.name for p in (tmp_path / "a" / "imgs" / "scene_01").iterdir()) == [
+        "00000-color.png", "00000-depth.png"]
+    assert (tmp_path / "a" / color).read_bytes() == (tmp_path / "b" / color).read_bytes()
+    assert len((tmp_path / "a" / "pc" / "01.pose").read_text().splitlines()) == 1
 
 
 def test_noise_model_matches_kinect_sigma():

@@ -320,9 +320,12 @@ def test_superpoint_patches_partition():
 # ---------------------------------------------------------------------------- devices
 
 def test_no_hard_coded_devices():
-    for name in ("image_backbone.py", "phase.py", "point_backbone.py", "positional.py"):
-        text = (MODEL_DIR / name).read_text()
-        assert ".cuda(" not in text and "device=\"cuda\"" not in text, name
+    files = sorted(MODEL_DIR.glob("*.py")) + [MODEL_DIR.parent / n for n in
+                                              ("registrar.py", "pnp.py", "checkpoint.py")]
+    assert len(files) >= 12
+    for path in files:
+        text = path.read_text()
+        assert ".cuda(" not in text and "device=\"cuda\"" not in text, path.name
 
 
 @pytest.mark.parametrize("device", DEVICES)

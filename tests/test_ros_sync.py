@@ -21,7 +21,8 @@ def test_pairs_within_slop_and_prefers_newest():
     m = s.add("cloud", 70 * MS, "c0")
     assert m == {"image": (66 * MS, "i2"), "cloud": (70 * MS, "c0")}
     # the two older images were superseded
-    assert s.drop_counts() == {"image.unmatched": 2}
+    assert s.drop_counts() == {"image.out_of_order": 0, "image.unmatched": 2,
+                               "cloud.out_of_order": 0, "cloud.unmatched": 0}
 
 
 def test_nothing_outside_slop_and_bounded_queues():

@@ -464,7 +464,7 @@ class KPFCNN(nn.Module):
 
         for decoder in self.decoders:
             level = len(skips) - 2
-            up = feats.index_select(0, pyramid.upsampling[level][:, 0])        # (N_l, C_{l+1})
+            up = gather_rows(feats, pyramid.upsampling[level][:, 0])           # (N_l, C_{l+1})
             feats = decoder(torch.cat([up, skips[level]], dim=1))              # (N_l, C_l)
             skips.pop()
         pcd_feats_f = self.fine_head(feats)                                    # (N_f, Cf)
