@@ -150,7 +150,17 @@ def node_parameters(node_args: list[str] | None) -> dict:
             name, value = args[i + 1].split(":=", 1)
             if name not in params:
                 raise ValueError(f"--node-arg: register_node has no parameter '{name}'")
-            params[name] = yaml.safe_load(value)
+            value, (default, _, spec, _) = yaml.safe_load(value), PARAMETERS[name]
+            if isinstance(default, bool) != isinstance(value, bool) or not isinstance(
+                    value, (type(default), int) if isinstance(default, float) else type(default)):
+                raise ValueError(f"--node-arg: {name} must be of type {type(default).__name__}, "
+                                 f"got {value!r}")
+            if isinstance(spec, tuple) and isinstance(spec[0], str) and value not in spec:
+                raise ValueError(f"--node-arg: {name} must be one of {spec}, got {value!r}")
+            if (isinstance(spec, tuple) and not isinstance(spec[0], str)
+                    and not spec[0] <= value <= spec[1]):
+                raise ValueError(f"--node-arg: {name}={value!r} is outside [{spec[0]}, {spec[1]}]")
+            params[name] = value
     return params
 
 

@@ -1,8 +1,8 @@
 """Helpers for the a2si_ros tests: ROS environment per test, the node as a subprocess, an
 in-process rclpy client, and a test scene (real 7-Scenes frames when present, else synthetic).
 
-Every test that touches DDS gets a fresh ROS_DOMAIN_ID (10-39, or A2SI_TEST_DOMAINS), discovery limited to
-localhost, the project's Fast DDS profile and ROS_LOG_DIR in its tmp folder.
+Every test that touches DDS gets a fresh ROS_DOMAIN_ID (10-39, or A2SI_TEST_DOMAINS), discovery
+limited to localhost, the project's Fast DDS profile and ROS_LOG_DIR in its tmp folder.
 """
 from __future__ import annotations
 

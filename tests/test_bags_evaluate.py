@@ -139,6 +139,13 @@ def test_offline_gate_is_the_nodes():
     assert params["max_rotation_jump"] == 45.0                     # untouched default
     with pytest.raises(ValueError, match="no parameter 'min_inlier'"):
         evaluate.node_parameters(["-p", "min_inlier:=3"])
+    with pytest.raises(ValueError, match=r"min_inliers=-5 is outside \[0, 1000000\]"):
+        evaluate.node_parameters(["-p", "min_inliers:=-5"])
+    with pytest.raises(ValueError, match="min_inliers must be of type int"):
+        evaluate.node_parameters(["-p", "min_inliers:=many"])
+    with pytest.raises(ValueError, match="mode must be one of"):
+        evaluate.node_parameters(["-p", "mode:=both"])
+    assert evaluate.node_parameters(["-p", "max_rotation_jump:=10"])["max_rotation_jump"] == 10
     gate, s = evaluate.AcceptanceGate(params), 10**9
     assert gate.rejection(0, _Result(9, 0.5, 0.0), "f") == "9 inliers < min_inliers 10"
     assert gate.rejection(s, _Result(20, 0.5, 0.0), "f") == ""     # first accepted pose

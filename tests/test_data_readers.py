@@ -1,5 +1,7 @@
 """Raw readers: the real 7-Scenes / RGB-D Scenes v2 samples in ../shared/data, and small fake
 layouts with malformed pose / intrinsics files."""
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -102,6 +104,16 @@ def _fake_7scenes(root, pose=GOOD_POSE, intrinsics=GOOD_K):
 
 def _read_7scenes(root):
     return [f for s in open_reader("7scenes", root).sequences() for f in s.frames]
+
+
+@pytest.mark.parametrize("remove, named", [
+    ("frame-000000.pose.txt", "lacks frame-000000.pose.txt"),
+    ("frame-000000.color.png", "lacks frame-000000.color.png|jpg")])
+def test_7scenes_missing_file_is_named(tmp_path, remove, named):
+    seq = _fake_7scenes(tmp_path)
+    (seq / remove).unlink()
+    with pytest.raises(ValueError, match=re.escape(named)):
+        _read_7scenes(tmp_path)
 
 
 def test_7scenes_fake_layout_reads(tmp_path):

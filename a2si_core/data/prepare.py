@@ -128,8 +128,6 @@ class Preparer:
         self.memory: dict[str, np.ndarray] = {}
         self.stats = {"fragments_built": 0, "fragments_reused": 0, "sequences_computed": 0,
                       "sequences_reused": 0, "pairs": 0}
-        if self.out is not None:
-            self._check_out_settings()
 
     def _check_out_settings(self) -> None:
         path = self.out / "fragments" / "settings.json"
@@ -218,6 +216,8 @@ class Preparer:
         if not sequences:
             raise ValueError(f"no {reader.dataset} sequences under '{reader.root}' for split "
                              f"'{reader.split}' (check the layout, --scenes and --frames)")
+        if self.out is not None:        # only now: a bad root leaves no output folder behind
+            self._check_out_settings()
         total = sum(len(seq.frames) // self.settings.fragment_frames for seq in sequences)
         pairs = []
         with tqdm(total=total, desc=f"{reader.dataset} fragments", unit="frag",

@@ -308,8 +308,10 @@ class SevenScenesReader(Reader):
                     color = next((seq_dir / f"{stem}.color.{ext}" for ext in ("png", "jpg")
                                   if (seq_dir / f"{stem}.color.{ext}").is_file()), None)
                     pose = seq_dir / f"{stem}.pose.txt"
-                    if color is None or not pose.is_file():
-                        raise ValueError(f"frame {depth_path} lacks its colour image or pose file")
+                    missing = ([f"{stem}.color.png|jpg"] if color is None else []) + (
+                        [pose.name] if not pose.is_file() else [])
+                    if missing:
+                        raise ValueError(f"frame {depth_path} lacks {' and '.join(missing)}")
                     frames.append(Frame(scene, seq_name, index, color, depth_path,
                                         self.read_pose(pose), K.copy(), SEVEN_SCENES_DEPTH_SCALE,
                                         (SEVEN_SCENES_INVALID_DEPTH,)))

@@ -503,7 +503,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         res = make_scene(args.out, args.layout, args.seed, args.frames, args.scene,
-                         args.sequence, args.split, noise=not args.no_noise, progress=not args.quiet)
+                         args.sequence, args.split, noise=not args.no_noise,
+                         progress=not args.quiet)
     except ValueError as exc:
         print(f"a2si-synth: error: {exc}", file=sys.stderr)
         return 2
