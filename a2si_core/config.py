@@ -229,3 +229,50 @@ def make_config(preset: str = "live", variant: str = "M8") -> ModelConfig:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset '{preset}', expected one of {sorted(PRESETS)}")
     return apply_variant(PRESETS[preset](), variant)
+
+
+def _parse_value(text: str, current: Any):
+    if isinstance(current, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"expected true/false, got '{text}'")
+        return text.lower() in ("true", "1")
+    if isinstance(current, tuple):
+        if current and isinstance(current[0], tuple):
+            return tuple(tuple(int(x) for x in grp.split("x")) for grp in text.split(","))
+        cast = type(current[0]) if current else float
+        return tuple(cast(x) for x in text.split(","))
+    if isinstance(current, int):
+        return int(text)
+    if isinstance(current, float):
+        return float(text)
+    return text
+
+
+def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
+    """A copy of ``cfg`` with ``--set KEY=VALUE`` overrides applied, e.g. ``image_size=96,128``,
+    ``point.max_points=2000``, ``interaction.image_levels=12x16,6x8``.
+
+    Values take the type of the field they replace; unknown keys are a ValueError naming them.
+    """
+    data = cfg.to_dict()
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override '{item}' is not key=value")
+        key, text = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = data
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"override '{item}': unknown config section '{p}'")
+            node = node[p]
+        leaf = parts[-1]
+        if leaf not in node or isinstance(node[leaf], dict):
+            raise ValueError(f"override '{item}': unknown config key '{key}'")
+        current = node[leaf]
+        if isinstance(current, list):
+            current = tuple(tuple(c) if isinstance(c, list) else c for c in current)
+        try:
+            node[leaf] = _parse_value(text.strip(), current)
+        except ValueError as exc:
+            raise ValueError(f"override '{item}': {exc}") from exc
+    return ModelConfig.from_dict(data)

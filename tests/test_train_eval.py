@@ -7,11 +7,10 @@ import torch
 
 from _train import TINY_OVERRIDES
 from a2si_core.checkpoint import save_checkpoint
-from a2si_core.config import make_config
+from a2si_core.config import apply_overrides, make_config
 from a2si_core.data.synthetic import make_scene
 from a2si_core.model.a2si import A2SI
 from a2si_core.train.evaluate import main as eval_main
-from a2si_core.train.train import apply_overrides
 
 
 @pytest.fixture(scope="module")
@@ -58,3 +57,25 @@ def test_eval_rejects_wrong_variant_and_missing_checkpoint(synth_root, tmp_path,
     assert "is variant M1" in capsys.readouterr().err
     assert eval_main(common + ["--checkpoint", str(tmp_path / "none.pt")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_eval_inference_overrides_reach_the_registrar_and_weights_stay_fixed(synth_root, tmp_path,
+                                                                           capsys):
+    torch.set_num_threads(1)
+    cfg = apply_overrides(make_config("live", "M8"), TINY_OVERRIDES)
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", A2SI(cfg), cfg)
+    out_json = tmp_path / "eval.json"
+    common = ["--dataset", "synthetic", "--root", str(synth_root), "--fragment-frames", "6",
+              "--image-stride", "6", "--checkpoint", str(ckpt), "--max-pairs", "1",
+              "--cache-dir", str(tmp_path / "cache"), "--quiet", "--json", str(out_json)]
+    assert eval_main(common + ["--set", "pnp.iterations=777",
+                               "--set", "matching.coarse_topk=2"]) == 0
+    res = json.loads(out_json.read_text())
+    assert res["config"]["pnp"]["iterations"] == 777
+    assert res["config"]["matching"]["coarse_topk"] == 2
+    assert res["overrides"] == ["pnp.iterations=777", "matching.coarse_topk=2"]
+    capsys.readouterr()
+    assert eval_main(common + ["--set", "point.max_points=10"]) == 2
+    assert "point.max_points=10" in capsys.readouterr().err
+    assert eval_main(common + ["--set", "pnp.nope=1"]) == 2
+    assert "unknown config key" in capsys.readouterr().err

@@ -8,9 +8,9 @@ import torch
 
 from _train import TINY_OVERRIDES, synthetic_pairs
 from a2si_core.checkpoint import load_checkpoint
-from a2si_core.config import make_config
+from a2si_core.config import apply_overrides, make_config
 from a2si_core.geometry import transform_points
-from a2si_core.train.train import (AugmentConfig, TrainConfig, Trainer, apply_overrides,
+from a2si_core.train.train import (AugmentConfig, TrainConfig, Trainer,
                                    augment_pair, main as train_main)
 
 

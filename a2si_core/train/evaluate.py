@@ -29,7 +29,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from a2si_core.config import ModelConfig, make_config
+from a2si_core.checkpoint import INFERENCE_SECTIONS
+from a2si_core.config import ModelConfig, apply_overrides, make_config
 from a2si_core.geometry import project, transform_points
 from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
                                evaluate_pair, format_table1)
@@ -216,6 +217,15 @@ def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
                       Path(cache_dir) if cache_dir else None, progress, fragment_frames)
 
 
+def with_inference_overrides(reg: Registrar, overrides: list[str]) -> Registrar:
+    """The same weights with other matching / PnP settings (the weights' sections are fixed)."""
+    shaping = [o for o in overrides if not o.strip().startswith(INFERENCE_SECTIONS)]
+    if shaping:
+        raise ValueError(f"--set may change only {' '.join(s + '*' for s in INFERENCE_SECTIONS)} "
+                         f"settings at evaluation, not: {', '.join(shaping)}")
+    return Registrar(reg.model, apply_overrides(reg.cfg, overrides), reg.device, reg.metadata)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="a2si-eval", description=(
         "Evaluate a checkpoint (default: the shipped one) on a dataset: IR, FMR, RR, PIR, RRE, "
@@ -245,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--cache-dir", default=None, help="where raw roots are prepared (reused)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="inference setting override (matching.* or pnp.*), e.g. "
+                         "pnp.iterations=50000; repeatable")
     ap.add_argument("--model-name", default=None, help="row label of the table")
     ap.add_argument("--quiet", action="store_true")
     return ap
@@ -271,6 +284,8 @@ def main(argv=None) -> int:
             source = str(path)
             if args.variant and reg.cfg.variant != args.variant:
                 raise ValueError(f"{path} is variant {reg.cfg.variant}, not {args.variant}")
+        if args.overrides:
+            reg = with_inference_overrides(reg, args.overrides)
         data = open_eval_dataset(args.dataset, args.root, args.split, args.frames,
                                  args.image_stride, args.cache_dir, not args.quiet,
                                  args.fragment_frames)
@@ -290,7 +305,7 @@ def main(argv=None) -> int:
                            "frames": args.frames, "image_stride": args.image_stride,
                            "fragment_frames": args.fragment_frames,
                            "max_pairs": args.max_pairs},
-               "config": reg.cfg.to_dict()}
+               "overrides": args.overrides, "config": reg.cfg.to_dict()}
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(_json_safe(payload), indent=1))
