@@ -26,14 +26,12 @@ from typing import Any
 import torch
 
 import a2si_core
-from a2si_core.config import ModelConfig
+from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
 
 log = logging.getLogger(__name__)
 
 FORMAT = "a2si-checkpoint"
 FORMAT_VERSION = 1
-# Config sections that do not change the weights: they may be overridden at load time.
-INFERENCE_SECTIONS = ("matching.", "pnp.")
 
 
 @dataclass

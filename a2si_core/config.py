@@ -276,3 +276,17 @@ def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
         except ValueError as exc:
             raise ValueError(f"override '{item}': {exc}") from exc
     return ModelConfig.from_dict(data)
+
+
+# Config sections that do not change the weights: they may be overridden at load time.
+INFERENCE_SECTIONS = ("matching.", "pnp.")
+
+
+def apply_inference_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
+    """``apply_overrides`` restricted to the matching and PnP settings, which a trained model's
+    weights do not depend on; any other key is a ValueError naming it."""
+    shaping = [o for o in overrides if not o.strip().startswith(INFERENCE_SECTIONS)]
+    if shaping:
+        raise ValueError(f"only {' and '.join(s + '*' for s in INFERENCE_SECTIONS)} settings may "
+                         f"change for trained weights, not: {', '.join(shaping)}")
+    return apply_overrides(cfg, overrides)

@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from a2si_core.checkpoint import INFERENCE_SECTIONS, load_model
-from a2si_core.config import ModelConfig
+from a2si_core.checkpoint import load_model
+from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
 from a2si_core.model.a2si import A2SI, ModelInputs, prepare_image, validate_pair
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pnp import solve_pnp

@@ -142,3 +142,22 @@ def test_export_strips_training_state(pairs, tmp_path, capsys):
     for k, v in tr.model.state_dict().items():
         if v.is_floating_point():
             assert torch.allclose(ckpt.state_dict[k], v, atol=1e-2, rtol=1e-2), k
+
+
+def test_export_sets_deployed_inference_defaults_only(tmp_path, capsys):
+    from a2si_core.checkpoint import save_checkpoint
+    from a2si_core.model.a2si import A2SI
+    cfg = apply_overrides(make_config("live", "M8"), TINY_OVERRIDES)
+    src = save_checkpoint(tmp_path / "src.pt", A2SI(cfg), cfg)
+    dst = tmp_path / "deploy.pt"
+    assert train_main(["--export", str(src), "--out", str(dst),
+                       "--set", "matching.fine_topk=5", "--set", "pnp.iterations=123"]) == 0
+    ckpt = load_checkpoint(dst)
+    assert ckpt.config.matching.fine_topk == 5 and ckpt.config.pnp.iterations == 123
+    assert ckpt.config.point.max_points == cfg.point.max_points
+    assert ckpt.metadata["inference_overrides"] == ["matching.fine_topk=5", "pnp.iterations=123"]
+    capsys.readouterr()
+    assert train_main(["--export", str(src), "--out", str(tmp_path / "bad.pt"),
+                       "--set", "point.max_points=10"]) != 0
+    assert "point.max_points=10" in capsys.readouterr().err
+    assert not (tmp_path / "bad.pt").exists()

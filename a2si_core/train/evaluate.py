@@ -29,8 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from a2si_core.checkpoint import INFERENCE_SECTIONS
-from a2si_core.config import ModelConfig, apply_overrides, make_config
+from a2si_core.config import ModelConfig, apply_inference_overrides, make_config
 from a2si_core.geometry import project, transform_points
 from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
                                evaluate_pair, format_table1)
@@ -217,15 +216,6 @@ def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
                       Path(cache_dir) if cache_dir else None, progress, fragment_frames)
 
 
-def with_inference_overrides(reg: Registrar, overrides: list[str]) -> Registrar:
-    """The same weights with other matching / PnP settings (the weights' sections are fixed)."""
-    shaping = [o for o in overrides if not o.strip().startswith(INFERENCE_SECTIONS)]
-    if shaping:
-        raise ValueError(f"--set may change only {' '.join(s + '*' for s in INFERENCE_SECTIONS)} "
-                         f"settings at evaluation, not: {', '.join(shaping)}")
-    return Registrar(reg.model, apply_overrides(reg.cfg, overrides), reg.device, reg.metadata)
-
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="a2si-eval", description=(
         "Evaluate a checkpoint (default: the shipped one) on a dataset: IR, FMR, RR, PIR, RRE, "
@@ -285,7 +275,8 @@ def main(argv=None) -> int:
             if args.variant and reg.cfg.variant != args.variant:
                 raise ValueError(f"{path} is variant {reg.cfg.variant}, not {args.variant}")
         if args.overrides:
-            reg = with_inference_overrides(reg, args.overrides)
+            reg = Registrar(reg.model, apply_inference_overrides(reg.cfg, args.overrides),
+                            reg.device, reg.metadata)
         data = open_eval_dataset(args.dataset, args.root, args.split, args.frames,
                                  args.image_stride, args.cache_dir, not args.quiet,
                                  args.fragment_frames)

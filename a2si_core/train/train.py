@@ -49,7 +49,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
-from a2si_core.config import ModelConfig, apply_overrides, make_config
+from a2si_core.config import ModelConfig, apply_inference_overrides, apply_overrides, make_config
 from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patch_overlaps)
 from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
 from a2si_core.model.a2si import A2SI, ModelOutputs, prepare_inputs
@@ -703,9 +703,11 @@ class Trainer:
 # --------------------------------------------------------------------------------------------
 
 def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
-                      metadata: dict | None = None) -> Path:
-    """A training checkpoint -> a deployable one (weights + config + data/metrics metadata)."""
+                      metadata: dict | None = None, overrides: list[str] = ()) -> Path:
+    """A training checkpoint -> a deployable one (weights + config + data/metrics metadata);
+    ``overrides`` may change its matching and PnP settings (the deployed defaults)."""
     ckpt = load_checkpoint(src)
+    cfg = apply_inference_overrides(ckpt.config, list(overrides))
     model = A2SI(ckpt.config)
     model.load_state_dict(ckpt.state_dict)
     meta = {k: v for k, v in ckpt.metadata.items()
@@ -716,8 +718,10 @@ def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
                             "train_seconds": st.get("train_seconds"),
                             "world_size": st.get("world_size")}
     meta["source"] = str(src)
+    if overrides:
+        meta["inference_overrides"] = list(overrides)
     meta.update(metadata or {})
-    return save_checkpoint(dst, model, ckpt.config, meta, half=half)
+    return save_checkpoint(dst, model, cfg, meta, half=half)
 
 
 # --------------------------------------------------------------------------------------------
@@ -734,7 +738,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", default=d.preset, choices=["paper", "live"])
     ap.add_argument("--variant", default=d.variant, choices=[f"M{i}" for i in range(1, 9)])
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="model config override, e.g. point.max_points=4000 (repeatable)")
+                    help="model config override, e.g. point.max_points=4000 (repeatable); with "
+                         "--export: matching.* and pnp.* only, the deployed defaults")
     ap.add_argument("--data", action="append", default=[], metavar="SPEC",
                     help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)")
     ap.add_argument("--split", default=d.split, choices=["train", "val", "test", "all"])
@@ -803,7 +808,7 @@ def main(argv=None) -> int:
             if args.metrics_json:
                 extra["metrics"] = json.loads(Path(args.metrics_json).read_text())["mean"]
             path = export_checkpoint(args.export, args.out, half=not args.full_precision,
-                                     metadata=extra)
+                                     metadata=extra, overrides=args.overrides)
             print(f"exported {args.export} -> {path} ({path.stat().st_size / 1e6:.1f} MB)")
             return 0
         if not args.run_dir:
