@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from _train import TINY_OVERRIDES, synthetic_pairs
-from a2si_core.checkpoint import load_checkpoint
+from a2si_core.checkpoint import load_checkpoint, save_checkpoint
 from a2si_core.config import apply_overrides, make_config
 from a2si_core.geometry import transform_points
+from a2si_core.model.a2si import A2SI
 from a2si_core.train.train import (AugmentConfig, TrainConfig, Trainer,
                                    augment_pair, main as train_main)
 
@@ -145,8 +146,6 @@ def test_export_strips_training_state(pairs, tmp_path, capsys):
 
 
 def test_export_sets_deployed_inference_defaults_only(tmp_path, capsys):
-    from a2si_core.checkpoint import save_checkpoint
-    from a2si_core.model.a2si import A2SI
     cfg = apply_overrides(make_config("live", "M8"), TINY_OVERRIDES)
     src = save_checkpoint(tmp_path / "src.pt", A2SI(cfg), cfg)
     dst = tmp_path / "deploy.pt"
