@@ -72,13 +72,17 @@ class Harness:
                                    else numpy_to_cloud(scene.points, WORLD, stamp))
         return stamp_to_ns(stamp)
 
-    def diag_with(self, key, value):
-        with self.c.lock:
-            for _, arr in self.diags:
-                vals = diag_values(arr)
-                if vals.get(key) == value:
-                    return vals
-        return None
+    def diag_with(self, key, value, timeout: float = 0.0):
+        """The first diagnostic whose ``key`` is ``value``, waiting up to ``timeout`` for it:
+        a pose and its outcome diagnostic are separate messages and may arrive in any order."""
+        def find():
+            with self.c.lock:
+                for _, arr in self.diags:
+                    vals = diag_values(arr)
+                    if vals.get(key) == value:
+                        return vals
+            return None
+        return wait_for(find, timeout) if timeout else find()
 
     def diag_matching(self, text, since):
         with self.c.lock:
@@ -204,7 +208,7 @@ def _map_with_prior(ros):
 def test_map_mode_with_prior_crops_and_answers(ros):
     scene, h, ns, kind, got = _map_with_prior(ros)
     _check_answer(kind, got, h, ns, WORLD)
-    reason = h.diag_with("image_stamp", str(ns))["reason"]
+    reason = h.diag_with("image_stamp", str(ns), timeout=10.0)["reason"]
     match = re.search(r"prior from topic, crop of (\d+) points", reason)
     assert match, f"the prior's frustum crop was not used: {reason}"
     assert 0 < int(match.group(1)) <= len(scene.points)
@@ -224,7 +228,7 @@ def test_map_mode_global_search_without_prior(ros):
     h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
     assert wait_for(lambda: [1 for _, a in h.diags if diag_values(a).get("map_points") != "0"], 15)
     ns, kind, got = h.process(scene, cloud_msg=False)
-    reason = h.diag_with("image_stamp", str(ns))["reason"]
+    reason = h.diag_with("image_stamp", str(ns), timeout=10.0)["reason"]
     match = re.search(r"global search.* of (\d+) (map )?crops", reason)
     assert match and 1 <= int(match.group(1)) <= 3, reason   # global_max_crops bounds the cost
     if kind == "pose":
