@@ -105,6 +105,12 @@ class PnPConfig:
     confidence: float = 0.99
     min_correspondences: int = 6              # fewer -> "not registered"
     min_inliers: int = 6                      # fewer PnP inliers -> "not registered"
+    # "cauchy": after RANSAC, robust least squares over ALL correspondences. Learned fine
+    # matches scatter several pixels around the truth; RANSAC's inlier set at a tight threshold
+    # then picks a biased pose, which a robust fit over every match averages out (Cauchy's
+    # influence fades for gross outliers, which would still pull a Huber fit).
+    refine: Literal["none", "cauchy"] = "none"
+    refine_scale: float = 8.0                 # pixels: the Cauchy loss's scale (~ match scatter)
 
 
 @dataclass
@@ -189,7 +195,7 @@ def _live() -> ModelConfig:
         interaction=InteractionConfig(d_model=128, num_heads=4, ffn_dim=256,
                                       image_levels=((12, 16), (6, 8))),
         matching=MatchingConfig(fine_pixel_stride=1),
-        pnp=PnPConfig(iterations=5000, reprojection_error=4.0),
+        pnp=PnPConfig(iterations=1000, reprojection_error=4.0, refine="cauchy"),
     )
 
 

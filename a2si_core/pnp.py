@@ -4,8 +4,10 @@ Defaults are the baseline's: ``cv2.solvePnPRansac`` with ``SOLVEPNP_P3P`` minima
 50,000 iterations, 8 px reprojection threshold, confidence 0.99, all correspondences.
 ``method="usac_magsac"`` runs OpenCV's USAC framework with MAGSAC++ scoring instead (same
 threshold and confidence), which is less sensitive to the threshold and stops earlier on
-clean data. Too few correspondences or inliers is a normal outcome (``registered=False`` with a
-reason), never an exception.
+clean data. ``refine="cauchy"`` then re-fits the pose to all correspondences with a Cauchy
+loss (scipy's least squares); the inlier mask is recomputed at the refined pose. Too few
+correspondences or inliers is a normal outcome (``registered=False`` with a reason), never an
+exception.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
 
 from a2si_core.config import PnPConfig
 from a2si_core.geometry import is_rigid, make_transform
@@ -70,6 +73,11 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
         return PnPResult(False, np.eye(4), no_inliers, "PnP-RANSAC found no consistent pose")
     inliers = no_inliers.copy()
     inliers[inlier_idx.reshape(-1)] = True
+    if cfg.refine == "cauchy":
+        rvec, tvec = refine_pose_robust(pixels, points, K, rvec, tvec, cfg.refine_scale)
+        inliers = reprojection_errors(pixels, points, K, rvec, tvec) < cfg.reprojection_error
+    elif cfg.refine != "none":
+        raise ValueError(f"unknown PnP refinement '{cfg.refine}', expected 'none' or 'cauchy'")
     T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
     if not is_rigid(T):
         return PnPResult(False, np.eye(4), inliers, "PnP returned a non-rigid transform")
@@ -77,3 +85,34 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
         return PnPResult(False, np.eye(4), inliers,
                          f"too few PnP inliers: {int(inliers.sum())} < {cfg.min_inliers}")
     return PnPResult(True, T, inliers, "")
+
+
+def reprojection_errors(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, rvec: np.ndarray,
+                        tvec: np.ndarray) -> np.ndarray:
+    """(M,) pixel distance between ``pixels`` and ``points`` projected with the pose; inf
+    behind the camera."""
+    cam = points @ cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3))[0].T + np.ravel(tvec)
+    err = np.full(len(points), np.inf)
+    front = cam[:, 2] > 1e-9
+    uv = cam[front, :2] / cam[front, 2:] * np.diag(K)[:2] + K[:2, 2]
+    err[front] = np.linalg.norm(uv - pixels[front], axis=1)
+    return err
+
+
+def refine_pose_robust(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, rvec: np.ndarray,
+                      tvec: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pose (rvec (3,), tvec (3,)) minimising the Cauchy-robust reprojection error of all
+    correspondences, started at (rvec, tvec); ``scale`` in pixels."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+
+    def residuals(x):
+        R = cv2.Rodrigues(x[:3])[0]
+        cam = points @ R.T + x[3:]
+        z = np.maximum(cam[:, 2], 1e-6)      # points behind the camera: a large residual
+        return np.concatenate([fx * cam[:, 0] / z + cx - pixels[:, 0],
+                               fy * cam[:, 1] / z + cy - pixels[:, 1]])
+
+    x0 = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(np.float64)
+    fit = least_squares(residuals, x0, loss="cauchy", f_scale=scale, method="trf",
+                        x_scale="jac", max_nfev=50)
+    return fit.x[:3].copy(), fit.x[3:].copy()

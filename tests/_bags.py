@@ -25,7 +25,7 @@ def tiny_pose(i: int) -> np.ndarray:
 
 def write_tiny_7scenes(root: Path, num_frames: int = 50, scene: str = "tinyroom",
                        seq: str = "seq-01") -> Path:
-    """``root/scene/seq/frame-XXXXXX.{color.png,depth.png,pose.txt}`` + camera-intrinsics.txt.
+    """``root/scene/seq/frame-XXXXXX.{color.png,depth.png,pose.txt}`` + the camera files.
 
     The wall z_world = 2 + 0.15 sin(4 x) cos(3 y) is ray-cast exactly enough for fusion tests
     (fixed-point iteration along each ray); its colour is a texture of the world coordinates.
@@ -33,6 +33,9 @@ def write_tiny_7scenes(root: Path, num_frames: int = 50, scene: str = "tinyroom"
     seq_dir = root / scene / seq
     seq_dir.mkdir(parents=True, exist_ok=True)
     np.savetxt(root / scene / "camera-intrinsics.txt", TINY_K)
+    # one camera renders colour and depth (no Kinect depth-to-colour registration)
+    np.savetxt(root / scene / "color-intrinsics.txt", TINY_K)
+    np.savetxt(root / scene / "depth-to-color.txt", np.eye(4))
     h, w = TINY_SIZE
     vs, us = np.mgrid[0:h, 0:w].astype(np.float64)
     rays = np.stack([(us - TINY_K[0, 2]) / TINY_K[0, 0], (vs - TINY_K[1, 2]) / TINY_K[1, 1],

@@ -218,18 +218,15 @@ class Scene:
 
 
 def _kitchen_frame(i: int):
-    import cv2
-    from a2si_core.geometry import backproject_depth, orthonormalize, transform_points
-    root = SHARED_DATA / "7scenes" / "redkitchen"
-    seq = root / "seq-01"
-    K = np.loadtxt(root / "camera-intrinsics.txt")
-    rgb = cv2.cvtColor(cv2.imread(str(seq / f"frame-{i:06d}.color.jpg")), cv2.COLOR_BGR2RGB)
-    depth = cv2.imread(str(seq / f"frame-{i:06d}.depth.png"), cv2.IMREAD_UNCHANGED)
-    depth = np.where(depth == 65535, 0, depth).astype(np.float32) / 1000.0
-    T_world_from_cam = np.loadtxt(seq / f"frame-{i:06d}.pose.txt")
-    T_world_from_cam[:3, :3] = orthonormalize(T_world_from_cam[:3, :3])
-    pts_cam, _ = backproject_depth(depth, K, stride=4)
-    return rgb, K, transform_points(T_world_from_cam, pts_cam).astype(np.float32), T_world_from_cam
+    """Frame i through the 7-Scenes reader (colour camera: registered depth, colour K/pose)."""
+    from a2si_core.data.readers import open_reader
+    from a2si_core.geometry import backproject_depth, transform_points
+    seq = next(open_reader("7scenes", SHARED_DATA / "7scenes" / "redkitchen",
+                           frames=[i]).sequences())
+    f = seq.frames[0]
+    pts_cam, _ = backproject_depth(f.load_depth(), f.K, stride=4)
+    return (f.load_color(), f.K, transform_points(f.T_world_from_cam, pts_cam).astype(np.float32),
+            f.T_world_from_cam)
 
 
 def make_scene(frames=(0,), max_points: int = 6000, seed: int = 0) -> Scene:

@@ -6,8 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from a2si_core.data.readers import (RGBDV2_DEPTH_SCALE, Frame, RGBDV2_K, open_reader,
-                                    parse_frame_range, quaternion_pose)
+from a2si_core.data.readers import (RGBDV2_DEPTH_SCALE, DepthCamera, Frame, RGBDV2_K,
+                                    SEVEN_SCENES_K, SEVEN_SCENES_T_COLOR_FROM_DEPTH, load_depth,
+                                    open_reader, parse_frame_range, quaternion_pose)
 from a2si_core.geometry import backproject_depth, invert_transform, is_rigid, project, transform_points
 
 
@@ -35,7 +36,8 @@ def test_7scenes_reads_and_frames_are_consistent(shared_data):
     assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
     assert depth.shape == (480, 640) and depth.dtype == np.float32
     assert 0.5 < np.median(depth[depth > 0]) < 4.0 and depth.max() < 10.0  # 65535 is invalid
-    np.testing.assert_allclose(f.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    np.testing.assert_allclose(f.K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])   # colour camera
+    np.testing.assert_allclose(f.depth_camera.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     assert is_rigid(f.T_world_from_cam, atol=1e-9)                          # re-orthonormalised
     for i in (0, 200, 448):
         assert _reprojection_residual(kitchen.frames[i], kitchen.frames[i + 1]) < 0.015
@@ -45,6 +47,49 @@ def test_7scenes_reads_and_frames_are_consistent(shared_data):
                      "T_world_from_cam": kitchen.frames[60].T_world_from_cam})
     with pytest.raises(AssertionError):
         assert _reprojection_residual(kitchen.frames[0], wrong) < 0.015
+
+
+def _edge_distance(depth, rgb):
+    """Mean distance (px, capped at 15) of depth discontinuities to the nearest colour edge."""
+    edges = cv2.Canny(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), 50, 150) > 0
+    dist = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 3)
+    jump = np.zeros(depth.shape, bool)
+    jump[:, 1:] = (np.abs(np.diff(depth, axis=1)) > 0.1) & (depth[:, 1:] > 0) & (depth[:, :-1] > 0)
+    return float(np.minimum(dist[jump], 15).mean())
+
+
+def test_7scenes_depth_is_registered_to_colour(shared_data):
+    """Depth discontinuities sit closer to the colour image's edges once registered (the raw
+    depth camera's are ~2 px further off on these frames)."""
+    seq = next(open_reader("7scenes", shared_data / "7scenes" / "redkitchen",
+                           frames=[0, 300, 500]).sequences())
+    raw, registered = [], []
+    for f in seq.frames:
+        rgb = f.load_color()
+        raw.append(_edge_distance(load_depth(f.depth_path, f.depth_scale, f.invalid_depth), rgb))
+        registered.append(_edge_distance(f.load_depth(), rgb))
+    assert np.mean(registered) < np.mean(raw) - 1.0, (raw, registered)
+
+
+def test_depth_camera_register_geometry():
+    """A depth pixel lands where its 3-D point projects in the colour camera; nearest wins."""
+    K_c = np.array([[525.0, 0, 320], [0, 525.0, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[0, 3] = -0.025                                    # colour camera 2.5 cm to the depth's +x
+    cam = DepthCamera(SEVEN_SCENES_K, T)
+    depth = np.zeros((480, 640), np.float32)
+    depth[240, 437] = 2.0                               # x = (437-320)*2/585 = 0.4 m
+    depth[100:110, 500:510] = 3.0
+    out = cam.register(depth, K_c)
+    u = round(525 * (0.4 - 0.025) / 2.0 + 320)
+    assert out[240, u] == pytest.approx(2.0) and np.count_nonzero(out == 2.0) == 1
+    assert out.shape == depth.shape and out.dtype == np.float32
+    # two surfaces on one colour pixel: the nearer is kept
+    two = np.zeros_like(depth)
+    two[240, 320], two[240, 321] = 1.0, 1.0 + 1e-3
+    assert np.count_nonzero(cam.register(two, SEVEN_SCENES_K @ np.diag([0.01, 0.01, 1]))) == 1
+    assert cam.register(two, SEVEN_SCENES_K @ np.diag([0.01, 0.01, 1])).max() == 1.0
+    assert DepthCamera(K_c, np.eye(4)).is_identity(K_c) and not cam.is_identity(K_c)
 
 
 def test_7scenes_splits_and_frame_ranges(shared_data):
@@ -119,8 +164,20 @@ def test_7scenes_missing_file_is_named(tmp_path, remove, named):
 def test_7scenes_fake_layout_reads(tmp_path):
     _fake_7scenes(tmp_path, pose="1.00001 0 0 0.5\n0 1 0 0\n\n0 0 1 0\n0 0 0 1\n")
     (f,) = _read_7scenes(tmp_path)
-    assert is_rigid(f.T_world_from_cam, atol=1e-12) and f.T_world_from_cam[0, 3] == 0.5
+    # the file's pose is the depth camera's; the frame's is the colour camera's
+    T_depth = np.array([[1, 0, 0, 0.5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    np.testing.assert_allclose(
+        f.T_world_from_cam, T_depth @ invert_transform(SEVEN_SCENES_T_COLOR_FROM_DEPTH), atol=1e-4)
+    assert is_rigid(f.T_world_from_cam, atol=1e-9)
+    np.testing.assert_array_equal(f.K, [[525, 0, 320], [0, 525, 240], [0, 0, 1]])
+    assert f.depth_camera is not None and f.load_depth().shape == (4, 4)
+    # one camera (what a2si-synth writes): no registration, the pose as written
+    (tmp_path / "kitchen" / "color-intrinsics.txt").write_text(GOOD_K)
+    (tmp_path / "kitchen" / "depth-to-color.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    (f,) = _read_7scenes(tmp_path)
+    assert f.depth_camera is None and f.T_world_from_cam[0, 3] == 0.5
     np.testing.assert_array_equal(f.K, [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
+    np.testing.assert_array_equal(f.load_depth(), np.ones((4, 4), np.float32))
 
 
 @pytest.mark.parametrize("pose, problem", [

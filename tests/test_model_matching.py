@@ -127,6 +127,27 @@ def test_pnp_recovers_pose_with_half_outliers(method):
     assert res.inliers[~bad].mean() > 0.95 and res.inliers[bad].mean() < 0.1
 
 
+def test_pnp_robust_refinement_averages_out_scattered_matches():
+    """Learned matches scatter pixels around the truth: RANSAC's pose at a tight threshold
+    drifts, the robust fit over all matches lands closer (mean over a few problems)."""
+    errs = {"none": [], "cauchy": []}
+    for seed in range(4):
+        rng = np.random.default_rng(100 + seed)
+        uv, pts, K, T, bad = _pnp_problem(0.6, n=600, seed=seed)
+        uv[~bad] += rng.normal(0, 5.0, ((~bad).sum(), 2))
+        for refine in errs:
+            cv2.setRNGSeed(seed)
+            res = solve_pnp(uv, pts, K, PnPConfig(iterations=1000, reprojection_error=4.0,
+                                                  refine=refine))
+            assert res.registered
+            errs[refine].append(translation_error(res.T_cam_from_cloud[:3, 3], T[:3, 3]))
+            if refine == "cauchy":   # the mask is recomputed at the refined pose
+                assert res.inliers[~bad].mean() > 0.2 and res.inliers[bad].mean() < 0.02
+    assert np.mean(errs["cauchy"]) < 0.7 * np.mean(errs["none"]), errs
+    with pytest.raises(ValueError, match="unknown PnP refinement"):
+        solve_pnp(uv, pts, K, PnPConfig(refine="huber"))
+
+
 def test_pnp_too_few_is_not_registered():
     uv, pts, K, _, _ = _pnp_problem(0.0, n=5)
     res = solve_pnp(uv, pts, K, PnPConfig())

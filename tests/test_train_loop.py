@@ -76,6 +76,26 @@ def test_checkpoint_round_trip_and_exact_resume(pairs, tmp_path):
                 train_data=pairs).run()
 
 
+def test_init_starts_from_another_runs_weights(pairs, tmp_path):
+    """--init: the weights of a finished run, a fresh optimiser and epoch 0."""
+    torch.set_num_threads(1)
+    first = Trainer(_resume_cfg(), tmp_path / "first", progress=False, train_data=pairs)
+    first.run()
+    tcfg = dataclasses.replace(_resume_cfg(), init=str(tmp_path / "first" / "last.pt"))
+    tuned = Trainer(tcfg, tmp_path / "tuned", progress=False, train_data=pairs)
+    for (k, a), b in zip(first.model.state_dict().items(), tuned.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    fresh = Trainer(_resume_cfg(), tmp_path / "fresh", progress=False, train_data=pairs)
+    assert not all(torch.equal(a, b) for a, b in zip(first.model.state_dict().values(),
+                                                      fresh.model.state_dict().values()))
+    tuned.run(stop_after=1)
+    assert [r["step"] for r in _records(tmp_path / "tuned")] == [1]
+    assert tuned.optimizer.param_groups[0]["lr"] == pytest.approx(tcfg.lr)
+    with pytest.raises(ValueError, match="different config"):   # another architecture
+        Trainer(dataclasses.replace(tcfg, variant="M1"), tmp_path / "m1", progress=False,
+                train_data=pairs)
+
+
 def test_tri_stage_schedule_drives_the_epochs(pairs, tmp_path):
     torch.set_num_threads(1)
     tcfg = TrainConfig(variant="M8", epochs=5, iters_per_epoch=1,

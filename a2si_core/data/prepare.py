@@ -10,10 +10,11 @@ cached with the settings that made it, so a second run with the same arguments d
     PREPARED/fragments/<scene>/<seq>/frag-SSSSSS-EEEEEE.ply  float32 xyz, fragment frame
     PREPARED/cache/<scene>/<seq>.json                     per-sequence pair cache
 
-``manifest.json``: {"format": "a2si-pairs/1", "dataset", "raw_root", "settings", "pairs": [...]}
+``manifest.json``: {"format": "a2si-pairs/2", "dataset", "raw_root", "settings", "pairs": [...]}
 with one entry per pair: scene, seq, split (train/val/test or null = no official split), name,
-image_index, color / depth (paths relative to raw_root), K (3x3), depth_scale, invalid_depth,
-cloud (path relative to the manifest's folder), fragment {start, end, anchor}, overlap,
+image_index, color / depth (paths relative to raw_root), K (3x3, colour camera), depth_scale,
+invalid_depth, depth_camera (null, or {K, T_color_from_depth} when depth is registered to colour
+on loading, as 7-Scenes), cloud (path relative to the manifest's folder), fragment {start, end, anchor}, overlap,
 T_cam_from_cloud (4x4, cloud -> image camera). Fragment frame and overlap: see
 ``a2si_core.data.fragments``.
 
@@ -39,10 +40,10 @@ from tqdm import tqdm
 from a2si_core.data.fragments import (FRAGMENT_FRAMES, MAX_DEPTH, MIN_OVERLAP, OVERLAP_RADIUS,
                                       VOXEL_SIZE, Fragment, fragment_windows, fuse_fragment,
                                       image_frames, select_pairs)
-from a2si_core.data.readers import (DATASETS, SPLITS, frame_selector, load_color, load_depth,
-                                    open_reader, parse_frame_range)
+from a2si_core.data.readers import (DATASETS, SPLITS, DepthCamera, frame_selector, load_color,
+                                    load_depth, open_reader, parse_frame_range)
 
-MANIFEST_FORMAT = "a2si-pairs/1"
+MANIFEST_FORMAT = "a2si-pairs/2"
 OVERLAP_PIXEL_STRIDE = 4            # pixels sampled per image when measuring overlap
 
 
@@ -81,7 +82,10 @@ class PrepareSettings:
     def fragment_key(self) -> str:
         """Fragments depend only on these; the key names their folder's settings file."""
         d = self.as_dict()
-        return json.dumps({k: d[k] for k in ("fragment_frames", "voxel_size", "max_depth")},
+        # "frame": fragment clouds live in their anchor colour camera's frame (7-Scenes depth
+        # registered to colour since format 2); older folders hold depth-camera fragments.
+        return json.dumps({"frame": "color/2", **{k: d[k] for k in ("fragment_frames", "voxel_size",
+                                                                    "max_depth")}},
                           sort_keys=True)
 
 
@@ -179,7 +183,8 @@ class Preparer:
         images = image_frames(seq.frames, s.image_stride)
         cache_key = hashlib.sha1(json.dumps(
             {"settings": s.as_dict(), "frames": [f.index for f in seq.frames],
-             "root": str(reader_root.resolve())}, sort_keys=True).encode()).hexdigest()
+             "root": str(reader_root.resolve()),
+             "cameras": [seq.frames[0].K.tolist(), _depth_camera_entry(seq.frames[0])]}, sort_keys=True).encode()).hexdigest()
         cache = (self.out / "cache" / seq.scene / f"{seq.name}.json") if self.out else None
         if cache is not None and cache.is_file():
             cached = json.loads(cache.read_text())
@@ -203,7 +208,7 @@ class Preparer:
                 "image_index": f.index, "color": _rel(f.color_path, reader_root),
                 "depth": _rel(f.depth_path, reader_root), "K": f.K.tolist(),
                 "depth_scale": f.depth_scale, "invalid_depth": list(f.invalid_depth),
-                "cloud": ref, "fragment": info, "overlap": p["overlap"],
+                "depth_camera": _depth_camera_entry(f), "cloud": ref, "fragment": info, "overlap": p["overlap"],
                 "T_cam_from_cloud": p["T_cam_from_cloud"].tolist()})
         self.stats["sequences_computed"] += 1
         if cache is not None:
@@ -231,6 +236,18 @@ class Preparer:
         if self.out is not None:
             _atomic_write_text(self.out / "manifest.json", json.dumps(manifest, indent=1))
         return manifest
+
+
+def _depth_camera_entry(frame) -> dict | None:
+    cam = frame.depth_camera
+    return None if cam is None else {"K": cam.K.tolist(),
+                                     "T_color_from_depth": cam.T_color_from_depth.tolist()}
+
+
+def _depth_camera(entry: dict | None) -> DepthCamera | None:
+    return None if entry is None else DepthCamera(np.asarray(entry["K"], dtype=np.float64),
+                                                  np.asarray(entry["T_color_from_depth"],
+                                                             dtype=np.float64))
 
 
 def prepare(dataset: str, root: str | Path, out: str | Path, split: str = "all", scenes=None,
@@ -348,11 +365,13 @@ class PairDataset:
         if not -len(self.pairs) <= i < len(self.pairs):
             raise IndexError(f"pair {i} out of range ({len(self.pairs)} pairs)")
         p = self.pairs[i]
+        K = np.asarray(p["K"], dtype=np.float64)
         return PairSample(
             scene=p["scene"], name=p["name"], image=load_color(self.raw_root / p["color"]),
             depth=load_depth(self.raw_root / p["depth"], p["depth_scale"],
-                             tuple(p.get("invalid_depth", ())), self.settings.get("max_depth")),
-            K=np.asarray(p["K"], dtype=np.float64), points=self.load_points(p),
+                             tuple(p.get("invalid_depth", ())), self.settings.get("max_depth"),
+                             _depth_camera(p.get("depth_camera")), K),
+            K=K, points=self.load_points(p),
             T_cam_from_cloud=np.asarray(p["T_cam_from_cloud"], dtype=np.float64),
             overlap=float(p["overlap"]), seq=p.get("seq", ""),
             image_index=int(p.get("image_index", -1)))

@@ -6,9 +6,18 @@
     <root>/<scene>/seq-XX/frame-XXXXXX.depth.png       uint16 millimetres, 0 and 65535 invalid
     <root>/<scene>/seq-XX/frame-XXXXXX.pose.txt        4x4 camera-to-world (re-orthonormalised here)
     <root>/<scene>/TrainSplit.txt, TestSplit.txt       optional, lines "sequence1", ...
-    <root>/<scene>/camera-intrinsics.txt               optional 3x3 K (else fx=fy=585, c=(320,240))
+    <root>/<scene>/camera-intrinsics.txt               optional 3x3 depth-camera K (else f=585, c=(320,240))
+    <root>/<scene>/color-intrinsics.txt                optional 3x3 colour-camera K (else f=525, c=(320,240))
+    <root>/<scene>/depth-to-color.txt                  optional 4x4 T_color_from_depth (else the Kinect's)
 
     ``root`` may also be a single scene folder (one holding ``seq-XX`` folders).
+
+    Colour and depth come from the Kinect's two cameras and are not registered; the poses and
+    ``camera-intrinsics.txt`` are the depth camera's. Frames are therefore served on the colour
+    camera: depth is reprojected into the colour image (z-buffered), ``K`` is the colour K and
+    the pose is the colour camera's. Without this a pixel's GT 3-D point is off by up to ~30 px
+    (the focal lengths differ by 11 %) and PnP poses are biased ~10 cm along the optical axis.
+    ``a2si-synth`` writes both optional files (one camera, identity), which turns this off.
 
 RGB-D Scenes v2 (University of Washington)::
 
@@ -46,7 +55,16 @@ from a2si_core.geometry import make_transform, orthonormalize
 DATASETS = ("7scenes", "rgbdv2")
 SPLITS = ("train", "val", "test", "all")
 
-SEVEN_SCENES_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+SEVEN_SCENES_K = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])  # depth
+# The 7-Scenes colour camera is not calibrated by the dataset; these are the values the
+# relocalisation literature uses for it (DSAC*, ACE: focal 525 and the generic Kinect v1
+# depth-to-colour extrinsics of the LIRIS calibration, ~2.6 cm baseline along x).
+SEVEN_SCENES_COLOR_K = np.array([[525.0, 0.0, 320.0], [0.0, 525.0, 240.0], [0.0, 0.0, 1.0]])
+SEVEN_SCENES_T_COLOR_FROM_DEPTH = np.array([
+    [9.9996518012567637e-01, 2.6765126468950343e-03, -7.9041012313000904e-03, -2.5558943178152542e-02],
+    [-2.7409311281316700e-03, 9.9996302803027592e-01, -8.1504520778013286e-03, 1.0109636268061706e-04],
+    [7.8819942130445332e-03, 8.1718328771890631e-03, 9.9993554558014031e-01, 2.0318321729487039e-03],
+    [0.0, 0.0, 0.0, 1.0]])
 SEVEN_SCENES_DEPTH_SCALE = 1e-3        # metres per depth unit (millimetres)
 SEVEN_SCENES_INVALID_DEPTH = 65535     # Kinect "no reading" code, besides 0
 RGBDV2_K = np.array([[570.3, 0.0, 320.0], [0.0, 570.3, 240.0], [0.0, 0.0, 1.0]])
@@ -69,9 +87,11 @@ def load_color(path: str | Path) -> np.ndarray:
 
 
 def load_depth(path: str | Path, depth_scale: float, invalid_values: tuple[int, ...] = (),
-               max_depth: float | None = None) -> np.ndarray:
+               max_depth: float | None = None, depth_camera: "DepthCamera | None" = None,
+               K_color: np.ndarray | None = None) -> np.ndarray:
     """uint16 depth PNG -> HxW float32 metres; 0, ``invalid_values`` and depths beyond
-    ``max_depth`` become 0 (invalid)."""
+    ``max_depth`` become 0 (invalid). With ``depth_camera`` the depth is registered to the
+    colour camera ``K_color``."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ValueError(f"cannot read depth image '{path}'")
@@ -84,15 +104,58 @@ def load_depth(path: str | Path, depth_scale: float, invalid_values: tuple[int, 
     if max_depth is not None:
         bad |= depth > max_depth
     depth[bad] = 0.0
+    if depth_camera is not None:
+        if K_color is None:
+            raise ValueError("registering depth to colour needs the colour camera's K")
+        depth = depth_camera.register(depth, K_color)
     return depth
+
+
+@dataclass(frozen=True)
+class DepthCamera:
+    """A depth sensor separate from the colour camera: its K and ``T_color_from_depth``."""
+    K: np.ndarray
+    T_color_from_depth: np.ndarray
+
+    def register(self, depth: np.ndarray, K_color: np.ndarray) -> np.ndarray:
+        """Depth image of this camera -> z-depth on the colour camera's pixel grid (same size).
+
+        Each valid depth pixel is back-projected, moved into the colour camera and splatted to
+        its nearest colour pixel, keeping the nearest surface; colour pixels no depth pixel
+        lands on are 0 (invalid).
+        """
+        h, w = depth.shape
+        v, u = np.nonzero(depth > 0)
+        z = depth[v, u].astype(np.float64)
+        K = self.K
+        pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
+        pts = pts @ self.T_color_from_depth[:3, :3].T + self.T_color_from_depth[:3, 3]
+        zc = pts[:, 2]
+        front = zc > 1e-6
+        pts, zc = pts[front], zc[front]
+        uc = np.round(K_color[0, 0] * pts[:, 0] / zc + K_color[0, 2]).astype(np.int64)
+        vc = np.round(K_color[1, 1] * pts[:, 1] / zc + K_color[1, 2]).astype(np.int64)
+        inside = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
+        idx, zc = vc[inside] * w + uc[inside], zc[inside]
+        order = np.lexsort((zc, idx))                 # by pixel, nearest first
+        idx, zc = idx[order], zc[order]
+        first = np.unique(idx, return_index=True)[1]
+        flat = np.zeros(h * w, dtype=np.float32)
+        flat[idx[first]] = zc[first]
+        return flat.reshape(h, w)
+
+    def is_identity(self, K_color: np.ndarray) -> bool:
+        return bool(np.allclose(self.K, K_color) and np.allclose(self.T_color_from_depth, np.eye(4)))
 
 
 @dataclass
 class Frame:
     """One RGB-D frame with its ground-truth pose.
 
-    ``T_world_from_cam`` maps this camera's (OpenCV) coordinates to the sequence's world frame;
-    ``depth_scale`` is metres per raw depth unit.
+    ``T_world_from_cam`` maps the colour camera's (OpenCV) coordinates to the sequence's world
+    frame and ``K`` is the colour camera's; ``depth_scale`` is metres per raw depth unit.
+    ``depth_camera`` is set where the depth file comes from another camera (7-Scenes): depth
+    is then registered to the colour camera on loading.
     """
     scene: str
     seq: str
@@ -103,14 +166,16 @@ class Frame:
     K: np.ndarray
     depth_scale: float
     invalid_depth: tuple[int, ...] = ()
+    depth_camera: DepthCamera | None = None
 
     def load_color(self) -> np.ndarray:
         """HxWx3 uint8 RGB."""
         return load_color(self.color_path)
 
     def load_depth(self, max_depth: float | None = None) -> np.ndarray:
-        """HxW float32 metres, 0 = invalid (and beyond ``max_depth`` when given)."""
-        return load_depth(self.depth_path, self.depth_scale, self.invalid_depth, max_depth)
+        """HxW float32 metres on the colour camera, 0 = invalid (and beyond ``max_depth``)."""
+        return load_depth(self.depth_path, self.depth_scale, self.invalid_depth, max_depth,
+                          self.depth_camera, self.K)
 
 
 @dataclass
@@ -257,10 +322,11 @@ class SevenScenesReader(Reader):
         return splits
 
     @staticmethod
-    def intrinsics(scene_dir: Path) -> np.ndarray:
-        path = scene_dir / "camera-intrinsics.txt"
+    def intrinsics(scene_dir: Path, name: str = "camera-intrinsics.txt",
+                   default: np.ndarray = SEVEN_SCENES_K) -> np.ndarray:
+        path = scene_dir / name
         if not path.is_file():
-            return SEVEN_SCENES_K.copy()
+            return default.copy()
         K = read_matrix(path, 3, 3)
         if not np.array_equal(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0.0:
             raise ValueError(f"{path}: not a pinhole K, expected rows [fx s cx], [0 fy cy], "
@@ -284,13 +350,25 @@ class SevenScenesReader(Reader):
                              f"{np.linalg.det(T[:3, :3]):.3g})")
         return make_transform(R, T[:3, 3])
 
+    def cameras(self, scene_dir: Path) -> tuple[np.ndarray, DepthCamera | None]:
+        """(colour K, depth camera or None when depth is already on the colour camera)."""
+        depth_K = self.intrinsics(scene_dir)
+        color_K = self.intrinsics(scene_dir, "color-intrinsics.txt", SEVEN_SCENES_COLOR_K)
+        extrinsics = scene_dir / "depth-to-color.txt"
+        T = (self.read_pose(extrinsics) if extrinsics.is_file()
+             else SEVEN_SCENES_T_COLOR_FROM_DEPTH.copy())
+        camera = DepthCamera(depth_K, T)
+        return color_K, (None if camera.is_identity(color_K) else camera)
+
     def sequences(self) -> Iterator[Sequence]:
         for scene_dir in self.scene_dirs():
             scene = scene_dir.name
             if self.scenes is not None and scene not in self.scenes:
                 continue
             splits = self.sequence_splits(scene_dir)
-            K = self.intrinsics(scene_dir)
+            K, depth_camera = self.cameras(scene_dir)
+            T_depth_from_color = (np.eye(4) if depth_camera is None
+                                  else np.linalg.inv(depth_camera.T_color_from_depth))
             for seq_dir in sorted(p for p in scene_dir.iterdir() if _SEQ_DIR.match(p.name)):
                 seq_name = f"seq-{int(_SEQ_DIR.match(seq_dir.name).group(1)):02d}"
                 seq_split = splits.get(seq_name) if splits else None
@@ -313,8 +391,9 @@ class SevenScenesReader(Reader):
                     if missing:
                         raise ValueError(f"frame {depth_path} lacks {' and '.join(missing)}")
                     frames.append(Frame(scene, seq_name, index, color, depth_path,
-                                        self.read_pose(pose), K.copy(), SEVEN_SCENES_DEPTH_SCALE,
-                                        (SEVEN_SCENES_INVALID_DEPTH,)))
+                                        self.read_pose(pose) @ T_depth_from_color, K.copy(),
+                                        SEVEN_SCENES_DEPTH_SCALE, (SEVEN_SCENES_INVALID_DEPTH,),
+                                        depth_camera))
                 if frames:
                     yield Sequence(scene, seq_name, frames, seq_split)
 

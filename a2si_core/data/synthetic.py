@@ -470,6 +470,12 @@ def make_scene(out_dir: str | Path, layout: str = "7scenes", seed: int = 0, fram
             cv2.imwrite(str(folder / f"{i:05d}-depth.png"), raw_depth)
             q = quaternion_from_rotation(poses_world[i][:3, :3])
             pose_lines.append(" ".join(f"{v:.12g}" for v in (*q, *poses_world[i][:3, 3])))
+    if layout == "7scenes":
+        # One camera renders colour and depth: say so, or the reader would register the depth
+        # as if it came from the Kinect's separate depth camera.
+        np.savetxt(out / scene_name / "camera-intrinsics.txt", K, fmt="%.10g")
+        np.savetxt(out / scene_name / "color-intrinsics.txt", K, fmt="%.10g")
+        np.savetxt(out / scene_name / "depth-to-color.txt", np.eye(4), fmt="%.10g")
     if layout == "7scenes" and split is not None:
         split_file = out / scene_name / ("TrainSplit.txt" if split == "train" else "TestSplit.txt")
         lines = split_file.read_text().split() if split_file.is_file() else []

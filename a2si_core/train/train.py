@@ -103,6 +103,7 @@ class TrainConfig:
     val_image_stride: int = 25
     val_every: int = 0                        # epochs between validations (0 = never)
     val_max_pairs: int = 0                    # 0 = all validation pairs
+    init: str | None = None                   # checkpoint whose weights start the run (fine-tune)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -429,6 +430,10 @@ class Trainer:
             raise ValueError("epochs must be >= 1 and iters_per_epoch >= 0")
         torch.manual_seed(tcfg.seed)
         self.model = A2SI(self.cfg).to(self.device)
+        if tcfg.init:
+            # weights only: optimiser, lr schedule and the tri-stage epochs start afresh
+            self.model.load_state_dict(load_checkpoint(tcfg.init, self.cfg,
+                                                       map_location=self.device).state_dict)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tcfg.lr,
                                           weight_decay=tcfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tcfg.lr_decay)
@@ -768,6 +773,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="random thinning of the training clouds")
     ap.add_argument("--supervision-stride", type=int, default=d.supervision_pixel_stride,
                     help="pixel stride of the GT patch overlaps (network input pixels)")
+    ap.add_argument("--init", default=None, metavar="CKPT",
+                    help="start from CKPT's weights (same preset/variant architecture), e.g. to "
+                         "fine-tune on corrected data; optimiser and schedule start afresh")
     ap.add_argument("--stop-after", type=int, default=None,
                     help="stop after N iterations of this invocation (saving last.pt)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -793,7 +801,7 @@ def config_from_args(args) -> TrainConfig:
         data=list(args.data), split=args.split, frames=args.frames,
         image_stride=args.image_stride, val_data=list(args.val_data), val_split=args.val_split,
         val_frames=args.val_frames, val_image_stride=args.val_image_stride,
-        val_every=args.val_every, val_max_pairs=args.val_max_pairs)
+        val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init)
 
 
 def main(argv=None) -> int:
