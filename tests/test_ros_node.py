@@ -182,7 +182,8 @@ def test_fragment_mode_pose_within_tolerance(ros):
 # The map-mode pose check needs an input the shipped model registers: it tests the node's chain
 # (frustum crop from the prior, registration, inversion, frames), while the model's accuracy over
 # all pairs is the model card's. Validation image 550 against depth frames 545-555 is such an
-# input; with this model, clouds from frames 0/10/20 or 525-545 missed the tolerance (11-15 deg).
+# input (picked for the first shipped model, with which clouds from frames 0/10/20 or 525-545
+# missed the tolerance by 11-15 deg; the current model passes it too).
 MAP_FRAMES = (550, 545, 555)
 
 
