@@ -18,7 +18,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from a2si_core.config import PnPConfig
-from a2si_core.geometry import is_rigid, make_transform
+from a2si_core.geometry import is_rigid, make_transform, project, transform_points
 
 
 @dataclass
@@ -55,6 +55,8 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
         raise ValueError(f"pixels ({pixels.shape[0]}) and points ({points.shape[0]}) differ in count")
     if cfg.method not in _FLAGS:
         raise ValueError(f"unknown PnP method '{cfg.method}', expected one of {sorted(_FLAGS)}")
+    if cfg.refine not in ("none", "cauchy"):
+        raise ValueError(f"unknown PnP refinement '{cfg.refine}', expected 'none' or 'cauchy'")
     count = pixels.shape[0]
     no_inliers = np.zeros(count, dtype=bool)
     # P3P needs 4 points (3 + 1 to disambiguate); below the configured minimum it is noise.
@@ -76,8 +78,6 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
     if cfg.refine == "cauchy":
         rvec, tvec = refine_pose_robust(pixels, points, K, rvec, tvec, cfg.refine_scale)
         inliers = reprojection_errors(pixels, points, K, rvec, tvec) < cfg.reprojection_error
-    elif cfg.refine != "none":
-        raise ValueError(f"unknown PnP refinement '{cfg.refine}', expected 'none' or 'cauchy'")
     T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
     if not is_rigid(T):
         return PnPResult(False, np.eye(4), inliers, "PnP returned a non-rigid transform")
@@ -91,12 +91,9 @@ def reprojection_errors(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, r
                         tvec: np.ndarray) -> np.ndarray:
     """(M,) pixel distance between ``pixels`` and ``points`` projected with the pose; inf
     behind the camera."""
-    cam = points @ cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3))[0].T + np.ravel(tvec)
-    err = np.full(len(points), np.inf)
-    front = cam[:, 2] > 1e-9
-    uv = cam[front, :2] / cam[front, 2:] * np.diag(K)[:2] + K[:2, 2]
-    err[front] = np.linalg.norm(uv - pixels[front], axis=1)
-    return err
+    R = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3))[0]
+    uv, _ = project(K, transform_points(make_transform(R, np.ravel(tvec)), points))
+    return np.linalg.norm(uv - pixels, axis=1)
 
 
 def refine_pose_robust(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, rvec: np.ndarray,

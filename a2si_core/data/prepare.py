@@ -14,8 +14,8 @@ cached with the settings that made it, so a second run with the same arguments d
 with one entry per pair: scene, seq, split (train/val/test or null = no official split), name,
 image_index, color / depth (paths relative to raw_root), K (3x3, colour camera), depth_scale,
 invalid_depth, depth_camera (null, or {K, T_color_from_depth} when depth is registered to colour
-on loading, as 7-Scenes), cloud (path relative to the manifest's folder), fragment {start, end, anchor}, overlap,
-T_cam_from_cloud (4x4, cloud -> image camera). Fragment frame and overlap: see
+on loading, as 7-Scenes), cloud (path relative to the manifest's folder), fragment {start, end,
+anchor}, overlap, T_cam_from_cloud (4x4, cloud -> image camera). Fragment frame and overlap: see
 ``a2si_core.data.fragments``.
 
 ``PairDataset`` reads either such a manifest (or its folder) or a raw root directly (pairs are
@@ -84,9 +84,8 @@ class PrepareSettings:
         d = self.as_dict()
         # "frame": fragment clouds live in their anchor colour camera's frame (7-Scenes depth
         # registered to colour since format 2); older folders hold depth-camera fragments.
-        return json.dumps({"frame": "color/2", **{k: d[k] for k in ("fragment_frames", "voxel_size",
-                                                                    "max_depth")}},
-                          sort_keys=True)
+        keys = ("fragment_frames", "voxel_size", "max_depth")
+        return json.dumps({"frame": "color/2", **{k: d[k] for k in keys}}, sort_keys=True)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -184,7 +183,8 @@ class Preparer:
         cache_key = hashlib.sha1(json.dumps(
             {"settings": s.as_dict(), "frames": [f.index for f in seq.frames],
              "root": str(reader_root.resolve()),
-             "cameras": [seq.frames[0].K.tolist(), _depth_camera_entry(seq.frames[0])]}, sort_keys=True).encode()).hexdigest()
+             "cameras": [seq.frames[0].K.tolist(), _depth_camera_entry(seq.frames[0])]},
+            sort_keys=True).encode()).hexdigest()
         cache = (self.out / "cache" / seq.scene / f"{seq.name}.json") if self.out else None
         if cache is not None and cache.is_file():
             cached = json.loads(cache.read_text())
@@ -208,7 +208,8 @@ class Preparer:
                 "image_index": f.index, "color": _rel(f.color_path, reader_root),
                 "depth": _rel(f.depth_path, reader_root), "K": f.K.tolist(),
                 "depth_scale": f.depth_scale, "invalid_depth": list(f.invalid_depth),
-                "depth_camera": _depth_camera_entry(f), "cloud": ref, "fragment": info, "overlap": p["overlap"],
+                "depth_camera": _depth_camera_entry(f), "cloud": ref, "fragment": info,
+                "overlap": p["overlap"],
                 "T_cam_from_cloud": p["T_cam_from_cloud"].tolist()})
         self.stats["sequences_computed"] += 1
         if cache is not None:

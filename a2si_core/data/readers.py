@@ -6,9 +6,9 @@
     <root>/<scene>/seq-XX/frame-XXXXXX.depth.png       uint16 millimetres, 0 and 65535 invalid
     <root>/<scene>/seq-XX/frame-XXXXXX.pose.txt        4x4 camera-to-world (re-orthonormalised here)
     <root>/<scene>/TrainSplit.txt, TestSplit.txt       optional, lines "sequence1", ...
-    <root>/<scene>/camera-intrinsics.txt               optional 3x3 depth-camera K (else f=585, c=(320,240))
-    <root>/<scene>/color-intrinsics.txt                optional 3x3 colour-camera K (else f=525, c=(320,240))
-    <root>/<scene>/depth-to-color.txt                  optional 4x4 T_color_from_depth (else the Kinect's)
+    <root>/<scene>/camera-intrinsics.txt     optional 3x3 depth-camera K (else f=585, c=(320,240))
+    <root>/<scene>/color-intrinsics.txt      optional 3x3 colour-camera K (else f=525, c=(320,240))
+    <root>/<scene>/depth-to-color.txt        optional 4x4 T_color_from_depth (else the Kinect's)
 
     ``root`` may also be a single scene folder (one holding ``seq-XX`` folders).
 
@@ -50,7 +50,8 @@ from typing import Iterable, Iterator
 import cv2
 import numpy as np
 
-from a2si_core.geometry import make_transform, orthonormalize
+from a2si_core.geometry import (backproject_depth, invert_transform, make_transform,
+                                orthonormalize, project, transform_points)
 
 DATASETS = ("7scenes", "rgbdv2")
 SPLITS = ("train", "val", "test", "all")
@@ -125,16 +126,11 @@ class DepthCamera:
         lands on are 0 (invalid).
         """
         h, w = depth.shape
-        v, u = np.nonzero(depth > 0)
-        z = depth[v, u].astype(np.float64)
-        K = self.K
-        pts = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], axis=1)
-        pts = pts @ self.T_color_from_depth[:3, :3].T + self.T_color_from_depth[:3, 3]
-        zc = pts[:, 2]
+        pts, _ = backproject_depth(depth, self.K)
+        uv, zc = project(K_color, transform_points(self.T_color_from_depth, pts))
         front = zc > 1e-6
-        pts, zc = pts[front], zc[front]
-        uc = np.round(K_color[0, 0] * pts[:, 0] / zc + K_color[0, 2]).astype(np.int64)
-        vc = np.round(K_color[1, 1] * pts[:, 1] / zc + K_color[1, 2]).astype(np.int64)
+        uv, zc = uv[front], zc[front]
+        uc, vc = np.round(uv).astype(np.int64).T
         inside = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
         idx, zc = vc[inside] * w + uc[inside], zc[inside]
         order = np.lexsort((zc, idx))                 # by pixel, nearest first
@@ -145,7 +141,8 @@ class DepthCamera:
         return flat.reshape(h, w)
 
     def is_identity(self, K_color: np.ndarray) -> bool:
-        return bool(np.allclose(self.K, K_color) and np.allclose(self.T_color_from_depth, np.eye(4)))
+        return bool(np.allclose(self.K, K_color)
+                    and np.allclose(self.T_color_from_depth, np.eye(4)))
 
 
 @dataclass
@@ -368,7 +365,7 @@ class SevenScenesReader(Reader):
             splits = self.sequence_splits(scene_dir)
             K, depth_camera = self.cameras(scene_dir)
             T_depth_from_color = (np.eye(4) if depth_camera is None
-                                  else np.linalg.inv(depth_camera.T_color_from_depth))
+                                  else invert_transform(depth_camera.T_color_from_depth))
             for seq_dir in sorted(p for p in scene_dir.iterdir() if _SEQ_DIR.match(p.name)):
                 seq_name = f"seq-{int(_SEQ_DIR.match(seq_dir.name).group(1)):02d}"
                 seq_split = splits.get(seq_name) if splits else None
