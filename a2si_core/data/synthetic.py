@@ -3,11 +3,13 @@
     a2si-synth --layout 7scenes|rgbdv2 --seed S --frames N --out DIR
                [--scene NAME|NUMBER] [--sequence K] [--split train|test] [--no-noise]
 
-A room (floor, ceiling, four walls) holds furniture-like boxes, cylinders and wall posters.
-Every surface carries a solid (3-D) procedural texture evaluated in the object's own frame, so
-appearance is tied to geometry and identical from every view: high-contrast blobs, tiles with
-grout, planks, stripes, dots (some repetitive on purpose) and a few plain, textureless
-surfaces. Shading is Lambertian under a fixed ceiling light, view independent. The camera
+A room (floor, ceiling, four painted walls) holds furniture-like boxes and cylinders with
+clutter on top, counters along the walls, and wall fixtures that stand out from the wall:
+framed panels, cabinets, shelves with objects. Every surface carries a solid (3-D) procedural texture evaluated in the
+object's own frame, so appearance is tied to geometry and identical from every view:
+high-contrast blobs, tiles with grout, planks, stripes, dots (some repetitive on purpose) and
+plain, textureless surfaces; the strong textures sit on things with relief, not on the flat
+walls. Shading is Lambertian under a fixed ceiling light, view independent. The camera
 follows a smooth hand-held path (slow orbit, wandering gaze, small tremor) at 640x480 with the
 dataset's intrinsics.
 
@@ -263,37 +265,95 @@ def _box(size, center, yaw=0.0) -> tuple[o3d.geometry.TriangleMesh, np.ndarray]:
     return mesh, make_transform([[c, -s, 0], [s, c, 0], [0, 0, 1]], center)
 
 
+def _clutter(rng, base_xy, top_z, area, count) -> list[SceneObject]:
+    """``count`` small boxes and cylinders standing on a horizontal surface at ``top_z`` (room
+    frame), within ``area`` (x, y half-extents) around ``base_xy``: the clutter that gives a
+    real kitchen's texture its relief."""
+    out = []
+    for _ in range(count):
+        off = np.array([rng.uniform(-1, 1) * area[0], rng.uniform(-1, 1) * area[1]])
+        xy = np.asarray(base_xy, dtype=np.float64) + off
+        if rng.random() < 0.6:
+            size = [rng.uniform(0.08, 0.3), rng.uniform(0.08, 0.3), rng.uniform(0.08, 0.35)]
+            mesh, T = _box(size, [xy[0], xy[1], top_z + size[2] / 2], rng.uniform(0, np.pi))
+        else:
+            r, h = rng.uniform(0.04, 0.12), rng.uniform(0.1, 0.35)
+            mesh = o3d.geometry.TriangleMesh.create_cylinder(r, h, resolution=32, split=1)
+            T = make_transform(np.eye(3), [xy[0], xy[1], top_z + h / 2])
+        out.append(SceneObject(mesh, T, _material(rng, scale=(0.04, 0.15))))
+    return out
+
+
 def make_room(seed: int) -> Room:
-    """The room of ``seed``: size, furniture, posters and materials all drawn from it."""
+    """The room of ``seed``: size, furniture, wall fixtures and materials all drawn from it.
+
+    Strong image texture comes with relief, as in real rooms: walls and ceiling are painted
+    (plain or faint), and the high-contrast materials sit on things that stand out from them
+    by more than a voxel (framed panels, wall cabinets, shelves with objects, furniture with
+    clutter on top, counters along the walls). Flat posters on flat walls had no counterpart in a geometry-only cloud.
+    """
     rng = np.random.default_rng([seed, 0xA251])
-    sx, sy, sz = rng.uniform(4.8, 6.5), rng.uniform(4.8, 6.5), rng.uniform(2.5, 3.0)
+    sx, sy, sz = rng.uniform(4.4, 5.8), rng.uniform(4.4, 5.8), rng.uniform(2.5, 3.0)
     objs: list[SceneObject] = []
     wall_t = 0.1
     floor_mat = _material(rng, ("tiles", "planks"), (0.3, 0.6))
     objs.append(SceneObject(*_box([sx, sy, wall_t], [0, 0, -wall_t / 2]), floor_mat))
     objs.append(SceneObject(*_box([sx, sy, wall_t], [0, 0, sz + wall_t / 2]),
-                            _material(rng, ("plain", "tiles"), (0.5, 0.8))))
+                            _material(rng, ("plain",), (0.5, 0.8))))
     walls = [([wall_t, sy, sz], [sx / 2 + wall_t / 2, 0, sz / 2]),
              ([wall_t, sy, sz], [-sx / 2 - wall_t / 2, 0, sz / 2]),
              ([sx, wall_t, sz], [0, sy / 2 + wall_t / 2, sz / 2]),
              ([sx, wall_t, sz], [0, -sy / 2 - wall_t / 2, sz / 2])]
-    plain_wall = int(rng.integers(0, 4))       # one textureless wall, as in real rooms
-    for k, (size, center) in enumerate(walls):
-        kinds = ("plain",) if k == plain_wall else ("blobs", "stripes", "dots", "tiles")
-        objs.append(SceneObject(*_box(size, center), _material(rng, kinds, (0.12, 0.4))))
-        # posters: thin textured panels on the wall, strong local features
-        for _ in range(int(rng.integers(2, 6))):
-            along = 0 if size[0] > size[1] else 1
-            extent = size[along]
-            w, h = rng.uniform(0.4, 1.3), rng.uniform(0.4, 1.1)
+    for size, center in walls:
+        objs.append(SceneObject(*_box(size, center), _material(rng, ("plain",), (0.12, 0.4))))
+        along = 0 if size[0] > size[1] else 1
+        across = 1 - along
+        inward = -np.sign(center[across])
+        face = center[across] + inward * wall_t / 2          # the wall's room-side plane
+
+        def on_wall(w, depth, h, u, z):
+            """A box w wide, ``depth`` out of the wall, h high, centred at u along it, z up."""
             pos = np.array(center, dtype=np.float64)
-            pos[along] = rng.uniform(-extent / 2 + w, extent / 2 - w)
-            pos[2] = rng.uniform(0.9, sz - 0.3 - h / 2)
-            inward = -np.sign(center[1 - along])
-            pos[1 - along] = center[1 - along] + inward * (wall_t / 2 + 0.01)
-            psize = [w, 0.02, h] if along == 0 else [0.02, w, h]
-            objs.append(SceneObject(*_box(psize, pos), _material(rng, ("blobs", "dots", "stripes"),
-                                                                 (0.06, 0.2))))
+            pos[along], pos[2] = u, z
+            pos[across] = face + inward * depth / 2
+            bsize = [w, depth, h] if along == 0 else [depth, w, h]
+            return _box(bsize, pos)
+
+        extent = size[along]
+        if rng.random() < 0.75:               # a counter along the wall, clutter on top
+            w, depth, h = extent * rng.uniform(0.4, 0.8), rng.uniform(0.5, 0.65), rng.uniform(0.8, 0.95)
+            u = rng.uniform(-extent / 2 + w / 2, extent / 2 - w / 2)
+            objs.append(SceneObject(*on_wall(w, depth, h, u, h / 2),
+                                    _material(rng, ("planks", "tiles", "plain", "blobs"), (0.1, 0.3))))
+            mid = np.array(center, dtype=np.float64)[:2]
+            mid[along], mid[across] = u, face + inward * depth / 2
+            half = [w / 2 - 0.1, depth / 2 - 0.1]
+            objs += _clutter(rng, mid, h, half if along == 0 else half[::-1],
+                             int(rng.integers(3, 8)))
+        for _ in range(int(rng.integers(4, 8))):
+            kind = rng.choice(["panel", "cabinet", "shelf"], p=[0.45, 0.3, 0.25])
+            w = rng.uniform(0.4, 1.2)
+            u = rng.uniform(-extent / 2 + w / 2 + 0.05, extent / 2 - w / 2 - 0.05)
+            if kind == "panel":               # framed picture / notice board, 6-15 cm deep
+                h = rng.uniform(0.4, 1.0)
+                objs.append(SceneObject(*on_wall(w, rng.uniform(0.06, 0.15), h, u,
+                                                 rng.uniform(0.9, sz - 0.3 - h / 2)),
+                                        _material(rng, ("blobs", "dots", "stripes"), (0.06, 0.2))))
+            elif kind == "cabinet":           # wall cabinet, 25-40 cm deep
+                h = rng.uniform(0.4, 0.8)
+                objs.append(SceneObject(*on_wall(w, rng.uniform(0.25, 0.4), h, u,
+                                                 rng.uniform(1.5, sz - 0.15 - h / 2)),
+                                        _material(rng, ("planks", "tiles", "blobs"), (0.1, 0.3))))
+            else:                             # shelf board with objects standing on it
+                depth, z = rng.uniform(0.22, 0.32), rng.uniform(0.8, 1.8)
+                objs.append(SceneObject(*on_wall(w, depth, 0.03, u, z),
+                                        _material(rng, ("planks", "plain"), (0.1, 0.3))))
+                mid = np.array(center, dtype=np.float64)[:2]
+                mid[along] = u
+                mid[across] = face + inward * depth / 2
+                half = [w / 2 - 0.1, depth / 2 - 0.06]
+                objs += _clutter(rng, mid, z + 0.015, half if along == 0 else half[::-1],
+                                 int(rng.integers(2, 6)))
     # furniture in the ring between the camera's orbit (radius <= 1.1 m) and the walls
     n_boxes, n_cyl = int(rng.integers(7, 12)), int(rng.integers(3, 6))
     for k in range(n_boxes + n_cyl):
@@ -308,13 +368,20 @@ def make_room(seed: int) -> Room:
         rad = rng.uniform(1.4 + reach, max(1.4 + reach, min(sx, sy) / 2 - reach - 0.05))
         xy = rad * np.array([np.cos(ang), np.sin(ang)])
         if k < n_boxes:
-            mesh, T = _box(size, [xy[0], xy[1], size[2] / 2], rng.uniform(0, np.pi))
+            yaw = rng.uniform(0, np.pi)
+            mesh, T = _box(size, [xy[0], xy[1], size[2] / 2], yaw)
             objs.append(SceneObject(mesh, T, mat))
-            if rng.random() < 0.4:            # a smaller box stacked on top
-                top = [size[0] * rng.uniform(0.4, 0.8), size[1] * rng.uniform(0.4, 0.8),
-                       rng.uniform(0.15, 0.4)]
-                mesh2, T2 = _box(top, [xy[0], xy[1], size[2] + top[2] / 2], rng.uniform(0, np.pi))
-                objs.append(SceneObject(mesh2, T2, _material(rng)))
+            if rng.random() < 0.7:            # things on top: a box or a few small objects
+                if rng.random() < 0.4:
+                    top = [size[0] * rng.uniform(0.4, 0.8), size[1] * rng.uniform(0.4, 0.8),
+                           rng.uniform(0.15, 0.4)]
+                    mesh2, T2 = _box(top, [xy[0], xy[1], size[2] + top[2] / 2],
+                                     rng.uniform(0, np.pi))
+                    objs.append(SceneObject(mesh2, T2, _material(rng)))
+                else:
+                    # the box's inscribed disc keeps the clutter on it whatever the yaw
+                    half = 0.35 * min(size[0], size[1])
+                    objs += _clutter(rng, xy, size[2], [half, half], int(rng.integers(1, 5)))
         else:
             mesh = o3d.geometry.TriangleMesh.create_cylinder(r, h, resolution=48, split=1)
             objs.append(SceneObject(mesh, make_transform(np.eye(3), [xy[0], xy[1], h / 2]), mat))
