@@ -13,9 +13,9 @@ from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
 
 MAX_BYTES = 25 * 1024 * 1024
 # A pair of the held-out redkitchen frames 450-599 (never trained on): image 500 against the
-# fragment fused from frames 525-549. The shipped model registers 21 of the 30 validation pairs
-# (MODEL_CARD.md); this one with RMSE 2.7 cm in that evaluation (the 2nd best; the median
-# registered pair is at 6-7 cm, so a regression of the model shows here).
+# fragment fused from frames 525-549. The shipped model registers 22 of the 30 validation pairs
+# (MODEL_CARD.md); this one with RMSE 2.6 cm in that evaluation (the 3rd best; the median
+# registered pair is at 6 cm, so a regression of the model shows here).
 VAL_IMAGE, VAL_WINDOW = 500, 3
 
 
