@@ -29,7 +29,7 @@ REAL_FRAMES = "450:600"         # the validation tail of the stored redkitchen f
 REAL_STRIDE = 5                 # 30 images, 6 fragments
 SYNTH_FRAMES = 50               # two fragment windows; ~1 s of rendering per frame here
 SYNTH_STRIDE = 5
-DEMO_RATE = 0.1                 # bag time x0.1: an image every 1.7 s, ~2x the model's latency
+DEMO_RATE = 0.1                 # bag time x0.1: an image every 1.7 s, several times the model's latency
 
 
 def build_input(work: Path, force_synthetic: bool = False) -> tuple[Path, str]:
