@@ -5,8 +5,9 @@
 
 A room (floor, ceiling, four painted walls) holds furniture-like boxes and cylinders with
 clutter on top, counters along the walls, and wall fixtures that stand out from the wall:
-framed panels, cabinets, shelves with objects. Every surface carries a solid (3-D) procedural texture evaluated in the
-object's own frame, so appearance is tied to geometry and identical from every view:
+framed panels, cabinets, shelves with objects. Every surface carries a solid (3-D) procedural
+texture evaluated in the object's own frame, so appearance is tied to geometry and identical
+from every view:
 high-contrast blobs, tiles with grout, planks, stripes, dots (some repetitive on purpose) and
 plain, textureless surfaces; the strong textures sit on things with relief, not on the flat
 walls. Shading is Lambertian under a fixed ceiling light, view independent. The camera
@@ -287,10 +288,11 @@ def _clutter(rng, base_xy, top_z, area, count) -> list[SceneObject]:
 def make_room(seed: int) -> Room:
     """The room of ``seed``: size, furniture, wall fixtures and materials all drawn from it.
 
-    Strong image texture comes with relief, as in real rooms: walls and ceiling are painted
-    (plain or faint), and the high-contrast materials sit on things that stand out from them
-    by more than a voxel (framed panels, wall cabinets, shelves with objects, furniture with
-    clutter on top, counters along the walls). Flat posters on flat walls had no counterpart in a geometry-only cloud.
+    Strong image texture comes with relief, as in real rooms: walls and ceiling are plain
+    paint, and the high-contrast materials sit on things that stand out from them by more
+    than a voxel (framed panels, wall cabinets, shelves with objects, furniture with clutter
+    on top, counters along the walls). Flat posters on flat walls had no counterpart in a
+    geometry-only cloud.
     """
     rng = np.random.default_rng([seed, 0xA251])
     sx, sy, sz = rng.uniform(4.4, 5.8), rng.uniform(4.4, 5.8), rng.uniform(2.5, 3.0)
@@ -321,10 +323,11 @@ def make_room(seed: int) -> Room:
 
         extent = size[along]
         if rng.random() < 0.75:               # a counter along the wall, clutter on top
-            w, depth, h = extent * rng.uniform(0.4, 0.8), rng.uniform(0.5, 0.65), rng.uniform(0.8, 0.95)
+            w = extent * rng.uniform(0.4, 0.8)
+            depth, h = rng.uniform(0.5, 0.65), rng.uniform(0.8, 0.95)
             u = rng.uniform(-extent / 2 + w / 2, extent / 2 - w / 2)
-            objs.append(SceneObject(*on_wall(w, depth, h, u, h / 2),
-                                    _material(rng, ("planks", "tiles", "plain", "blobs"), (0.1, 0.3))))
+            top_mat = _material(rng, ("planks", "tiles", "plain", "blobs"), (0.1, 0.3))
+            objs.append(SceneObject(*on_wall(w, depth, h, u, h / 2), top_mat))
             mid = np.array(center, dtype=np.float64)[:2]
             mid[along], mid[across] = u, face + inward * depth / 2
             half = [w / 2 - 0.1, depth / 2 - 0.1]
