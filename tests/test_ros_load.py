@@ -82,6 +82,7 @@ def test_load_30hz_images_10hz_clouds(ros):
     warm = [m for t, m in rss if t >= 15]
     assert max(warm) - warm[0] < RSS_GROWTH_MB, rss
     last = [v for _, v in records if "rate_image_hz" in v and "image_stamp" not in v][-1]
+    assert "dropped.busy" in last and int(last["dropped.busy"]) >= 0
     dropped = int(last.get("dropped.image.unmatched", 0))
     matched = int(last["dropped.busy"]) + sum(
         int(last[k]) for k in ("registered", "rejected", "not_registered", "errors"))
@@ -89,7 +90,6 @@ def test_load_30hz_images_10hz_clouds(ros):
     # with what was sent: on a loaded 2-core machine DDS loses messages before the node sees
     # them (seen: 7 of 30 images per second arriving), and those it cannot count.
     assert dropped > 1.5 * matched, (dropped, matched, sent)
-    assert "dropped.busy" in last and int(last["dropped.busy"]) >= 0
     # The rate the node measured, not a speed target (this machine's node took 2.6-7 of the 30
     # images per second in December 2026): it must be reported, non-zero and not above the
     # rate sent.

@@ -321,6 +321,14 @@ def make_room(seed: int) -> Room:
             bsize = [w, depth, h] if along == 0 else [depth, w, h]
             return _box(bsize, pos)
 
+        def clutter_on(u, depth, z, half_along, half_across, count):
+            """``count`` objects on a surface at height z reaching ``depth`` out of the wall,
+            centred at u along it, within those half-extents."""
+            mid = np.array(center, dtype=np.float64)[:2]
+            mid[along], mid[across] = u, face + inward * depth / 2
+            half = [half_along, half_across] if along == 0 else [half_across, half_along]
+            return _clutter(rng, mid, z, half, count)
+
         extent = size[along]
         if rng.random() < 0.75:               # a counter along the wall, clutter on top
             w = extent * rng.uniform(0.4, 0.8)
@@ -328,11 +336,7 @@ def make_room(seed: int) -> Room:
             u = rng.uniform(-extent / 2 + w / 2, extent / 2 - w / 2)
             top_mat = _material(rng, ("planks", "tiles", "plain", "blobs"), (0.1, 0.3))
             objs.append(SceneObject(*on_wall(w, depth, h, u, h / 2), top_mat))
-            mid = np.array(center, dtype=np.float64)[:2]
-            mid[along], mid[across] = u, face + inward * depth / 2
-            half = [w / 2 - 0.1, depth / 2 - 0.1]
-            objs += _clutter(rng, mid, h, half if along == 0 else half[::-1],
-                             int(rng.integers(3, 8)))
+            objs += clutter_on(u, depth, h, w / 2 - 0.1, depth / 2 - 0.1, int(rng.integers(3, 8)))
         for _ in range(int(rng.integers(4, 8))):
             kind = rng.choice(["panel", "cabinet", "shelf"], p=[0.45, 0.3, 0.25])
             w = rng.uniform(0.4, 1.2)
@@ -351,12 +355,8 @@ def make_room(seed: int) -> Room:
                 depth, z = rng.uniform(0.22, 0.32), rng.uniform(0.8, 1.8)
                 objs.append(SceneObject(*on_wall(w, depth, 0.03, u, z),
                                         _material(rng, ("planks", "plain"), (0.1, 0.3))))
-                mid = np.array(center, dtype=np.float64)[:2]
-                mid[along] = u
-                mid[across] = face + inward * depth / 2
-                half = [w / 2 - 0.1, depth / 2 - 0.06]
-                objs += _clutter(rng, mid, z + 0.015, half if along == 0 else half[::-1],
-                                 int(rng.integers(2, 6)))
+                objs += clutter_on(u, depth, z + 0.015, w / 2 - 0.1, depth / 2 - 0.06,
+                                   int(rng.integers(2, 6)))
     # furniture in the ring between the camera's orbit (radius <= 1.1 m) and the walls
     n_boxes, n_cyl = int(rng.integers(7, 12)), int(rng.integers(3, 6))
     for k in range(n_boxes + n_cyl):
@@ -371,8 +371,7 @@ def make_room(seed: int) -> Room:
         rad = rng.uniform(1.4 + reach, max(1.4 + reach, min(sx, sy) / 2 - reach - 0.05))
         xy = rad * np.array([np.cos(ang), np.sin(ang)])
         if k < n_boxes:
-            yaw = rng.uniform(0, np.pi)
-            mesh, T = _box(size, [xy[0], xy[1], size[2] / 2], yaw)
+            mesh, T = _box(size, [xy[0], xy[1], size[2] / 2], rng.uniform(0, np.pi))
             objs.append(SceneObject(mesh, T, mat))
             if rng.random() < 0.7:            # things on top: a box or a few small objects
                 if rng.random() < 0.4:
