@@ -14,6 +14,7 @@ slot. Topics, parameters, frames and the covariance are documented in docs/ros.m
 from __future__ import annotations
 
 import dataclasses
+import faulthandler
 import re
 import sys
 import threading
@@ -197,6 +198,7 @@ class RegisterNode(Node):
                                                  problem)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
+        self.get_logger().info("loading the model")
         self.registrar = self._build_registrar()
         self.map_mode = self.p["mode"] == "map"
         streams = ["image"] + (["camera_info"] if self.p["sync_camera_info"] else [])
@@ -654,6 +656,9 @@ class RegisterNode(Node):
 
 
 def main(args=None) -> int:
+    # A crash in native code (DDS, torch) then leaves the Python stacks of every thread in the
+    # log instead of a bare exit status.
+    faulthandler.enable()
     rclpy.init(args=args)
     node = None
     try:
@@ -662,6 +667,13 @@ def main(args=None) -> int:
         except (ParameterException, InvalidParameterValueException, ValueError) as exc:
             print(f"register_node: invalid parameters: {exc}", file=sys.stderr)
             return 2
+        except (Exception, KeyboardInterrupt) as exc:
+            # Ctrl-C while the model loads shuts the context down under the constructor: a
+            # stop request, not a crash to show as a traceback.
+            if isinstance(exc, KeyboardInterrupt) or not rclpy.ok():
+                print("register_node: interrupted during start-up", file=sys.stderr)
+                return 0
+            raise
         executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
         executor.add_node(node)
         try:

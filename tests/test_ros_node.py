@@ -309,9 +309,9 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
     scene = make_scene(max_points=3000)
     h = Harness(ros, {"min_inliers": 6, "max_image_pixels": 400_000,
                       "max_cloud_points": HUGE_CLOUD - 1, "frame_id": WORLD,
-                      "camera_frame_id": CAM_FRAME, "max_image_age": 5.0})
+                      "camera_frame_id": CAM_FRAME, "max_image_age": 20.0})
     # one good set first so 'out-of-order' below has a reference
-    h.process(scene)
+    last_ns, _, _ = h.process(scene)
     cases = _bad_inputs(scene)
     cases.append(("image_out_of_order", None, "out-of-order"))
     for kind, build, reason in cases:
@@ -326,8 +326,10 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
                 h.pub_info.publish(build(stamp))
             elif kind == "info_sync":
                 h.send(scene, stamp, info=build(stamp))
-            else:  # an image older than the last one received
-                old = Time(sec=stamp.sec - 2, nanosec=stamp.nanosec)
+            else:  # an image older than the last good one sent (not than 'now': the answer
+                # to that one can take longer than any fixed offset on a loaded machine)
+                old_ns = last_ns - 1_000_000_000
+                old = Time(sec=old_ns // 1_000_000_000, nanosec=old_ns % 1_000_000_000)
                 h.pub_img.publish(numpy_to_image(scene.image, "rgb8", old, CAM_FRAME))
             vals = wait_for(lambda: h.diag_matching(reason, since), 7)
             if vals:
@@ -335,7 +337,7 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
         assert vals, f"no diagnostic containing '{reason}' for bad {kind}:\n{h.node.output()[-2000:]}"
         assert vals["_level"] in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR)
         assert h.node.alive, f"node died on bad {kind} ({reason})"
-        _, kind_out, _ = h.process(scene)
+        last_ns, kind_out, _ = h.process(scene)
         assert kind_out in ("pose", "diag")
     counts = wait_for(lambda: [v for _, a in h.diags
                                if int((v := diag_values(a)).get("bad_input.image", 0)) >= 8], 5)
@@ -378,3 +380,12 @@ def test_out_of_range_parameters_are_refused(ros):
     assert set_param("min_inliers", 20).successful
     assert h.node.alive
     assert h.node.stop() == 0, "SIGINT did not shut the node down cleanly"
+
+
+def test_ctrl_c_while_the_model_loads_exits_cleanly(ros):
+    node = ros.start_node(MODEL_PARAMS)
+    assert wait_for(lambda: "loading the model" in node.output() or not node.alive,
+                    START_TIMEOUT, 0.02), node.output()[-2000:]
+    rc = node.stop()
+    out = node.log_path.read_text(errors="replace")
+    assert rc == 0 and "Traceback" not in out, out[-2000:]
