@@ -53,3 +53,19 @@ def test_shipped_checkpoint_registers_a_validation_pair(shipped, shared_data):
     rmse = registration_rmse(fragment.points, res.T_cam_from_cloud, T_gt)
     assert rmse < 0.10, f"RMSE {rmse:.3f} m on {seq.name} image {VAL_IMAGE}"
     assert np.isfinite(res.pixels).all() and res.num_inliers >= reg.cfg.pnp.min_inliers
+
+
+COMPARISON = Path(__file__).resolve().parents[1] / "weights" / "comparison"
+
+
+@pytest.mark.parametrize("variant", ["M8", "M1"])
+def test_same_budget_comparison_checkpoints_load(variant):
+    """The model card's same-budget table names these files: they must be the variant they
+    claim, with the validation frames kept out of their training data."""
+    from a2si_core.checkpoint import load_model
+    path = COMPARISON / f"scratch-{variant.lower()}-epoch119.pt"
+    model, ckpt = load_model(path)
+    assert ckpt.config.variant == variant and ckpt.config.preset == "live"
+    assert ckpt.metadata["data"]["frames"] == "0:450"
+    assert 0.0 <= ckpt.metadata["metrics"]["RR"] <= 1.0
+    assert sum(p.numel() for p in model.parameters()) > 1_000_000
