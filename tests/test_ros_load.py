@@ -90,9 +90,9 @@ def test_load_30hz_images_10hz_clouds(ros):
     # with what was sent: on a loaded 2-core machine DDS loses messages before the node sees
     # them (seen: 7 of 30 images per second arriving), and those it cannot count.
     assert dropped > 1.5 * matched, (dropped, matched, sent)
-    # The rate the node measured, not a speed target (this machine's node took 2.6-7 of the 30
-    # images per second in December 2026): it must be reported, non-zero and not above the
-    # rate sent.
+    # The rate the node measured, not a speed target (this machine's node took from 2.6 to 20
+    # of the 30 images per second in December 2026, depending on what else ran): it must be
+    # reported, non-zero and not above the rate sent.
     assert 0 < float(last["rate_image_hz"]) <= 1.2 * IMAGE_HZ, last["rate_image_hz"]
     print(f"\nload: sent {sent}, {len(outcomes)} registrations, latency p50 "
           f"{np.median(lat):.2f} s p90 {np.percentile(lat, 90):.2f} s, inference p50 "
