@@ -138,9 +138,8 @@ class RosClient:
         return out
 
     def now_stamp(self):
-        from builtin_interfaces.msg import Time
-        ns = time.time_ns()
-        return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        from a2si_ros.conversions import ns_to_stamp
+        return ns_to_stamp(time.time_ns())
 
     def close(self):
         import rclpy

@@ -11,11 +11,10 @@ import pytest
 from _ros import MODEL_PARAMS, diag_values, make_scene, ros, rss_mb, wait_for  # noqa: F401
 
 pytest.importorskip("rclpy")
-from builtin_interfaces.msg import Time  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2  # noqa: E402
 
-from a2si_ros.conversions import numpy_to_cloud, numpy_to_image  # noqa: E402
+from a2si_ros.conversions import ns_to_stamp, numpy_to_cloud, numpy_to_image  # noqa: E402
 
 DURATION_S = 60.0
 IMAGE_HZ, CLOUD_EVERY = 30.0, 3
@@ -46,8 +45,7 @@ def test_load_30hz_images_10hz_clouds(ros):
     next_rss = start
     tick = 0
     while (now := time.monotonic()) - start < DURATION_S:
-        ns = time.time_ns()
-        stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        stamp = ns_to_stamp(time.time_ns())
         img.header.stamp = info.header.stamp = stamp
         pub_info.publish(info)
         pub_img.publish(img)

@@ -21,8 +21,8 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField  # noqa: 
 
 from a2si_core.geometry import (invert_transform, make_transform, rotation_error_deg,  # noqa: E402
                                 translation_error)
-from a2si_ros.conversions import (make_pose_stamped, numpy_to_cloud, numpy_to_image,  # noqa: E402
-                                  pose_to_matrix, stamp_to_ns)
+from a2si_ros.conversions import (make_pose_stamped, ns_to_stamp, numpy_to_cloud,  # noqa: E402
+                                  numpy_to_image, pose_to_matrix, stamp_to_ns)
 
 CAM_FRAME, WORLD = "camera_optical", "world"
 START_TIMEOUT = 90.0     # torch import + model build on a shared 2-core machine
@@ -329,8 +329,7 @@ def test_bad_inputs_give_diagnostics_and_node_keeps_serving(ros):
                 h.send(scene, stamp, info=build(stamp))
             else:  # an image older than the last good one sent (not than 'now': the answer
                 # to that one can take longer than any fixed offset on a loaded machine)
-                old_ns = last_ns - 1_000_000_000
-                old = Time(sec=old_ns // 1_000_000_000, nanosec=old_ns % 1_000_000_000)
+                old = ns_to_stamp(last_ns - 1_000_000_000)
                 h.pub_img.publish(numpy_to_image(scene.image, "rgb8", old, CAM_FRAME))
             vals = wait_for(lambda: h.diag_matching(reason, since), 7)
             if vals:
