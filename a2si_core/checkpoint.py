@@ -69,6 +69,9 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, cfg: ModelC
                "state_dict": state, "metadata": meta}
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file private (0600); a checkpoint is meant to be shared like any
+        # file the user writes, so give it the mode open() would have.
+        os.chmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
             f.flush()
@@ -78,6 +81,12 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, cfg: ModelC
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def load_checkpoint(path: str | os.PathLike, cfg: ModelConfig | None = None,

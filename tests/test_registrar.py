@@ -1,6 +1,7 @@
 """Registrar end to end on a rendered synthetic scene, bad inputs, and checkpoints."""
 import dataclasses
 import logging
+import os
 
 import cv2
 import numpy as np
@@ -247,6 +248,9 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path, monkeypatch):
     path = save_checkpoint(tmp_path / "ckpt" / "m8.pt", model, cfg,
                            {"data": "synthetic", "metrics": {"RR": 0.5}})
     assert path.is_file() and not list(path.parent.glob("*.tmp"))
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask   # not mkstemp's private 0600
     inputs = prepare_inputs(IMAGE, K0, CLOUD, cfg)
     ref = _forward(model, inputs)
 

@@ -58,14 +58,19 @@ def test_shipped_checkpoint_registers_a_validation_pair(shipped, shared_data):
 COMPARISON = Path(__file__).resolve().parents[1] / "weights" / "comparison"
 
 
+@pytest.mark.parametrize("budget", [12_000, 24_000])
 @pytest.mark.parametrize("variant", ["M8", "M1"])
-def test_same_budget_comparison_checkpoints_load(variant):
-    """The model card's same-budget table names these files: they must be the variant they
-    claim, with the validation frames kept out of their training data."""
+def test_same_budget_comparison_checkpoints_load(variant, budget):
+    """The model card's same-budget table names these files: they must be the variant and
+    budget they claim, with the validation frames kept out of their training data."""
     from a2si_core.checkpoint import load_model
-    path = COMPARISON / f"scratch-{variant.lower()}-epoch119.pt"
+    path = COMPARISON / f"scratch-{variant.lower()}-{budget // 1000}k.pt"
     model, ckpt = load_model(path)
     assert ckpt.config.variant == variant and ckpt.config.preset == "live"
     assert ckpt.metadata["data"]["frames"] == "0:450"
+    # The 24k runs continue the 12k ones (--init), which restarts the step count.
+    assert ckpt.metadata["global_step"] == 12_000
+    init = ckpt.metadata["training"]["train_config"]["init"]
+    assert (init is None) == (budget == 12_000)
     assert 0.0 <= ckpt.metadata["metrics"]["RR"] <= 1.0
     assert sum(p.numel() for p in model.parameters()) > 1_000_000
