@@ -13,10 +13,10 @@ from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
 
 MAX_BYTES = 25 * 1024 * 1024
 # A pair of the held-out redkitchen frames 450-599 (never trained on): image 500 against the
-# fragment fused from frames 525-549. The shipped model registers 22 of the 30 validation pairs
-# (MODEL_CARD.md); this one with RMSE 2.6 cm in that evaluation (the 3rd best; the median
-# registered pair is at 6 cm, so a regression of the model shows here).
-VAL_IMAGE, VAL_WINDOW = 500, 3
+# fragment fused from frames 550-574. The shipped model registers 23 of the 30 validation pairs
+# (MODEL_CARD.md); this one with RMSE 2.2 cm in that evaluation (the 3rd best; the median
+# registered pair is at 4.4 cm, so a regression of the model shows here).
+VAL_IMAGE, VAL_WINDOW = 500, 4
 
 
 @pytest.fixture(scope="module")
@@ -58,19 +58,24 @@ def test_shipped_checkpoint_registers_a_validation_pair(shipped, shared_data):
 COMPARISON = Path(__file__).resolve().parents[1] / "weights" / "comparison"
 
 
-@pytest.mark.parametrize("budget", [12_000, 24_000])
-@pytest.mark.parametrize("variant", ["M8", "M1"])
-def test_same_budget_comparison_checkpoints_load(variant, budget):
-    """The model card's same-budget table names these files: they must be the variant and
-    budget they claim, with the validation frames kept out of their training data."""
+# (file, variant, what it was --init from, the steps of its own run: --init restarts the count)
+COMPARED = [("scratch-m8-12k.pt", "M8", None, 12_000),
+            ("scratch-m1-12k.pt", "M1", None, 12_000),
+            ("scratch-m8-24k.pt", "M8", "scratch-m8/epoch_119.pt", 12_000),
+            ("scratch-m1-24k.pt", "M1", "scratch-m1/epoch_119.pt", 12_000),
+            ("m1-same-budget-as-shipped.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600)]
+
+
+@pytest.mark.parametrize("name,variant,init,steps", COMPARED)
+def test_same_budget_comparison_checkpoints_load(name, variant, init, steps):
+    """The model card's same-budget tables name these files: they must be the variant and
+    run they claim, with the validation frames kept out of their training data."""
     from a2si_core.checkpoint import load_model
-    path = COMPARISON / f"scratch-{variant.lower()}-{budget // 1000}k.pt"
-    model, ckpt = load_model(path)
+    model, ckpt = load_model(COMPARISON / name)
     assert ckpt.config.variant == variant and ckpt.config.preset == "live"
     assert ckpt.metadata["data"]["frames"] == "0:450"
-    # The 24k runs continue the 12k ones (--init), which restarts the step count.
-    assert ckpt.metadata["global_step"] == 12_000
-    init = ckpt.metadata["training"]["train_config"]["init"]
-    assert (init is None) == (budget == 12_000)
+    assert ckpt.metadata["global_step"] == steps
+    got = ckpt.metadata["training"]["train_config"]["init"]
+    assert got == init if init is None else got.endswith(init)
     assert 0.0 <= ckpt.metadata["metrics"]["RR"] <= 1.0
     assert sum(p.numel() for p in model.parameters()) > 1_000_000
