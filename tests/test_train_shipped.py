@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from a2si_core.checkpoint import load_model
 from a2si_core.data.fragments import fragment_windows, fuse_fragment
 from a2si_core.data.readers import open_reader
 from a2si_core.geometry import invert_transform
@@ -70,12 +71,11 @@ COMPARED = [("scratch-m8-12k.pt", "M8", None, 12_000),
 def test_same_budget_comparison_checkpoints_load(name, variant, init, steps):
     """The model card's same-budget tables name these files: they must be the variant and
     run they claim, with the validation frames kept out of their training data."""
-    from a2si_core.checkpoint import load_model
     model, ckpt = load_model(COMPARISON / name)
     assert ckpt.config.variant == variant and ckpt.config.preset == "live"
     assert ckpt.metadata["data"]["frames"] == "0:450"
     assert ckpt.metadata["global_step"] == steps
     got = ckpt.metadata["training"]["train_config"]["init"]
-    assert got == init if init is None else got.endswith(init)
+    assert (got is None) if init is None else got.endswith(init)
     assert 0.0 <= ckpt.metadata["metrics"]["RR"] <= 1.0
     assert sum(p.numel() for p in model.parameters()) > 1_000_000
