@@ -15,6 +15,10 @@ Per pair (``evaluate_pair``), then per scene (mean over its pairs), then the mea
   overlap (``a2si_core.data.supervision.patch_overlaps``) is > 0.
 - RRE (degrees, geodesic) and RTE (metres) of the estimate, averaged over the pairs that are
   registered successfully (RMSE < 10 cm), as the baseline reports them.
+- ORR (oracle registration recall, not in the paper): RR of a pose fitted to the pair's correct
+  matches only (those counted by IR; EPnP, then Levenberg-Marquardt). It says what a perfect
+  outlier rejection would reach with these matches, separating the matcher's failures (ORR low)
+  from the pose solver's (ORR high, RR low). Uses the GT, so it is a diagnostic only.
 
 Records and results hold fractions (0..1), degrees and metres; ``format_table1`` prints them
 in percent in the layout of the paper's Table 1.
@@ -24,13 +28,16 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 
+import cv2
 import numpy as np
 
-from a2si_core.geometry import (rotation_error_deg, transform_points, translation_error)
+from a2si_core.geometry import (make_transform, rotation_error_deg, transform_points,
+                                translation_error)
 
 IR_THRESHOLD = 0.05          # metres
 FMR_THRESHOLD = 0.10         # inlier ratio
 RR_THRESHOLD = 0.10          # metres RMSE
+ORACLE_MIN_MATCHES = 6       # EPnP's minimum; fewer correct matches -> no oracle pose
 METRIC_KEYS = ("IR", "FMR", "RR", "PIR", "RRE", "RTE")
 
 
@@ -74,10 +81,35 @@ def correspondence_errors(pixels: np.ndarray, points: np.ndarray, depth: np.ndar
 def inlier_ratio(pixels, points, depth, K, T_cam_from_cloud_gt, threshold: float = IR_THRESHOLD
                  ) -> tuple[float, int]:
     """(IR, number of judged matches): share of valid-depth matches with error < threshold."""
-    errors = correspondence_errors(pixels, points, depth, K, T_cam_from_cloud_gt)
+    return _share_below(correspondence_errors(pixels, points, depth, K, T_cam_from_cloud_gt),
+                        threshold)
+
+
+def _share_below(errors: np.ndarray, threshold: float) -> tuple[float, int]:
     judged = np.isfinite(errors)
     n = int(judged.sum())
     return (float((errors[judged] < threshold).sum()) / n if n else 0.0), n
+
+
+def oracle_pose(pixels: np.ndarray, points: np.ndarray, errors: np.ndarray, K: np.ndarray,
+                threshold: float = IR_THRESHOLD) -> np.ndarray | None:
+    """(4,4) T_cam_from_cloud fitted to the matches whose GT error is below ``threshold``
+    (EPnP, then Levenberg-Marquardt on their reprojection error); None with fewer than
+    ``ORACLE_MIN_MATCHES`` such matches."""
+    good = np.isfinite(errors) & (errors < threshold)
+    if good.sum() < ORACLE_MIN_MATCHES:
+        return None
+    obj = np.ascontiguousarray(points[good], dtype=np.float64)
+    img = np.ascontiguousarray(pixels[good], dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_EPNP)
+        if not ok:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    except cv2.error:        # degenerate (e.g. collinear) correct matches
+        return None
+    return make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
 
 
 def registration_rmse(points: np.ndarray, T_est, T_gt) -> float:
@@ -117,8 +149,9 @@ def evaluate_pair(scene: str, name: str, T_gt, points, *, T_est=None, pixels=Non
     cloud; pixels (M,2) / corr_points (M,3) the predicted matches (need depth HxW and K for IR);
     patch_pairs (P,2) with patch_overlap (Pi,Pp) for PIR. Metrics whose inputs are absent are NaN.
 
-    Returns {scene, name, IR, FMR, RR, PIR, RRE, RTE, RMSE, num_corr, num_judged, registered,
-    median_depth}; FMR and RR are 0/1 per pair, RRE/RTE are NaN without an estimate.
+    Returns {scene, name, IR, FMR, RR, ORR, PIR, RRE, RTE, RMSE, oracle_RMSE, num_corr,
+    num_judged, registered, median_depth}; FMR, RR and ORR are 0/1 per pair, RRE/RTE are NaN
+    without an estimate, ORR/oracle_RMSE NaN without predicted matches.
     """
     T_gt = _check_transform(T_gt, "T_gt")
     rec = {"scene": str(scene), "name": str(name)}
@@ -127,11 +160,17 @@ def evaluate_pair(scene: str, name: str, T_gt, points, *, T_est=None, pixels=Non
             raise ValueError("predicted pixels need their corr_points (M,3)")
         if depth is None or K is None:
             raise ValueError("IR needs the GT depth and K with the predicted pixels")
-        ir, judged = inlier_ratio(pixels, corr_points, depth, K, T_gt, ir_threshold)
+        pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+        corr_points = np.asarray(corr_points, dtype=np.float64).reshape(-1, 3)
+        errors = correspondence_errors(pixels, corr_points, depth, K, T_gt)
+        ir, n = _share_below(errors, ir_threshold)
+        oracle_rmse = registration_rmse(points, oracle_pose(pixels, corr_points, errors, K,
+                                                            ir_threshold), T_gt)
         rec.update(IR=ir, FMR=float(ir >= fmr_threshold), num_corr=int(len(pixels)),
-                   num_judged=judged)
+                   num_judged=n, oracle_RMSE=oracle_rmse, ORR=float(oracle_rmse < rr_threshold))
     else:
-        rec.update(IR=math.nan, FMR=math.nan, num_corr=0, num_judged=0)
+        rec.update(IR=math.nan, FMR=math.nan, num_corr=0, num_judged=0, oracle_RMSE=math.nan,
+                   ORR=math.nan)
     rmse = registration_rmse(points, T_est, T_gt)
     rec.update(RMSE=rmse, RR=float(rmse < rr_threshold), registered=T_est is not None)
     if T_est is not None:
@@ -159,6 +198,7 @@ def _mean(values) -> float:
 def _summarise(records: list[dict], rr_threshold: float) -> dict:
     ok = [r for r in records if r["RMSE"] < rr_threshold]
     out = {k: _mean(r[k] for r in records) for k in ("IR", "FMR", "RR", "PIR")}
+    out["ORR"] = _mean(r.get("ORR", math.nan) for r in records)
     out["RRE"] = _mean(r["RRE"] for r in ok)
     out["RTE"] = _mean(r["RTE"] for r in ok)
     out["median_depth"] = _mean(r.get("median_depth", math.nan) for r in records)
@@ -178,7 +218,8 @@ def aggregate(records: list[dict], rr_threshold: float = RR_THRESHOLD) -> dict:
     for r in records:
         by_scene[r["scene"]].append(r)
     scenes = {s: _summarise(rs, rr_threshold) for s, rs in sorted(by_scene.items())}
-    mean = {k: _mean(v[k] for v in scenes.values()) for k in METRIC_KEYS + ("median_depth",)}
+    mean = {k: _mean(v[k] for v in scenes.values())
+            for k in METRIC_KEYS + ("ORR", "median_depth")}
     mean["num_pairs"] = len(records)
     return {"mean": mean, "scenes": scenes, "pairs": list(records)}
 
@@ -203,7 +244,7 @@ def _scene_order(scenes) -> list[str]:
 
 def format_table1(results: dict, model: str = "A2SI") -> str:
     """The paper's Table 1 layout for one dataset: Mdpt(m), then IR / FMR / RR blocks (percent),
-    scenes as columns (paper order) plus Mean. Also appends RRE / RTE / PIR rows."""
+    scenes as columns (paper order) plus Mean. Also appends PIR / ORR / RRE / RTE rows."""
     scenes = _scene_order(results["scenes"])
     cols = [scene_label(s) for s in scenes] + ["Mean"]
     width = max(8, max(len(c) for c in cols) + 1)
@@ -225,6 +266,7 @@ def format_table1(results: dict, model: str = "A2SI") -> str:
         lines += [rule, f"{title} (%)".center(len(rule)), rule,
                   row(model, values(key), lambda v: f"{100 * v:.1f}")]
     lines += [rule, row("PIR(%)", values("PIR"), lambda v: f"{100 * v:.1f}"),
+              row("ORR(%)", values("ORR"), lambda v: f"{100 * v:.1f}"),
               row("RRE(deg)", values("RRE"), lambda v: f"{v:.2f}"),
               row("RTE(m)", values("RTE"), lambda v: f"{v:.3f}"),
               row("pairs", [results["scenes"][s]["num_pairs"] for s in scenes]

@@ -94,3 +94,38 @@ def test_pir_and_aggregation_per_scene_then_mean():
     assert res["mean"]["RRE"] == pytest.approx(3.0) and len(res["pairs"]) == 4
     table = format_table1(res)
     assert "Registration Recall" in table and "83.3" in table
+
+
+def _relief_scene(rng, n=300):
+    """Points at random depths (1.5-3 m) behind distinct pixels of a 64x48 camera, the depth
+    image holding those depths, and a GT pose with a rotation."""
+    flat = rng.choice(64 * 48, n, replace=False)
+    vs, us = flat // 64, flat % 64
+    z = rng.uniform(1.5, 3.0, n)
+    depth = np.zeros((48, 64), np.float32)
+    depth[vs, us] = z
+    cam = np.stack([(us - 32) * z / 500, (vs - 24) * z / 500, z], 1)
+    c, s = math.cos(0.2), math.sin(0.2)
+    T_gt = make_transform(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), [0.1, -0.2, 0.3])
+    cloud = (cam - T_gt[:3, 3]) @ T_gt[:3, :3]             # inverse of T_gt
+    return depth.astype(np.float64), T_gt, np.stack([us, vs], 1).astype(float), cloud
+
+
+def test_oracle_rr_fits_the_correct_matches_only():
+    rng = np.random.default_rng(4)
+    depth, T_gt, pix, cloud = _relief_scene(rng)
+    wrong = cloud[rng.permutation(len(cloud))]              # 60 % matched to other pixels' points
+    corr = np.where((np.arange(len(cloud)) < 120)[:, None], cloud, wrong)
+    rec = evaluate_pair("s", "p", T_gt, cloud, T_est=None, pixels=pix, corr_points=corr,
+                        depth=depth, K=K)
+    assert rec["RR"] == 0.0 and rec["ORR"] == 1.0            # the solver, not the matches, failed
+    assert rec["oracle_RMSE"] < 0.01      # the lucky ones are a few cm off, the rest exact
+    assert 0.4 <= rec["IR"] < 0.45                           # 120 right + a few lucky permutations
+    few = np.where((np.arange(len(cloud)) < 5)[:, None], cloud, cloud[::-1] + 1.0)
+    rec_few = evaluate_pair("s", "p", T_gt, cloud, T_est=T_gt, pixels=pix, corr_points=few,
+                            depth=depth, K=K)
+    assert rec_few["RR"] == 1.0 and rec_few["ORR"] == 0.0   # 5 correct matches: no oracle pose
+    assert math.isinf(rec_few["oracle_RMSE"])
+    res = aggregate([rec, rec_few])
+    assert res["mean"]["ORR"] == pytest.approx(0.5)
+    assert "ORR(%)" in format_table1(res) and "50.0" in format_table1(res)
