@@ -17,8 +17,8 @@ Per pair (``evaluate_pair``), then per scene (mean over its pairs), then the mea
   registered successfully (RMSE < 10 cm), as the baseline reports them.
 - ORR (oracle registration recall, not in the paper): RR of a pose fitted to the pair's correct
   matches only (those counted by IR; EPnP, then Levenberg-Marquardt). It says what a perfect
-  outlier rejection would reach with these matches, separating the matcher's failures (ORR low)
-  from the pose solver's (ORR high, RR low). Uses the GT, so it is a diagnostic only.
+  outlier rejection would reach with these matches: ORR low, the matches are not good enough;
+  ORR high and RR low, the correct ones are there but not isolated. A diagnostic (uses the GT).
 
 Records and results hold fractions (0..1), degrees and metres; ``format_table1`` prints them
 in percent in the layout of the paper's Table 1.
