@@ -64,7 +64,9 @@ COMPARED = [("scratch-m8-12k.pt", "M8", None, 12_000),
             ("scratch-m1-12k.pt", "M1", None, 12_000),
             ("scratch-m8-24k.pt", "M8", "scratch-m8/epoch_119.pt", 12_000),
             ("scratch-m1-24k.pt", "M1", "scratch-m1/epoch_119.pt", 12_000),
-            ("m1-same-budget-as-shipped.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600)]
+            ("m1-same-budget-as-shipped.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600),
+            ("scratch-m8-33.7k.pt", "M8", "scratch3-m8/epoch_035.pt", 6_100),
+            ("scratch-m1-33.7k.pt", "M1", "scratch3-m1/epoch_035.pt", 6_100)]
 
 
 @pytest.mark.parametrize("name,variant,init,steps", COMPARED)
