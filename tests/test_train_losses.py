@@ -95,3 +95,24 @@ def test_sample_pairs_and_total():
     assert "full" not in t and t["loss"].item() == 3.0
     t = total_loss(torch.tensor(1.0), torch.tensor(2.0), torch.tensor(-0.5), cfg)
     assert t["full"].item() == -0.5 and t["loss"].item() == 2.5
+
+
+def test_loss_settings_from_the_command_line_reach_the_fine_loss():
+    from a2si_core.train.train import build_parser, config_from_args
+
+    args = build_parser().parse_args(["--run-dir", "x", "--loss", "fine_neg_radius_3d=0.05",
+                                      "--loss", "fine_max_pairs=128"])
+    cfg = config_from_args(args).loss
+    assert cfg.fine_neg_radius_3d == 0.05 and cfg.fine_max_pairs == 128
+    assert cfg.fine_pos_radius_3d == LossConfig().fine_pos_radius_3d
+    # two GT pixels 7 cm apart: in the default's ignored band (3.75-10 cm), a negative at 5 cm
+    xyz = torch.tensor([[0.0, 0, 1], [0.07, 0, 1]])
+    uv = torch.tensor([[10.0, 10], [13.0, 10]])
+    feats = F.normalize(torch.tensor([[1.0, 0.0], [1.0, 0.2]]), dim=-1)
+    default = fine_matching_loss(feats, feats, uv, xyz, uv, xyz, LossConfig())
+    tight = fine_matching_loss(feats, feats, uv, xyz, uv, xyz, cfg)
+    assert tight > default + 1.0             # the near-identical features are now penalised
+    for bad, why in (("nope=1", "unknown loss setting 'nope'"),
+                     ("fine_max_pairs=0.5", "expected int"), ("fine_log_scale", "key=value")):
+        with pytest.raises(ValueError, match=why):
+            config_from_args(build_parser().parse_args(["--run-dir", "x", "--loss", bad]))

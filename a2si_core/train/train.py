@@ -745,6 +745,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="model config override, e.g. point.max_points=4000 (repeatable); with "
                          "--export: matching.* and pnp.* only, the deployed defaults")
+    ap.add_argument("--loss", dest="loss_overrides", action="append", default=[],
+                    metavar="KEY=VALUE", help="loss setting (a LossConfig field), e.g. "
+                    "fine_neg_radius_3d=0.05 (repeatable)")
     ap.add_argument("--data", action="append", default=[], metavar="SPEC",
                     help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)")
     ap.add_argument("--split", default=d.split, choices=["train", "val", "test", "all"])
@@ -789,6 +792,27 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def loss_config(overrides: list[str]) -> LossConfig:
+    """The default LossConfig with ``KEY=VALUE`` overrides; unknown keys and values that do not
+    parse as the field's type are a ValueError naming them."""
+    fields = {f.name: f for f in dataclasses.fields(LossConfig)}
+    values = {}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"--loss '{item}' is not key=value")
+        if key not in fields:
+            raise ValueError(f"--loss '{item}': unknown loss setting '{key}', expected one of "
+                             f"{', '.join(sorted(fields))}")
+        cast = type(getattr(LossConfig(), key))
+        try:
+            values[key] = cast(text.strip())
+        except ValueError:
+            raise ValueError(f"--loss '{item}': expected {cast.__name__}, got '{text}'") from None
+    return LossConfig(**values)
+
+
 def config_from_args(args) -> TrainConfig:
     return TrainConfig(
         preset=args.preset, variant=args.variant, overrides=list(args.overrides),
@@ -798,7 +822,7 @@ def config_from_args(args) -> TrainConfig:
         keep_epoch_checkpoints=not args.no_epoch_checkpoints,
         supervision_pixel_stride=args.supervision_stride,
         augment=AugmentConfig(enabled=not args.no_augment, max_points=args.max_points),
-        data=list(args.data), split=args.split, frames=args.frames,
+        loss=loss_config(args.loss_overrides), data=list(args.data), split=args.split, frames=args.frames,
         image_stride=args.image_stride, val_data=list(args.val_data), val_split=args.val_split,
         val_frames=args.val_frames, val_image_stride=args.val_image_stride,
         val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init)
