@@ -237,7 +237,9 @@ def make_config(preset: str = "live", variant: str = "M8") -> ModelConfig:
     return apply_variant(PRESETS[preset](), variant)
 
 
-def _parse_value(text: str, current: Any):
+def parse_value(text: str, current: Any):
+    """``text`` as the type of ``current`` (bool, int, float, str, tuple of those or of
+    'AxB' groups); ValueError when it does not parse."""
     if isinstance(current, bool):
         if text.lower() not in ("true", "false", "1", "0"):
             raise ValueError(f"expected true/false, got '{text}'")
@@ -278,7 +280,7 @@ def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
         if isinstance(current, list):
             current = tuple(tuple(c) if isinstance(c, list) else c for c in current)
         try:
-            node[leaf] = _parse_value(text.strip(), current)
+            node[leaf] = parse_value(text.strip(), current)
         except ValueError as exc:
             raise ValueError(f"override '{item}': {exc}") from exc
     return ModelConfig.from_dict(data)

@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from a2si_core.train.losses import (LossConfig, circle_loss, coarse_matching_loss,
                                     feature_distance, fine_matching_loss, sample_pairs,
                                     total_loss)
+from a2si_core.train.train import build_parser, config_from_args
 
 
 def test_feature_distance_range_and_identity():
@@ -98,8 +99,6 @@ def test_sample_pairs_and_total():
 
 
 def test_loss_settings_from_the_command_line_reach_the_fine_loss():
-    from a2si_core.train.train import build_parser, config_from_args
-
     args = build_parser().parse_args(["--run-dir", "x", "--loss", "fine_neg_radius_3d=0.05",
                                       "--loss", "fine_max_pairs=128"])
     cfg = config_from_args(args).loss

@@ -6,9 +6,10 @@
 
 Every pair goes through ``Registrar.register`` (image, K, cloud only; no depth, no GT). The GT
 depth and pose are used afterwards, for the metrics of ``a2si_core.metrics``: IR, FMR, RR, PIR,
-RRE, RTE (and the ORR diagnostic) per pair, per scene and their mean. PIR needs the coarse patch pairs, which the
-registration result does not carry: they are recomputed from the forward pass's outputs
-(captured with a forward hook) with the model's own ``coarse_matching``.
+RRE, RTE (and the ORR diagnostic) per pair, per scene and their mean. PIR needs the coarse
+patch pairs, which the registration result does not carry: they are recomputed from the
+forward pass's outputs (captured with a forward hook) with the model's own
+``coarse_matching``.
 
 Outputs: the table on stdout; ``--json`` with {"mean", "scenes", "pairs", "checkpoint",
 "config", "dataset"}; with ``--out-dir``: ``corr_<k>.png`` correspondence pictures of a few

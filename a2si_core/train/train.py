@@ -49,7 +49,8 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
-from a2si_core.config import ModelConfig, apply_inference_overrides, apply_overrides, make_config
+from a2si_core.config import (ModelConfig, apply_inference_overrides, apply_overrides,
+                              make_config, parse_value)
 from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patch_overlaps)
 from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
 from a2si_core.model.a2si import A2SI, ModelOutputs, prepare_inputs
@@ -795,21 +796,20 @@ def build_parser() -> argparse.ArgumentParser:
 def loss_config(overrides: list[str]) -> LossConfig:
     """The default LossConfig with ``KEY=VALUE`` overrides; unknown keys and values that do not
     parse as the field's type are a ValueError naming them."""
-    fields = {f.name: f for f in dataclasses.fields(LossConfig)}
-    values = {}
+    values = dataclasses.asdict(LossConfig())
     for item in overrides:
         key, sep, text = item.partition("=")
         key = key.strip()
         if not sep:
             raise ValueError(f"--loss '{item}' is not key=value")
-        if key not in fields:
+        if key not in values:
             raise ValueError(f"--loss '{item}': unknown loss setting '{key}', expected one of "
-                             f"{', '.join(sorted(fields))}")
-        cast = type(getattr(LossConfig(), key))
+                             f"{', '.join(sorted(values))}")
         try:
-            values[key] = cast(text.strip())
+            values[key] = parse_value(text.strip(), values[key])
         except ValueError:
-            raise ValueError(f"--loss '{item}': expected {cast.__name__}, got '{text}'") from None
+            raise ValueError(f"--loss '{item}': expected {type(values[key]).__name__}, "
+                             f"got '{text}'") from None
     return LossConfig(**values)
 
 
@@ -822,9 +822,10 @@ def config_from_args(args) -> TrainConfig:
         keep_epoch_checkpoints=not args.no_epoch_checkpoints,
         supervision_pixel_stride=args.supervision_stride,
         augment=AugmentConfig(enabled=not args.no_augment, max_points=args.max_points),
-        loss=loss_config(args.loss_overrides), data=list(args.data), split=args.split, frames=args.frames,
-        image_stride=args.image_stride, val_data=list(args.val_data), val_split=args.val_split,
-        val_frames=args.val_frames, val_image_stride=args.val_image_stride,
+        loss=loss_config(args.loss_overrides), data=list(args.data), split=args.split,
+        frames=args.frames, image_stride=args.image_stride, val_data=list(args.val_data),
+        val_split=args.val_split, val_frames=args.val_frames,
+        val_image_stride=args.val_image_stride,
         val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init)
 
 
