@@ -111,6 +111,21 @@ class PnPConfig:
     # influence fades for gross outliers, which would still pull a Huber fit).
     refine: Literal["none", "cauchy"] = "none"
     refine_scale: float = 8.0                 # pixels: the Cauchy loss's scale (~ match scatter)
+    # Guided re-matching after PnP (not in the paper; a2si_core/guided.py): every fine point is
+    # matched again within r fine-map cells of where the pose projects it, then the pose is
+    # refitted, for each r in turn. Off by default (the paper's pipeline ends at PnP).
+    guided: bool = False
+    guided_radii: tuple[int, ...] = (16, 12, 8, 6, 4, 3, 2, 1)   # search radii, fine-map cells
+    guided_min_similarity: float = 0.5        # cosine a re-match needs to be used
+    # Cells per window side, at most: a wider window is sampled every ceil(r / ((n-1)/2)) cells
+    # (fine features vary smoothly, and the next, smaller radius searches densely); 0 = all.
+    guided_window_side: int = 9
+    guided_min_scale: float = 2.0             # pixels: floor of the refit's Cauchy scale (r x stride / 2)
+    # Visibility: only points within this many metres of the nearest depth projected into their
+    # block of guided_visibility_cells x guided_visibility_cells fine cells are re-matched (a
+    # map or fused fragment holds surfaces the image cannot see); 0 disables the test.
+    guided_visibility_margin: float = 0.0
+    guided_visibility_cells: int = 4
 
 
 @dataclass

@@ -7,9 +7,10 @@
 Stages (``res.timings_ms``): "preprocess" (validation, grayscale, resize), "point_pyramid"
 (voxelising and neighbour search, numpy/scipy), the model's "image_backbone", "phase",
 "point_backbone", "patches", "agents", "interaction", "heads", "coarse_matching",
-"fine_matching", then "pnp" and "total" (wall time of the whole call). The point pyramid is
-built on a worker thread while the image backbone runs, so on a multi-core machine
-"point_pyramid" overlaps "image_backbone"/"phase" and the stages sum to more than "total".
+"fine_matching", then "pnp", "guided" (guided re-matching, with ``pnp.guided`` only) and
+"total" (wall time of the whole call). The point pyramid is built on a worker thread while
+the image backbone runs, so on a multi-core machine "point_pyramid" overlaps
+"image_backbone"/"phase" and the stages sum to more than "total".
 Pixels come back in the caller's
 image coordinates: the network works at ``cfg.image_size`` with K scaled to it, and PnP runs
 there (its threshold is in network pixels), so only the reported pixels are mapped back.
@@ -23,6 +24,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -30,7 +32,8 @@ from a2si_core.checkpoint import load_model
 from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
 from a2si_core.model.a2si import A2SI, ModelInputs, prepare_image, validate_pair
 from a2si_core.model.point_backbone import build_point_pyramid
-from a2si_core.pnp import solve_pnp
+from a2si_core.guided import refine_pose_guided
+from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +140,16 @@ class Registrar:
         scores = corr.scores.double().cpu().numpy()
         pnp = solve_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp)
         timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
+        if pnp.registered and self.cfg.pnp.guided:
+            t2 = time.perf_counter()
+            T, _ = refine_pose_guided(pnp.T_cam_from_cloud, outputs.img_feats_f, outputs.img_coords_f,
+                                      outputs.pcd_feats_f, outputs.pcd_points_f, inputs.K,
+                                      self.cfg.image.fine_stride, self.cfg.pnp)
+            rvec = cv2.Rodrigues(T[:3, :3])[0]
+            inliers = reprojection_errors(pixels_net, points_m, inputs.K, rvec, T[:3, 3]
+                                          ) < self.cfg.pnp.reprojection_error
+            pnp = PnPResult(True, T, inliers, "")
+            timings["guided"] = 1000.0 * (time.perf_counter() - t2)
         timings["total"] = 1000.0 * (time.perf_counter() - t0)
 
         sx, sy = inputs.scale

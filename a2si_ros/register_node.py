@@ -124,6 +124,9 @@ PARAMETERS: dict[str, tuple] = {
                                "model config's", (0.0, 100.0), True),
     "pnp_iterations": (0, "PnP RANSAC iterations; 0 = the model config's", (0, 1_000_000), True),
     "pnp_confidence": (0.0, "PnP RANSAC confidence; 0 = the model config's", (0.0, 1.0), True),
+    "pnp_guided": ("model", "guided re-matching after PnP (more accurate on scenes unlike the "
+                   "training data, costs CPU time): on, off, or model = the model config's",
+                   ("model", "on", "off"), True),
     "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
                                    (0.01, 100.0), False),
     "publish_match_image": (False, "publish the match visualisation", None, False),
@@ -280,6 +283,8 @@ class RegisterNode(Node):
         pnp = {k: v for k, v in (("reprojection_error", p["pnp_reprojection_error"]),
                                  ("iterations", p["pnp_iterations"]),
                                  ("confidence", p["pnp_confidence"])) if v}
+        if p["pnp_guided"] != "model":
+            pnp["guided"] = p["pnp_guided"] == "on"
         device = p["device"]
         if device.startswith("cuda"):
             import torch

@@ -94,6 +94,8 @@ register_node:
     pnp_iterations: 0
     # RANSAC confidence; 0 = the model config's.
     pnp_confidence: 0.0
+    # Guided re-matching after PnP (a2si_core/guided.py): on, off, or model (the checkpoint's).
+    pnp_guided: model
     # ---------------------------------------------------------------- outputs
     # Floor (px) of the reprojection noise in the pose covariance (no over-confident poses).
     covariance_min_pixel_sigma: 1.0

@@ -15,8 +15,8 @@ from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
 MAX_BYTES = 25 * 1024 * 1024
 # A pair of the held-out redkitchen frames 450-599 (never trained on): image 500 against the
 # fragment fused from frames 550-574. The shipped model registers 23 of the 30 validation pairs
-# (MODEL_CARD.md); this one with RMSE 2.2 cm in that evaluation (the 3rd best; the median
-# registered pair is at 4.4 cm, so a regression of the model shows here).
+# (MODEL_CARD.md); this one with RMSE 1.5 cm in that evaluation (the best; the median
+# registered pair is at 4.8 cm, so a regression of the model shows here).
 VAL_IMAGE, VAL_WINDOW = 500, 4
 
 
@@ -64,9 +64,11 @@ COMPARED = [("scratch-m8-12k.pt", "M8", None, 12_000),
             ("scratch-m1-12k.pt", "M1", None, 12_000),
             ("scratch-m8-24k.pt", "M8", "scratch-m8/epoch_119.pt", 12_000),
             ("scratch-m1-24k.pt", "M1", "scratch-m1/epoch_119.pt", 12_000),
-            ("m1-same-budget-as-shipped.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600),
+            ("scratch-m8-27.6k.pt", "M8", "scratch2-m8/epoch_119.pt", 3_600),
+            ("scratch-m1-27.6k.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600),
             ("scratch-m8-33.7k.pt", "M8", "scratch3-m8/epoch_035.pt", 6_100),
-            ("scratch-m1-33.7k.pt", "M1", "scratch3-m1/epoch_035.pt", 6_100)]
+            ("scratch-m1-33.7k.pt", "M1", "scratch3-m1/epoch_035.pt", 6_100),
+            ("m1-same-budget-as-shipped.pt", "M1", "scratch4-m1/epoch_060.pt", 6_100)]
 
 
 @pytest.mark.parametrize("name,variant,init,steps", COMPARED)
