@@ -49,10 +49,14 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         raise ValueError(f"pnp.guided_window_side must be 0 (all cells) or >= 3, got "
                          f"{cfg.guided_window_side}")
     channels, height, width = img_feats_f.shape
-    img_f = img_feats_f.reshape(channels, -1).T.float().contiguous()  # (H_f*W_f, Cf)
-    pcd_f = pcd_feats_f.float()
+    img_f = img_feats_f.reshape(channels, -1).T.float().contiguous().cpu()  # (H_f*W_f, Cf)
+    pcd_f = pcd_feats_f.float().cpu()
     coords = img_coords_f.double().cpu().numpy()
     points = pcd_points_f.double().cpu().numpy()
+    if 0 < cfg.guided_max_points < len(points):
+        # a fixed generator: the same cloud gives the same subset, so results repeat
+        subset = np.sort(np.random.default_rng(0).permutation(len(points))[:cfg.guided_max_points])
+        points, pcd_f = points[subset], pcd_f[torch.from_numpy(subset)]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     T = np.asarray(T_cam_from_cloud, dtype=np.float64).copy()
     used = 0

@@ -40,7 +40,7 @@ def test_guided_refinement_walks_a_perturbed_pose_in():
     T0 = make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05]) @ T_GT
     pts = points.double().numpy()
     before = registration_rmse(pts, T0, T_GT)
-    cfg = PnPConfig(guided=True)
+    cfg = PnPConfig(guided=True, guided_max_points=0)
     T, used = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
     after = registration_rmse(pts, T, T_GT)
     assert is_rigid(T)
@@ -107,3 +107,13 @@ def test_sampled_wide_windows_still_walk_the_pose_in_and_bad_sides_are_named():
     with pytest.raises(ValueError, match="guided_window_side"):
         refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE,
                            PnPConfig(guided=True, guided_window_side=2))
+
+
+def test_a_point_budget_re_matches_a_fixed_subset():
+    img_f, coords, pcd_f, points = _scene()
+    T0 = make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05]) @ T_GT
+    cfg = PnPConfig(guided=True, guided_max_points=300)
+    T, used = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
+    T2, _ = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
+    assert 200 < used <= 300 and np.array_equal(T, T2)
+    assert registration_rmse(points.double().numpy(), T, T_GT) < 0.02

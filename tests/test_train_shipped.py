@@ -14,9 +14,9 @@ from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
 
 MAX_BYTES = 25 * 1024 * 1024
 # A pair of the held-out redkitchen frames 450-599 (never trained on): image 500 against the
-# fragment fused from frames 550-574. The shipped model registers 23 of the 30 validation pairs
-# (MODEL_CARD.md); this one with RMSE 1.5 cm in that evaluation (the best; the median
-# registered pair is at 4.8 cm, so a regression of the model shows here).
+# fragment fused from frames 550-574. The shipped model registers 25 of the 30 validation pairs
+# (MODEL_CARD.md); this one with RMSE 2.7 cm in that evaluation (the registered pairs' median
+# is 3.4 cm, the threshold 10 cm, so a regression of the model shows here).
 VAL_IMAGE, VAL_WINDOW = 500, 4
 
 
