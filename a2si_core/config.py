@@ -120,8 +120,8 @@ class PnPConfig:
     # Cells per window side, at most: a wider window is sampled every ceil(r / ((n-1)/2)) cells
     # (fine features vary smoothly, and the next, smaller radius searches densely); 0 = all.
     guided_window_side: int = 9
-    guided_min_scale: float = 2.0             # pixels: floor of the refit's Cauchy scale (r x stride / 2)
-    guided_max_points: int = 1500             # re-match at most this many fine points (fixed random subset); 0 = all
+    guided_min_scale: float = 2.0             # pixels: floor of the refit's Cauchy scale (r*stride/2)
+    guided_max_points: int = 1500             # fine points re-matched (fixed random subset); 0 = all
     # Visibility: only points within this many metres of the nearest depth projected into their
     # block of guided_visibility_cells x guided_visibility_cells fine cells are re-matched (a
     # map or fused fragment holds surfaces the image cannot see); 0 disables the test.

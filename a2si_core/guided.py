@@ -37,8 +37,7 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         pcd_points_f: (N_f, 3) fine points, cloud frame.
         K: (3, 3) intrinsics at the network input.
         stride: network-input pixels per fine cell (``image.fine_stride``).
-        cfg: PnPConfig (``guided_radii``, ``guided_min_similarity``, ``guided_min_scale``,
-            ``min_inliers``).
+        cfg: PnPConfig (its ``guided_*`` fields and ``min_inliers``).
 
     Returns:
         (T (4, 4) float64, matches used by the last refit). A round that keeps fewer than
@@ -67,12 +66,11 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         zs = np.where(in_front, z, 1.0)
         col = np.floor((fx * cam[:, 0] / zs + cx + 0.5) / stride)
         row = np.floor((fy * cam[:, 1] / zs + cy + 0.5) / stride)
-        visible = np.nonzero(in_front & (col >= 0) & (col < width) & (row >= 0) & (row < height))[0]
+        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        visible = np.nonzero(in_front & inside)[0]
         if cfg.guided_visibility_margin > 0:
             visible = visible[_front_most(z[visible], row[visible], col[visible], width, cfg)]
-        half = (cfg.guided_window_side - 1) // 2
-        step = -(-radius // half) if cfg.guided_window_side and radius > half else 1
-        offsets = np.arange(-radius, radius + 1, step)
+        offsets = _window_offsets(radius, cfg.guided_window_side)
         d_row, d_col = (a.ravel() for a in np.meshgrid(offsets, offsets, indexing="ij"))
         best_sim = np.empty(len(visible), dtype=np.float32)
         best_cell = np.empty(len(visible), dtype=np.int64)
@@ -99,6 +97,14 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         T = make_transform(cv2.Rodrigues(rvec)[0], tvec)
         used = int(keep.sum())
     return T, used
+
+
+def _window_offsets(radius: int, side: int) -> np.ndarray:
+    """Offsets (cells) along one side of a window of ``radius``: all of -radius..radius, or,
+    wider than ``side`` cells (side > 0), every ceil(radius / half-side)-th of them."""
+    half = (side - 1) // 2
+    step = -(-radius // half) if side and radius > half else 1
+    return np.arange(-radius, radius + 1, step)
 
 
 def _front_most(z: np.ndarray, row: np.ndarray, col: np.ndarray, width: int, cfg: PnPConfig

@@ -142,9 +142,10 @@ class Registrar:
         timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
         if pnp.registered and self.cfg.pnp.guided:
             t2 = time.perf_counter()
-            T, _ = refine_pose_guided(pnp.T_cam_from_cloud, outputs.img_feats_f, outputs.img_coords_f,
-                                      outputs.pcd_feats_f, outputs.pcd_points_f, inputs.K,
-                                      self.cfg.image.fine_stride, self.cfg.pnp)
+            T, _ = refine_pose_guided(pnp.T_cam_from_cloud, outputs.img_feats_f,
+                                      outputs.img_coords_f, outputs.pcd_feats_f,
+                                      outputs.pcd_points_f, inputs.K, self.cfg.image.fine_stride,
+                                      self.cfg.pnp)
             rvec = cv2.Rodrigues(T[:3, :3])[0]
             inliers = reprojection_errors(pixels_net, points_m, inputs.K, rvec, T[:3, 3]
                                           ) < self.cfg.pnp.reprojection_error

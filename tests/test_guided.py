@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from a2si_core.config import PnPConfig, make_config
 from a2si_core.geometry import is_rigid, make_transform, project, transform_points
@@ -21,17 +22,20 @@ def _scene(seed=0):
     """Random unit features per fine cell; each point's feature is the one of the cell the GT
     pose projects it into (plus noise), so the GT is the only pose that explains them."""
     rng = np.random.default_rng(seed)
-    img_f = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(C, HF, WF))).float(), dim=0)
+    img_f = F.normalize(torch.from_numpy(rng.normal(size=(C, HF, WF))).float(), dim=0)
     rows, cols = np.mgrid[0:HF, 0:WF]
-    coords = torch.from_numpy(np.stack([cols, rows], -1).reshape(-1, 2) * STRIDE + 0.5 * STRIDE - 0.5).float()
+    cells_uv = np.stack([cols, rows], -1).reshape(-1, 2)
+    coords = torch.from_numpy((cells_uv + 0.5) * STRIDE - 0.5).float()      # cell centres
     uv = rng.uniform([5, 5], [155, 115], size=(800, 2))
     z = rng.uniform(1.5, 3.0, size=800)
     cam = np.stack([(uv[:, 0] - K[0, 2]) * z / K[0, 0], (uv[:, 1] - K[1, 2]) * z / K[1, 1], z], 1)
     points = transform_points(np.linalg.inv(T_GT), cam)
     uv_gt, _ = project(K, cam)
-    cells = (np.floor((uv_gt[:, 1] + 0.5) / STRIDE) * WF + np.floor((uv_gt[:, 0] + 0.5) / STRIDE)).astype(int)
-    pcd_f = img_f.reshape(C, -1).T[torch.from_numpy(cells)] + 0.1 * torch.from_numpy(rng.normal(size=(800, C))).float()
-    return img_f, coords, torch.nn.functional.normalize(pcd_f, dim=1), torch.from_numpy(points).float()
+    cells = (np.floor((uv_gt[:, 1] + 0.5) / STRIDE) * WF
+             + np.floor((uv_gt[:, 0] + 0.5) / STRIDE)).astype(int)
+    noise = 0.1 * torch.from_numpy(rng.normal(size=(800, C))).float()
+    pcd_f = img_f.reshape(C, -1).T[torch.from_numpy(cells)] + noise
+    return img_f, coords, F.normalize(pcd_f, dim=1), torch.from_numpy(points).float()
 
 
 def test_guided_refinement_walks_a_perturbed_pose_in():
@@ -65,7 +69,8 @@ def test_registrar_runs_the_guided_step_only_when_configured():
     K_img = np.array([[260.0, 0, 159.5], [0, 260.0, 119.5], [0, 0, 1]])
     # Random weights: every fine match kept, and PnP with a 1000-pixel threshold "registers"
     # them, so the guided step gets a pose to start from.
-    cfg = dataclasses.replace(cfg, matching=dataclasses.replace(cfg.matching, fine_min_similarity=-1.0))
+    every_match = dataclasses.replace(cfg.matching, fine_min_similarity=-1.0)
+    cfg = dataclasses.replace(cfg, matching=every_match)
     loose = dataclasses.replace(cfg.pnp, reprojection_error=1000.0, min_inliers=4)
     reg.cfg = dataclasses.replace(cfg, pnp=loose)
     assert "guided" not in reg.register(image, K_img, cloud).timings_ms
