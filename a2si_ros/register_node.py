@@ -569,7 +569,8 @@ class RegisterNode(Node):
         reject = self._rejection(frame, res, cloud_frame)
         if reject:
             self.counts["rejected"] += 1
-            self._outcome(frame, DiagnosticStatus.WARN, f"rejected: {reject}", res, t_infer)
+            self._outcome(frame, DiagnosticStatus.WARN, f"rejected: {reject}{note}", res,
+                          t_infer)
             return
         self._publish_pose(frame, image, res, cloud_frame)
         with self._lock:
