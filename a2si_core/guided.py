@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from a2si_core.config import PnPConfig
-from a2si_core.geometry import make_transform
+from a2si_core.geometry import make_transform, project, transform_points
 from a2si_core.pnp import refine_pose_robust
 
 # Points compared with their windows per batch: bounds the gathered (points x window x C)
@@ -56,18 +56,12 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         # a fixed generator: the same cloud gives the same subset, so results repeat
         subset = np.sort(np.random.default_rng(0).permutation(len(points))[:cfg.guided_max_points])
         points, pcd_f = points[subset], pcd_f[torch.from_numpy(subset)]
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     T = np.asarray(T_cam_from_cloud, dtype=np.float64).copy()
     used = 0
     for radius in cfg.guided_radii:
-        cam = points @ T[:3, :3].T + T[:3, 3]
-        z = cam[:, 2]
-        in_front = z > 0
-        zs = np.where(in_front, z, 1.0)
-        col = np.floor((fx * cam[:, 0] / zs + cx + 0.5) / stride)
-        row = np.floor((fy * cam[:, 1] / zs + cy + 0.5) / stride)
-        inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        visible = np.nonzero(in_front & inside)[0]
+        uv, z = project(K, transform_points(T, points))      # behind the camera: inf pixels
+        col, row = np.floor((uv + 0.5) / stride).T
+        visible = np.nonzero((col >= 0) & (col < width) & (row >= 0) & (row < height))[0]
         if cfg.guided_visibility_margin > 0:
             visible = visible[_front_most(z[visible], row[visible], col[visible], width, cfg)]
         offsets = _window_offsets(radius, cfg.guided_window_side)

@@ -16,6 +16,9 @@ from a2si_core.registrar import Registrar
 HF, WF, STRIDE, C = 60, 80, 2, 32            # fine map of a 120x160 network input
 K = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
 T_GT = make_transform(cv2.Rodrigues(np.array([0.02, -0.05, 0.01]))[0], [0.05, -0.02, 0.1])
+# ~10 cm and 2 degrees off: the kind of near miss PnP leaves on unseen rooms
+T_NEAR_MISS = (make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05])
+               @ T_GT)
 
 
 def _scene(seed=0):
@@ -40,8 +43,7 @@ def _scene(seed=0):
 
 def test_guided_refinement_walks_a_perturbed_pose_in():
     img_f, coords, pcd_f, points = _scene()
-    # ~10 cm and 2 degrees off: the kind of near miss PnP leaves on unseen rooms
-    T0 = make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05]) @ T_GT
+    T0 = T_NEAR_MISS
     pts = points.double().numpy()
     before = registration_rmse(pts, T0, T_GT)
     cfg = PnPConfig(guided=True, guided_max_points=0)
@@ -105,7 +107,7 @@ def test_visibility_test_ignores_points_hidden_behind_the_front_surface():
 
 def test_sampled_wide_windows_still_walk_the_pose_in_and_bad_sides_are_named():
     img_f, coords, pcd_f, points = _scene()
-    T0 = make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05]) @ T_GT
+    T0 = T_NEAR_MISS
     cfg = PnPConfig(guided=True, guided_radii=(16, 12, 8, 6, 4, 3, 2, 1), guided_window_side=9)
     T, _ = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
     assert registration_rmse(points.double().numpy(), T, T_GT) < 0.02
@@ -116,7 +118,7 @@ def test_sampled_wide_windows_still_walk_the_pose_in_and_bad_sides_are_named():
 
 def test_a_point_budget_re_matches_a_fixed_subset():
     img_f, coords, pcd_f, points = _scene()
-    T0 = make_transform(cv2.Rodrigues(np.array([0.0, 0.035, 0.0]))[0], [0.08, 0.0, 0.05]) @ T_GT
+    T0 = T_NEAR_MISS
     cfg = PnPConfig(guided=True, guided_max_points=300)
     T, used = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
     T2, _ = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
