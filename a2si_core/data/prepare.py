@@ -297,6 +297,7 @@ class PairSample:
     overlap: float
     seq: str = ""
     image_index: int = -1           # frame index of the image in its sequence
+    fragment_frames: tuple[int, int] | None = None  # cloud's (first, last) frame; None: unknown
 
 
 class PairDataset:
@@ -375,7 +376,8 @@ class PairDataset:
             K=K, points=self.load_points(p),
             T_cam_from_cloud=np.asarray(p["T_cam_from_cloud"], dtype=np.float64),
             overlap=float(p["overlap"]), seq=p.get("seq", ""),
-            image_index=int(p.get("image_index", -1)))
+            image_index=int(p.get("image_index", -1)),
+            fragment_frames=(int(p["fragment"]["start"]), int(p["fragment"]["end"])))
 
 
 def frame_range_arg(text: str) -> slice:

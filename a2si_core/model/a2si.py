@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from a2si_core.config import MatchingConfig, ModelConfig
 from a2si_core.model.agents import AgentOutputs, IterativeAgentsSelection
 from a2si_core.model.image_backbone import ImageBackbone
+from a2si_core.model.pretrained_backbone import PretrainedImageBackbone
 from a2si_core.model.interaction import BaselineTransformer, ReliableAgentsInteraction
 from a2si_core.model.matching import (CoarseMatches, FineMatches, coarse_matching,
                                       fine_matching, patch_pixel_indices)
@@ -55,7 +56,8 @@ _NORMALIZE_EPS = 1e-12   # F.normalize's default: only guards an all-zero featur
 class ModelInputs:
     """One image-cloud pair, ready for ``A2SI.forward``.
 
-    image: (1, Cin, H, W) float32, the network input (``cfg.image_size``), mean-subtracted.
+    image: (1, Cin, H, W) float32, the network input (``cfg.image_size``), mean-subtracted for the
+        ResNet encoder, [0, 1] for a pretrained one.
     K: (3, 3) float64 intrinsics at the network input resolution.
     pyramid: PointPyramid of the cleaned cloud (level 0 = the fine points).
     original_size: (H0, W0) of the caller's image.
@@ -160,10 +162,13 @@ def prepare_image(image: np.ndarray, K: np.ndarray, cfg: ModelConfig
     S = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
     img = torch.from_numpy(np.ascontiguousarray(image)).float().div_(255.0)
     img = img[None] if img.dim() == 2 else img.permute(2, 0, 1)                 # (Cin, H, W)
-    # Per-image mean subtraction (the baseline's "mean subtracted" input): a global
-    # brightness offset does not reach the network.
-    img = (img - img.mean(dim=(1, 2), keepdim=True))[None]                       # (1, Cin, H, W)
-    return img, S @ K, (sx, sy)
+    if cfg.image.encoder == "resnet":
+        # Per-image mean subtraction (the baseline's "mean subtracted" input): a global
+        # brightness offset does not reach the network. A pretrained encoder gets the [0, 1]
+        # image its BatchNorm statistics were computed on (the phase map is the same either
+        # way: removing the mean only zeroes the DC term, whose phase is 0 in both cases).
+        img = img - img.mean(dim=(1, 2), keepdim=True)
+    return img[None], S @ K, (sx, sy)                                            # (1, Cin, H, W)
 
 
 def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: ModelConfig
@@ -288,7 +293,8 @@ class A2SI(nn.Module):
         self._check_config(cfg)
         self.cfg = cfg
         ic, d = cfg.interaction, cfg.interaction.d_model
-        self.image_backbone = ImageBackbone(cfg.image)
+        self.image_backbone = (ImageBackbone(cfg.image) if cfg.image.encoder == "resnet"
+                               else PretrainedImageBackbone(cfg.image))
         self.phase = (PhaseMapExtractor(cfg.phase, cfg.image.in_channels, cfg.image.coarse_channels)
                       if cfg.phase.enabled else None)
         self.point_backbone = KPFCNN(cfg.point)

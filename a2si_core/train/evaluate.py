@@ -3,6 +3,7 @@
     a2si-eval --dataset 7scenes|rgbdv2|synthetic --root DIR [--split train|val|test|all]
               [--frames START:END] [--image-stride N] [--checkpoint PATH] [--variant V]
               --json OUT.json [--out-dir DIR] [--max-pairs N] [--pictures 4]
+              [--train-data SPEC ... [--train-frames START:END[,...]]]
 
 Every pair goes through ``Registrar.register`` (image, K, cloud only; no depth, no GT). The GT
 depth and pose are used afterwards, for the metrics of ``a2si_core.metrics``: IR, FMR, RR, PIR,
@@ -11,10 +12,18 @@ patch pairs, which the registration result does not carry: they are recomputed f
 forward pass's outputs (captured with a forward hook) with the model's own
 ``coarse_matching``.
 
-Outputs: the table on stdout; ``--json`` with {"mean", "scenes", "pairs", "checkpoint",
-"config", "dataset"}; with ``--out-dir``: ``corr_<k>.png`` correspondence pictures of a few
-pairs (image left, the cloud seen from the GT camera right, green lines = matches within the
-IR threshold, red = wrong) and ``rmse.png`` (per-pair RMSE, log scale, RR threshold marked).
+How far the evaluation is from training (``a2si_core.view_distance``): RR and IR per
+image-fragment gap bucket, always; with ``--train-data`` (the training run's --data specs and
+``--train-frames`` its --frames), each image's view distance to the training cameras (GT
+poses of both, read from the raw roots: this is evaluation, the model never sees them), their
+histogram and RR and IR per distance bucket.
+
+Outputs: the tables on stdout; ``--json`` with {"mean", "scenes", "pairs", "generalisation",
+"checkpoint", "config", "dataset"}; with ``--out-dir``: ``corr_<k>.png`` correspondence
+pictures of a few pairs (image left, the cloud seen from the GT camera right, green lines =
+matches within the IR threshold, red = wrong), ``rmse.png`` (per-pair RMSE, log scale, RR
+threshold marked) and ``generalisation.png`` (the view-distance histogram, RR and IR per
+distance and per gap bucket).
 """
 from __future__ import annotations
 
@@ -30,12 +39,14 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from a2si_core.config import ModelConfig, apply_inference_overrides, make_config
+from a2si_core.config import PRESETS, ModelConfig, apply_inference_overrides, make_config
 from a2si_core.geometry import project, transform_points
 from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
                                evaluate_pair, format_table1)
 from a2si_core.model.matching import coarse_matching
 from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
+from a2si_core.view_distance import (DEFAULT_MAX_ANGLE_DEG, Cameras, bucket_report,
+                                     format_report, fragment_gap, read_cameras)
 
 log = logging.getLogger("a2si.eval")
 
@@ -123,7 +134,10 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
                                 pixels=res.pixels, corr_points=res.points, depth=s.depth, K=s.K,
                                 patch_pairs=pairs, patch_overlap=overlap)
             rec.update(num_inliers=int(res.num_inliers), reason=res.reason,
-                       time_ms=1000.0 * times[-1])
+                       time_ms=1000.0 * times[-1], seq=s.seq, image_index=s.image_index,
+                       fragment=None if s.fragment_frames is None else list(s.fragment_frames),
+                       gap=None if s.fragment_frames is None
+                       else fragment_gap(s.image_index, s.fragment_frames))
             records.append(rec)
             if int(i) in pic_idx and out_dir is not None:
                 pic_count += 1
@@ -207,14 +221,113 @@ def save_rmse_plot(path: Path, records: list[dict], threshold: float = RR_THRESH
     plt.close(fig)
 
 
+def save_generalisation_plot(path: Path, report: dict) -> None:
+    """``bucket_report`` output as bars: the view-distance histogram (images), RR and IR per
+    distance bucket (when measured) and per image-fragment gap bucket."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [k for k in ("histogram", "distance", "gap") if k in report]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 3.8), dpi=90,
+                             squeeze=False)
+    for ax, key in zip(axes[0], panels):
+        if key == "histogram":
+            hist = report["histogram"]
+            x = np.arange(len(hist["buckets"]))
+            ax.bar(x, hist["views"], color="tab:blue")
+            ax.set_xticks(x, hist["buckets"], fontsize=8)
+            ax.set_xlabel("view distance (m)")
+            ax.set_ylabel("images")
+            ax.set_title("distance to the nearest training view", fontsize=9)
+            continue
+        rows = report[key]
+        x = np.arange(len(rows))
+        rr = [100 * r["RR"] if math.isfinite(r["RR"]) else 0.0 for r in rows]
+        ir = [100 * r["IR"] if math.isfinite(r["IR"]) else 0.0 for r in rows]
+        ax.bar(x - 0.2, rr, 0.4, color="tab:green", label="RR")
+        ax.bar(x + 0.2, ir, 0.4, color="tab:orange", label="IR")
+        for xi, r in zip(x, rows):
+            ax.text(xi, 102, f"{r['pairs']}", ha="center", fontsize=7)
+        ax.set_xticks(x, [r["bucket"] for r in rows], fontsize=8)
+        ax.set_ylim(0, 125)
+        ax.set_ylabel("%")
+        ax.set_xlabel("view distance (m)" if key == "distance" else "image-fragment gap (frames)")
+        ax.set_title(f"RR / IR per {'view distance' if key == 'distance' else 'gap'} "
+                     "(numbers: pairs)", fontsize=9)
+        ax.legend(fontsize=8, loc="upper center", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
                       image_stride: int, cache_dir: str | None, progress: bool,
                       fragment_frames: int | None = None):
     from a2si_core.train.train import open_pairs
 
-    spec = root if dataset == "manifest" else f"{dataset}:{root}"
-    return open_pairs(spec, split, frames, image_stride,
+    return open_pairs(eval_spec(dataset, root), split, frames, image_stride,
                       Path(cache_dir) if cache_dir else None, progress, fragment_frames)
+
+
+def eval_spec(dataset: str, root: str) -> str:
+    """--dataset and --root as an a2si-train --data SPEC."""
+    return root if dataset == "manifest" else f"{dataset}:{root}"
+
+
+def raw_source(spec: str) -> tuple[str, Path]:
+    """A --data SPEC -> (reader dataset, raw root) holding its frames and GT poses.
+
+    ``7scenes:ROOT`` / ``rgbdv2:ROOT`` as given, ``synthetic:DIR`` in the layout a2si-synth
+    wrote, anything else a prepared manifest (file or folder): its dataset and raw_root.
+    """
+    from a2si_core.data.prepare import load_manifest
+    from a2si_core.train.train import synthetic_layout
+
+    dataset, _, root = spec.partition(":")
+    if dataset in ("7scenes", "rgbdv2"):
+        return dataset, Path(root)
+    if dataset == "synthetic":
+        return synthetic_layout(root), Path(root)
+    manifest, _ = load_manifest(spec)
+    return manifest["dataset"], Path(manifest["raw_root"])
+
+
+def read_spec_cameras(specs: list[str], frames: str | None, split: str) -> Cameras:
+    """Camera poses of the frames of ``specs`` (--data SPECs) in ``frames`` (START:END[,...])
+    and ``split``, as a2si-train selects them."""
+    from a2si_core.train.train import parse_frames
+
+    ranges = parse_frames(frames)
+    cams = Cameras()
+    for spec in specs:
+        dataset, root = raw_source(spec)
+        cams = cams.union(read_cameras(dataset, root, ranges, split))
+    return cams
+
+
+def generalisation_report(records: list[dict], train: Cameras | None = None,
+                          evaluated: Cameras | None = None,
+                          max_angle_deg: float = DEFAULT_MAX_ANGLE_DEG) -> dict:
+    """RR / IR per image-fragment gap and, with ``train`` (the training cameras) and
+    ``evaluated`` (poses of the evaluated images), per view distance: ``bucket_report``.
+
+    Adds "view_distance" (m, inf = no training view) to each record when measured. The gap
+    table is left out when a record has no gap (pairs not built from a manifest).
+    """
+    gaps = [r.get("gap") for r in records]
+    distances = None
+    if train is not None:
+        distances = [train.view_distance(r["scene"],
+                                         evaluated.pose(r["scene"], r["seq"], r["image_index"]),
+                                         max_angle_deg) for r in records]
+        for r, d in zip(records, distances):
+            r["view_distance"] = d
+    report = bucket_report([r["RR"] > 0 for r in records], [r["IR"] for r in records],
+                           gap=None if any(g is None for g in gaps) else gaps,
+                           distances=distances,
+                           views=[(r["scene"], r["seq"], r["image_index"]) for r in records])
+    return {"max_angle_deg": max_angle_deg, **report}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -227,15 +340,15 @@ def build_parser() -> argparse.ArgumentParser:
                          "'manifest': a prepared manifest from a2si-prepare)")
     ap.add_argument("--root", required=True)
     ap.add_argument("--split", default="all", choices=["train", "val", "test", "all"])
-    ap.add_argument("--frames", default=None, metavar="START:END",
-                    help="frame range, END exclusive (e.g. 450:600)")
+    ap.add_argument("--frames", default=None, metavar="START:END[,...]",
+                    help="frame range(s), END exclusive (e.g. 450:600)")
     ap.add_argument("--image-stride", type=int, default=25)
     ap.add_argument("--fragment-frames", type=int, default=None,
                     help="depth frames fused per cloud (raw roots; default the paper's 25)")
     ap.add_argument("--checkpoint", default=None, help=f"default: {DEFAULT_CHECKPOINT}")
     ap.add_argument("--variant", default=None, help="expected variant of the checkpoint "
                     "(M1-M8); with --random-weights, the variant to build")
-    ap.add_argument("--preset", default="live", choices=["paper", "live"],
+    ap.add_argument("--preset", default="live", choices=sorted(PRESETS),
                     help="with --random-weights only")
     ap.add_argument("--random-weights", action="store_true",
                     help="evaluate an untrained model (a floor for comparison, smoke tests)")
@@ -250,6 +363,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="inference setting override (matching.* or pnp.*), e.g. "
                          "pnp.iterations=50000; repeatable")
     ap.add_argument("--model-name", default=None, help="row label of the table")
+    ap.add_argument("--train-data", action="append", default=[], metavar="SPEC",
+                    help="the training run's --data (repeatable): report each image's distance "
+                         "to the training views and RR per distance bucket")
+    ap.add_argument("--train-frames", default=None, metavar="START:END[,...]",
+                    help="the training run's --frames (e.g. 0:275,475:600; default all)")
+    ap.add_argument("--train-split", default="all", choices=["train", "val", "test", "all"],
+                    help="the training run's --split")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -278,6 +398,14 @@ def main(argv=None) -> int:
         if args.overrides:
             reg = Registrar(reg.model, apply_inference_overrides(reg.cfg, args.overrides),
                             reg.device, reg.metadata)
+        if args.train_frames and not args.train_data:
+            raise ValueError("--train-frames needs --train-data")
+        # Both camera sets are read before the evaluation, so a wrong root fails at once.
+        train_cams = evaluated_cams = None
+        if args.train_data:
+            train_cams = read_spec_cameras(args.train_data, args.train_frames, args.train_split)
+            evaluated_cams = read_spec_cameras([eval_spec(args.dataset, args.root)], args.frames,
+                                               "all")
         data = open_eval_dataset(args.dataset, args.root, args.split, args.frames,
                                  args.image_stride, args.cache_dir, not args.quiet,
                                  args.fragment_frames)
@@ -285,12 +413,21 @@ def main(argv=None) -> int:
                              progress=not args.quiet,
                              pictures=args.pictures if args.out_dir else 0,
                              out_dir=args.out_dir)
+        generalisation = generalisation_report(res["pairs"], train_cams, evaluated_cams)
     except (ValueError, FileNotFoundError) as exc:
         print(f"a2si-eval: error: {exc}", file=sys.stderr)
         return 2
     name = args.model_name or f"A2SI-{reg.cfg.variant}"
     print(format_table1(res, name))
+    print()
+    print(format_report(generalisation, generalisation["max_angle_deg"]))
+    if args.out_dir:
+        save_generalisation_plot(Path(args.out_dir) / "generalisation.png", generalisation)
+    generalisation.update(train_data=args.train_data, train_frames=args.train_frames,
+                          train_split=args.train_split,
+                          train_cameras=len(train_cams) if train_cams is not None else 0)
     payload = {"mean": res["mean"], "scenes": res["scenes"], "pairs": res["pairs"],
+               "generalisation": generalisation,
                "seconds_per_pair": res["seconds_per_pair"], "checkpoint": source,
                "preset": reg.cfg.preset, "variant": reg.cfg.variant,
                "dataset": {"dataset": args.dataset, "root": str(args.root), "split": args.split,

@@ -49,7 +49,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
-from a2si_core.config import (ModelConfig, apply_inference_overrides, apply_overrides,
+from a2si_core.config import (PRESETS, ModelConfig, apply_inference_overrides, apply_overrides,
                               make_config, parse_value)
 from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patch_overlaps)
 from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
@@ -133,17 +133,29 @@ _RESUMABLE_CHANGES = {"epochs", "checkpoint_every", "val_every", "val_max_pairs"
 # Data
 # --------------------------------------------------------------------------------------------
 
-def parse_frames(text: str | None):
-    """'START:END' -> range(START, END) (END exclusive); None -> None."""
+def parse_frames(text: str | None) -> list[range] | None:
+    """'START:END[,START:END...]' -> ranges (END exclusive); None -> None.
+
+    Several ranges select their union, e.g. '0:275,475:600' to train around a held-out
+    stretch; each range is prepared on its own, so no fragment straddles a gap.
+    """
     if text is None:
         return None
-    try:
-        start, end = (int(x) for x in text.split(":"))
-    except ValueError:
-        raise ValueError(f"frames '{text}' is not START:END") from None
-    if end <= start or start < 0:
-        raise ValueError(f"frames '{text}' is an empty or negative range")
-    return range(start, end)
+    ranges = []
+    for part in text.split(","):
+        try:
+            start, end = (int(x) for x in part.split(":"))
+        except ValueError:
+            raise ValueError(f"frames '{text}' is not START:END[,START:END...]") from None
+        if end <= start or start < 0:
+            raise ValueError(f"frames '{text}': '{part}' is an empty or negative range")
+        ranges.append(range(start, end))
+    ranges.sort(key=lambda r: r.start)
+    for a, b in zip(ranges, ranges[1:]):
+        if b.start < a.stop:
+            raise ValueError(f"frames '{text}': ranges {a.start}:{a.stop} and "
+                             f"{b.start}:{b.stop} overlap")
+    return ranges
 
 
 def synthetic_layout(root: str | Path) -> str:
@@ -162,14 +174,24 @@ def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
     fused per cloud (None = the paper's 25).
     """
     from a2si_core.data.prepare import PairDataset
+    from a2si_core.data.readers import open_reader
 
-    rng = parse_frames(frames)
-    if ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic"):
-        dataset, root = spec.split(":", 1)
-        if dataset == "synthetic":
-            dataset = synthetic_layout(root)
-        if not Path(root).is_dir():
-            raise ValueError(f"data root '{root}' does not exist")
+    ranges = parse_frames(frames)
+    raw = ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic")
+    if ranges is not None and len(ranges) > 1:
+        if raw:
+            # a shorter root (e.g. a 60-frame synthetic room beside redkitchen) may hold frames
+            # of only some of the ranges; a range it has no frames in is not an error
+            dataset, root = _raw_spec(spec)
+            kept = [r for r in ranges
+                    if any(seq.frames for seq in
+                           open_reader(dataset, root, split=split, frames=r).sequences())]
+            ranges = kept or ranges[:1]     # none: the first one raises the reader's error
+        return ConcatPairs([open_pairs(spec, split, f"{r.start}:{r.stop}", image_stride,
+                                       cache_root, progress, fragment_frames) for r in ranges])
+    rng = ranges[0] if ranges else None
+    if raw:
+        dataset, root = _raw_spec(spec)
         cache = None
         if cache_root is not None:
             resolved = Path(root).resolve()
@@ -184,6 +206,16 @@ def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
                            frames=rng, cache_dir=cache, progress=progress,
                            fragment_frames=fragment_frames)
     return PairDataset(spec, split=split, frames=rng, progress=progress)
+
+
+def _raw_spec(spec: str) -> tuple[str, str]:
+    """'7scenes:ROOT' / 'rgbdv2:ROOT' / 'synthetic:DIR' -> (reader dataset, existing root)."""
+    dataset, root = spec.split(":", 1)
+    if dataset == "synthetic":
+        dataset = synthetic_layout(root)
+    if not Path(root).is_dir():
+        raise ValueError(f"data root '{root}' does not exist")
+    return dataset, root
 
 
 class ConcatPairs:
@@ -435,7 +467,13 @@ class Trainer:
             # weights only: optimiser, lr schedule and the tri-stage epochs start afresh
             self.model.load_state_dict(load_checkpoint(tcfg.init, self.cfg,
                                                        map_location=self.device).state_dict)
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tcfg.lr,
+        elif self.cfg.image.encoder != "resnet":
+            # from scratch, but the image encoder starts from its published weights (a resume
+            # overwrites them with the run's own in try_resume)
+            self.model.image_backbone.load_pretrained_encoder()
+        # A frozen encoder's parameters have requires_grad off: Adam never touches them.
+        self.optimizer = torch.optim.Adam([p for p in self.model.parameters() if p.requires_grad],
+                                          lr=tcfg.lr,
                                           weight_decay=tcfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.ExponentialLR(self.optimizer, tcfg.lr_decay)
         self.schedule = TriStageSchedule(self.cfg.agents)
@@ -741,7 +779,7 @@ def build_parser() -> argparse.ArgumentParser:
         "from RUN_DIR/last.pt. Multi-process: torchrun --nproc_per_node N -m "
         "a2si_core.train.train ..."))
     ap.add_argument("--run-dir", help="output folder (checkpoints, metrics.jsonl, tb/)")
-    ap.add_argument("--preset", default=d.preset, choices=["paper", "live"])
+    ap.add_argument("--preset", default=d.preset, choices=sorted(PRESETS))
     ap.add_argument("--variant", default=d.variant, choices=[f"M{i}" for i in range(1, 9)])
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="model config override, e.g. point.max_points=4000 (repeatable); with "
@@ -752,8 +790,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--data", action="append", default=[], metavar="SPEC",
                     help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)")
     ap.add_argument("--split", default=d.split, choices=["train", "val", "test", "all"])
-    ap.add_argument("--frames", default=None, metavar="START:END",
-                    help="frame range of the real data, END exclusive (e.g. 0:450)")
+    ap.add_argument("--frames", default=None, metavar="START:END[,...]",
+                    help="frame range(s) of the data, END exclusive (e.g. 0:450; 0:275,475:600 "
+                         "for the far-view split)")
     ap.add_argument("--image-stride", type=int, default=d.image_stride)
     ap.add_argument("--val-data", action="append", default=[], metavar="SPEC")
     ap.add_argument("--val-split", default=d.val_split, choices=["train", "val", "test", "all"])
