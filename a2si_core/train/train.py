@@ -105,6 +105,9 @@ class TrainConfig:
     val_every: int = 0                        # epochs between validations (0 = never)
     val_max_pairs: int = 0                    # 0 = all validation pairs
     init: str | None = None                   # checkpoint whose weights start the run (fine-tune)
+    novel_views: float = 0.0                  # share of samples whose image is a novel view
+    map_crops: float = 0.0                    # share of samples whose cloud is a training-map crop
+    photometric: bool = False                 # photometric augmentation of the training images
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -218,6 +221,51 @@ def _raw_spec(spec: str) -> tuple[str, str]:
     return dataset, root
 
 
+def open_frames(spec: str, split: str, frames: str | None) -> tuple[Path, list]:
+    """The raw frames behind one --data entry: (raw root, Sequences). The training maps of
+    novel views and map crops are fused from them, so they are exactly the frames the pairs
+    may use: the split and --frames ranges, and for a manifest only the frames its pairs'
+    fragments and images span (a folder prepared with --frames 0:450 must not bring the
+    validation frames of its raw root into a map)."""
+    from a2si_core.data.prepare import load_manifest
+    from a2si_core.data.readers import open_reader
+
+    ranges = parse_frames(frames)
+    selection = None if ranges is None else sorted(set().union(*ranges))
+    covered = None
+    if ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic"):
+        dataset, root = _raw_spec(spec)
+    else:
+        manifest, _ = load_manifest(spec)
+        dataset, root = manifest["dataset"], manifest["raw_root"]
+        covered = {}
+        for p in manifest["pairs"]:
+            if split == "all" or p.get("split") in (None, split):
+                span = range(p["fragment"]["start"], p["fragment"]["end"] + 1)
+                covered.setdefault((p["scene"], p.get("seq", "")), set()).update(
+                    span, [p["image_index"]])
+    sequences = []
+    for seq in open_reader(dataset, root, split=split, frames=selection).sequences():
+        if covered is not None:
+            keep = covered.get((seq.scene, seq.name), set())
+            seq.frames = [f for f in seq.frames if f.index in keep]
+        if seq.frames:
+            sequences.append(seq)
+    return Path(root), sequences
+
+
+def mix_config(tcfg: TrainConfig):
+    """The MixConfig of --novel-views / --map-crops / --photometric, or None when all are off
+    (the pairs are then used as they are)."""
+    from a2si_core.data.photometric import PhotometricConfig
+    from a2si_core.data.training_mix import MixConfig
+
+    if not (tcfg.novel_views or tcfg.map_crops or tcfg.photometric):
+        return None
+    return MixConfig(novel_views=tcfg.novel_views, map_crops=tcfg.map_crops,
+                     photometric=PhotometricConfig() if tcfg.photometric else None)
+
+
 class ConcatPairs:
     """Several PairDatasets as one index space (no copies)."""
 
@@ -227,6 +275,12 @@ class ConcatPairs:
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
+
+    def set_epoch(self, epoch: int) -> None:
+        """Forwarded to the parts that draw per-epoch samples (``TrainingMix``)."""
+        for part in self.parts:
+            if hasattr(part, "set_epoch"):
+                part.set_epoch(epoch)
 
     def __getitem__(self, i: int):
         k = int(np.searchsorted(self.offsets, i, side="right") - 1)
@@ -498,9 +552,19 @@ class Trainer:
         if self.train_data is None:
             if not self.tcfg.data:
                 raise ValueError("no training data: give --data at least once")
-            self.train_data = ConcatPairs([open_pairs(s, self.tcfg.split, self.tcfg.frames,
-                                                      self.tcfg.image_stride, cache, self.progress)
-                                           for s in self.tcfg.data])
+            parts = [open_pairs(s, self.tcfg.split, self.tcfg.frames, self.tcfg.image_stride,
+                                cache, self.progress) for s in self.tcfg.data]
+            mix = mix_config(self.tcfg)
+            if mix is not None:
+                from a2si_core.data.training_mix import SceneMaps, TrainingMix
+
+                # one mix per source, each with its own maps and random stream
+                parts = [TrainingMix(part, SceneMaps(*open_frames(spec, self.tcfg.split,
+                                                                  self.tcfg.frames),
+                                                     mix, cache, self.progress),
+                                     mix, seed=self.tcfg.seed, stream=k)
+                         for k, (spec, part) in enumerate(zip(self.tcfg.data, parts))]
+            self.train_data = ConcatPairs(parts)
         if len(self.train_data) == 0:
             raise ValueError("the training data has no pairs (check --data, --split, --frames)")
         if self.val_data is None and self.tcfg.val_data:
@@ -514,7 +578,10 @@ class Trainer:
         return self.tcfg.iters_per_epoch or per_rank
 
     def sample_order(self, epoch: int) -> np.ndarray:
-        """This rank's sample indices for ``epoch``: seeded permutations, repeated as needed."""
+        """This rank's sample indices for ``epoch``: seeded permutations, repeated as needed.
+        Data that draws per-epoch samples (novel views, map crops) is moved to ``epoch``."""
+        if hasattr(self.train_data, "set_epoch"):
+            self.train_data.set_epoch(epoch)
         n, need = len(self.train_data), self.iters_in_epoch() * self.dist.world_size
         order, k = [], 0
         while sum(len(o) for o in order) < need:
@@ -814,6 +881,15 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-augment", action="store_true")
     ap.add_argument("--max-points", type=int, default=d.augment.max_points,
                     help="random thinning of the training clouds")
+    ap.add_argument("--novel-views", type=float, default=d.novel_views, metavar="FRACTION",
+                    help="share of training samples whose image is rendered from the fused "
+                         "training map at a pose near the recorded one (0 = off)")
+    ap.add_argument("--map-crops", type=float, default=d.map_crops, metavar="FRACTION",
+                    help="share of training samples whose cloud is a frustum crop of the fused "
+                         "training map, the node's map-mode input (0 = off)")
+    ap.add_argument("--photometric", action="store_true",
+                    help="photometric augmentation of the training images (brightness, "
+                         "contrast, gamma, colour, blur, noise)")
     ap.add_argument("--supervision-stride", type=int, default=d.supervision_pixel_stride,
                     help="pixel stride of the GT patch overlaps (network input pixels)")
     ap.add_argument("--init", default=None, metavar="CKPT",
@@ -865,7 +941,8 @@ def config_from_args(args) -> TrainConfig:
         frames=args.frames, image_stride=args.image_stride, val_data=list(args.val_data),
         val_split=args.val_split, val_frames=args.val_frames,
         val_image_stride=args.val_image_stride,
-        val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init)
+        val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init,
+        novel_views=args.novel_views, map_crops=args.map_crops, photometric=args.photometric)
 
 
 def main(argv=None) -> int:
@@ -888,6 +965,7 @@ def main(argv=None) -> int:
         if args.threads:
             torch.set_num_threads(args.threads)
         tcfg = config_from_args(args)
+        mix_config(tcfg)                # bad --novel-views / --map-crops fail before any work
         info = init_distributed(args.device)
         device = args.device
         if device.startswith("cuda") and info.enabled:
