@@ -1,0 +1,315 @@
+"""Tracking for map mode, ROS-free: a constant-velocity motion model over the accepted poses,
+the TRACKING / LOST / SEARCHING state machine and the PnP seeding decision.
+
+    cfg = TrackingConfig()
+    tracker = Tracker(cfg)
+    prior = tracker.prior(stamp_s)         # (4,4) T_cam_from_map predicted for the image, or None
+    if tracker.wants_global_search:        # LOST (N rejections, or no pose yet) or SEARCHING
+        tracker.begin_search()             # LOST -> SEARCHING; the node runs the global search
+    ... register ...
+    tracker.on_accepted(stamp_s, T)        # -> TRACKING
+    tracker.on_rejected()                  # N consecutive ones while TRACKING -> LOST
+    tracker.relocalize()                   # the ~/relocalize service: -> SEARCHING
+    tracker.seed(stamp_s, T)               # an external prior (initialpose): -> TRACKING
+
+Poses are ``T_cam_from_map`` (map points -> OpenCV camera frame, docs/ARCHITECTURE.md), as the
+node publishes and ``localization.frustum_mask`` takes. Stamps are seconds (the image stamp,
+e.g. ``stamp_ns * 1e-9``), strictly increasing between accepted poses.
+
+Motion model: the camera pose in the map ``P(t) = T_map_from_cam(t)`` is assumed to move with a
+constant body-frame twist ``xi`` (a screw motion: constant angular velocity and constant
+velocity in the camera's own axes, the way a hand-held or robot-mounted camera moves over a
+fraction of a second). From the last two accepted poses at ``t0 < t1``:
+``xi = log(P(t0)^-1 P(t1)) / (t1 - t0)`` and ``P(t) = P(t1) exp((t - t1) xi)``, with the SE(3)
+exponential and logarithm in closed form (rotations through scipy's ``Rotation``). Any
+constant-twist trajectory, whatever the time gaps, is predicted exactly.
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from a2si_core.geometry import invert_transform
+from a2si_core.pnp import reprojection_errors
+
+# Below this rotation angle (rad) the SE(3) coefficients use their Taylor series: the closed
+# forms divide 0 by 0 at theta = 0 and lose digits well before (1 - cos(theta) at 1e-4 rad).
+_SMALL_ANGLE = 1e-3
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Tracking, relocalization and PnP seeding settings (one comment per field)."""
+    # Consecutive rejected frames while TRACKING before the state becomes LOST and a global
+    # search is requested: at 30 Hz, 5 frames is ~0.17 s without a trusted pose.
+    max_rejections: int = 5
+    # Velocity is only estimated from two accepted poses at most this far apart (s), and only
+    # extrapolated this far from the last one (further ahead the motion stops there): a
+    # velocity over seconds says little about the camera's motion now. With a longer gap
+    # between the two poses the model predicts the last pose (constant position).
+    max_velocity_gap_s: float = 1.0
+    # A prior "agrees" with the frame's matches when at least this many correspondences
+    # reproject within ``agree_reprojection_px`` at the prior pose ...
+    agree_min_inliers: int = 30
+    # ... and they are at least this share of all correspondences. The shipped model has
+    # ~25 % inliers at its registered pose on the validation pairs: a prior with 10 % lies in
+    # the basin the robust refit converges from.
+    agree_min_inlier_ratio: float = 0.10
+    # Reprojection threshold (network-input pixels, as the PnP config's
+    # ``reprojection_error``) for counting a correspondence as agreeing with the prior.
+    agree_reprojection_px: float = 4.0
+    # RANSAC iterations when the prior agrees: a check that no better pose is nearby, started
+    # from the prior (1/10 of the live preset's 1,000).
+    seeded_iterations: int = 100
+    # RANSAC iterations without an agreeing prior: the live preset's full search.
+    full_iterations: int = 1000
+
+    def __post_init__(self) -> None:
+        if self.max_rejections < 1:
+            raise ValueError(f"max_rejections must be >= 1, got {self.max_rejections}")
+        if not self.max_velocity_gap_s > 0:
+            raise ValueError(f"max_velocity_gap_s must be > 0, got {self.max_velocity_gap_s}")
+        if self.agree_min_inliers < 0:
+            raise ValueError(f"agree_min_inliers must be >= 0, got {self.agree_min_inliers}")
+        if not 0.0 <= self.agree_min_inlier_ratio <= 1.0:
+            raise ValueError(f"agree_min_inlier_ratio must lie in [0, 1], got "
+                             f"{self.agree_min_inlier_ratio}")
+        if not self.agree_reprojection_px > 0:
+            raise ValueError(f"agree_reprojection_px must be > 0, got "
+                             f"{self.agree_reprojection_px}")
+        if not 1 <= self.seeded_iterations <= self.full_iterations:
+            raise ValueError(f"need 1 <= seeded_iterations <= full_iterations, got "
+                             f"{self.seeded_iterations}, {self.full_iterations}")
+
+
+# ---------------------------------------------------------------------------- SE(3) maths
+def _hat(w: np.ndarray) -> np.ndarray:
+    """(3,) -> (3,3) skew-symmetric matrix, ``hat(w) @ v = w x v``."""
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _left_jacobian(w: np.ndarray) -> np.ndarray:
+    """(3,) rotation vector -> (3,3) V with ``exp([w, u]) = (Exp(w), V u)``."""
+    theta = float(np.linalg.norm(w))
+    W = _hat(w)
+    if theta < _SMALL_ANGLE:
+        a, b = 0.5 - theta ** 2 / 24.0, 1.0 / 6.0 - theta ** 2 / 120.0
+    else:
+        a = (1.0 - math.cos(theta)) / theta ** 2
+        b = (theta - math.sin(theta)) / theta ** 3
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(4,4) rigid transform -> (6,) twist ``[w, u]`` (rotation vector, then translation part),
+    so that ``se3_exp(se3_log(T)) == T``. Rotations of exactly pi have two logarithms; scipy
+    picks one."""
+    w = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    return np.concatenate([w, np.linalg.solve(_left_jacobian(w), T[:3, 3])])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(6,) twist ``[w, u]`` -> (4,4) rigid transform."""
+    xi = np.asarray(xi, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+    T[:3, 3] = _left_jacobian(xi[:3]) @ xi[3:]
+    return T
+
+
+def _check_pose(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"pose must be a finite (4,4) transform, got shape {T.shape}")
+    return T
+
+
+# ------------------------------------------------------------------------ motion model
+class ConstantVelocityModel:
+    """Constant body-frame twist over the last two accepted poses (see the module docstring)."""
+
+    def __init__(self, max_velocity_gap_s: float = TrackingConfig.max_velocity_gap_s):
+        if not max_velocity_gap_s > 0:
+            raise ValueError(f"max_velocity_gap_s must be > 0, got {max_velocity_gap_s}")
+        self.max_velocity_gap_s = max_velocity_gap_s
+        # (stamp s, T_map_from_cam (4,4)) of the last accepted pose, and the twist per second
+        # from the last two (None with fewer than two, or two too far apart in time)
+        self._last: tuple[float, np.ndarray] | None = None
+        self._twist: np.ndarray | None = None
+
+    @property
+    def has_pose(self) -> bool:
+        return self._last is not None
+
+    @property
+    def has_velocity(self) -> bool:
+        return self._twist is not None
+
+    def reset(self) -> None:
+        """Forget every pose (after LOST or a relocalization request)."""
+        self._last, self._twist = None, None
+
+    def update(self, stamp_s: float, T_cam_from_map: np.ndarray) -> None:
+        """Add an accepted pose at ``stamp_s``; stamps must increase."""
+        P = invert_transform(_check_pose(T_cam_from_map))
+        stamp_s = float(stamp_s)
+        if not math.isfinite(stamp_s):
+            raise ValueError(f"stamp must be finite, got {stamp_s}")
+        if self._last is not None:
+            t0, P0 = self._last
+            gap = stamp_s - t0
+            if gap <= 0:
+                raise ValueError(f"accepted poses must have increasing stamps: {stamp_s} after "
+                                 f"{t0}; reset() the model when time jumps back")
+            self._twist = (se3_log(invert_transform(P0) @ P) / gap
+                           if gap <= self.max_velocity_gap_s else None)
+        self._last = (stamp_s, P)
+
+    def predict(self, stamp_s: float) -> np.ndarray | None:
+        """(4,4) ``T_cam_from_map`` predicted for ``stamp_s``: None without any pose, the last
+        pose without a velocity (one pose, or the last two too far apart), else the last pose
+        moved by the twist over ``stamp_s - t_last``, clipped to +-``max_velocity_gap_s``
+        (negative gaps extrapolate backwards)."""
+        if self._last is None:
+            return None
+        t1, P1 = self._last
+        if self._twist is None:
+            return invert_transform(P1)
+        gap = float(np.clip(float(stamp_s) - t1, -self.max_velocity_gap_s,
+                            self.max_velocity_gap_s))
+        return invert_transform(P1 @ se3_exp(self._twist * gap))
+
+
+# ----------------------------------------------------------------------- state machine
+class TrackingState(str, enum.Enum):
+    """What the node reports in /diagnostics."""
+    TRACKING = "TRACKING"      # a trusted recent pose: each frame is registered at the prediction
+    LOST = "LOST"              # no trusted pose (none yet, or N rejections): a search is due
+    SEARCHING = "SEARCHING"    # a global search has started (after LOST or on request)
+
+
+class Tracker:
+    """Motion model plus TRACKING / LOST / SEARCHING.
+
+    Transitions: an accepted pose -> TRACKING (from any state); ``max_rejections`` consecutive
+    rejections while TRACKING -> LOST (the motion model is reset: its prior led to them);
+    ``begin_search`` LOST -> SEARCHING; ``relocalize`` (forced) -> SEARCHING from any state;
+    ``seed`` (an external prior) -> TRACKING without the old velocity.
+    Rejections while LOST or SEARCHING keep the state (the search goes on with the next frame).
+    The first state is LOST: without any pose the first frame needs a global search.
+    """
+
+    def __init__(self, cfg: TrackingConfig | None = None):
+        self.cfg = cfg or TrackingConfig()
+        self.motion = ConstantVelocityModel(self.cfg.max_velocity_gap_s)
+        self.state = TrackingState.LOST
+        self.consecutive_rejections = 0
+
+    @property
+    def wants_global_search(self) -> bool:
+        """True while there is no trusted pose to crop the map around."""
+        return self.state is not TrackingState.TRACKING
+
+    def prior(self, stamp_s: float) -> np.ndarray | None:
+        """The predicted ``T_cam_from_map`` while TRACKING, else None."""
+        if self.state is not TrackingState.TRACKING:
+            return None
+        return self.motion.predict(stamp_s)
+
+    def on_accepted(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
+        self.motion.update(stamp_s, T_cam_from_map)
+        self.state = TrackingState.TRACKING
+        self.consecutive_rejections = 0
+        return self.state
+
+    def on_rejected(self) -> TrackingState:
+        """A frame got no accepted pose (not registered, or rejected by the node's checks)."""
+        self.consecutive_rejections += 1
+        if (self.state is TrackingState.TRACKING
+                and self.consecutive_rejections >= self.cfg.max_rejections):
+            self.state = TrackingState.LOST
+            self.motion.reset()
+        return self.state
+
+    def begin_search(self) -> TrackingState:
+        """The node starts the global search it was asked for: LOST -> SEARCHING."""
+        if self.state is TrackingState.TRACKING:
+            raise ValueError("begin_search while TRACKING: no search was requested; "
+                             "relocalize() forces one")
+        self.state = TrackingState.SEARCHING
+        return self.state
+
+    def seed(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
+        """An external prior (e.g. RViz's initialpose): a re-initialisation, so the velocity
+        of the poses before it is dropped, and tracking starts from it."""
+        self.motion.reset()
+        return self.on_accepted(stamp_s, T_cam_from_map)
+
+    def relocalize(self) -> TrackingState:
+        """Forced relocalization (the ``~/relocalize`` service): drop the motion model and
+        search globally from the next frame on."""
+        self.motion.reset()
+        self.state = TrackingState.SEARCHING
+        self.consecutive_rejections = 0
+        return self.state
+
+
+# ------------------------------------------------------------------------- PnP seeding
+@dataclass(frozen=True)
+class PnPSeeding:
+    """How to run PnP for one frame."""
+    iterations: int            # RANSAC iterations
+    use_prior: bool            # seed PnP with the prior pose: a RANSAC hypothesis to beat and
+                               # the robust refit's start when RANSAC finds nothing better
+    reason: str                # why, for logs and diagnostics
+
+
+def prior_agreement(T_prior: np.ndarray, pixels: np.ndarray, points: np.ndarray,
+                    K: np.ndarray, threshold_px: float) -> int:
+    """How many correspondences reproject within ``threshold_px`` at the prior pose.
+
+    Args:
+        T_prior: (4,4) predicted ``T_cam_from_cloud``.
+        pixels: (M,2) (u, v) at the resolution ``K`` is for (the network's, for PnP).
+        points: (M,3) cloud points.
+        K: (3,3) intrinsics.
+        threshold_px: reprojection threshold in pixels.
+    Returns:
+        the number of agreeing correspondences (points behind the camera never agree:
+        their error is inf).
+    """
+    T_prior = _check_pose(T_prior)
+    pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pixels) != len(points):
+        raise ValueError(f"pixels and points differ in length: {len(pixels)} != {len(points)}")
+    if len(points) == 0:
+        return 0
+    errors = reprojection_errors(pixels, points, K, cv2.Rodrigues(T_prior[:3, :3])[0],
+                                 T_prior[:3, 3])
+    return int(np.count_nonzero(errors < threshold_px))
+
+
+def pnp_seeding(prior_inliers: int | None, num_correspondences: int,
+                cfg: TrackingConfig) -> PnPSeeding:
+    """The seeding policy, a pure function: a prior the matches agree with (``prior_inliers``
+    from ``prior_agreement``, None without a prior) seeds PnP and cuts RANSAC to
+    ``seeded_iterations``; otherwise full RANSAC from scratch."""
+    if num_correspondences < 0:
+        raise ValueError(f"num_correspondences must be >= 0, got {num_correspondences}")
+    if prior_inliers is None:
+        return PnPSeeding(cfg.full_iterations, False, "no prior")
+    if not 0 <= prior_inliers <= num_correspondences:
+        raise ValueError(f"prior_inliers must lie in [0, {num_correspondences}], got "
+                         f"{prior_inliers}")
+    ratio = prior_inliers / num_correspondences if num_correspondences else 0.0
+    if prior_inliers >= cfg.agree_min_inliers and ratio >= cfg.agree_min_inlier_ratio:
+        return PnPSeeding(cfg.seeded_iterations, True,
+                          f"prior agrees: {prior_inliers} inliers ({ratio:.0%})")
+    return PnPSeeding(cfg.full_iterations, False,
+                      f"prior disagrees: {prior_inliers} inliers ({ratio:.0%})")
