@@ -11,6 +11,8 @@ crop (at least ``min_points``) is one ``Registrar.register`` call, so the search
 cores) a 10 m x 10 m x 3 m room at crop 4 m / stride 2 m is ~5 x 5 x 2 = 50 candidate
 centres, i.e. 5-15 s once; ``max_crops`` bounds it (the most populated crops are kept).
 It runs only while no prior exists; afterwards each image costs one crop and one call.
+A grid of more than ``MAX_GRID_CANDIDATES`` centres is refused with the numbers; the node drops
+a map's far outliers (``far_outliers``) first, so one stray point cannot ask for one.
 """
 from __future__ import annotations
 
@@ -22,6 +24,36 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from a2si_core.geometry import invert_transform, rotation_error_deg, transform_points
+
+
+# Clouds are float32: at 1e5 m their spacing is 7.8 mm, under a third of the 2.5 cm voxel of
+# every preset; much farther out the voxel grid no longer sees the geometry (and int64 voxel
+# keys overflow near 1e17 m). The Registrar refuses clouds beyond it, the node priors and maps.
+MAX_COORDINATE_M = 1e5
+
+# A point is a far outlier when it lies farther from the cloud's (per-axis) median than
+# OUTLIER_FACTOR times the 90th-percentile distance, and at least OUTLIER_MIN_RADIUS_M: a sensor
+# scan's farthest legitimate returns sit within a few times that percentile, a stray return at
+# 1e6 m does not. Up to 10 % of the points can be such outliers before the percentile moves.
+OUTLIER_FACTOR = 10.0
+OUTLIER_MIN_RADIUS_M = 1.0
+
+
+def far_outliers(points: np.ndarray, factor: float = OUTLIER_FACTOR,
+                 min_radius: float = OUTLIER_MIN_RADIUS_M) -> np.ndarray:
+    """(N,) bool: the points far outside the cloud's bulk.
+
+    Why: the model encodes every superpoint around the cloud's centroid, so one point at 1e6 m
+    moves that centroid kilometres away from the rest and ruins the whole registration; a map's
+    bounding box (the global search grid) is likewise set by its outermost point.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N,3), got shape {pts.shape}")
+    if len(pts) == 0:
+        return np.zeros(0, dtype=bool)
+    dist = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+    return dist > max(factor * float(np.percentile(dist, 90)), min_radius)
 
 
 def frustum_mask(points: np.ndarray, T_cam_from_map: np.ndarray, K: np.ndarray,
@@ -58,6 +90,10 @@ def frustum_mask(points: np.ndarray, T_cam_from_map: np.ndarray, K: np.ndarray,
     return ok
 
 
+# Crop centres grid_crops may lay out: 2e7 centres are ~0.5 GB of coordinates and counts.
+MAX_GRID_CANDIDATES = 2e7
+
+
 def grid_crops(points: np.ndarray, crop_size: float, stride: float, min_points: int,
                max_crops: int) -> list[np.ndarray]:
     """Overlapping cubic crops of the map for the global search.
@@ -77,7 +113,15 @@ def grid_crops(points: np.ndarray, crop_size: float, stride: float, min_points: 
     if crop_size <= 0 or stride <= 0:
         raise ValueError(f"crop_size and stride must be > 0, got {crop_size}, {stride}")
     lo, hi = points.min(axis=0), points.max(axis=0)
-    counts = np.floor((hi - lo) / stride).astype(int) + 1
+    steps = np.floor((hi.astype(np.float64) - lo) / stride) + 1
+    total = float(np.prod(steps))
+    if not total <= MAX_GRID_CANDIDATES:
+        # refused before the grid is built: a far-flung map would otherwise ask for billions
+        raise ValueError(f"global search grid too large: the map spans "
+                         f"{np.round(hi.astype(np.float64) - lo, 1).tolist()} m, which at "
+                         f"stride {stride} m gives {total:.3g} crop centres (limit "
+                         f"{MAX_GRID_CANDIDATES:.0e}); raise global_stride or drop the far points")
+    counts = steps.astype(np.int64)
     axes = [lo[d] + stride * np.arange(counts[d]) for d in range(3)]
     centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
     # Chebyshev ball = axis-aligned cube around each centre.

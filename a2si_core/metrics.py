@@ -31,8 +31,8 @@ from collections import defaultdict
 import cv2
 import numpy as np
 
-from a2si_core.geometry import (make_transform, rotation_error_deg, transform_points,
-                                translation_error)
+from a2si_core.geometry import (is_rigid, make_transform, rotation_error_deg,
+                                transform_points, translation_error)
 
 IR_THRESHOLD = 0.05          # metres
 FMR_THRESHOLD = 0.10         # inlier ratio
@@ -95,7 +95,8 @@ def oracle_pose(pixels: np.ndarray, points: np.ndarray, errors: np.ndarray, K: n
                 threshold: float = IR_THRESHOLD) -> np.ndarray | None:
     """(4,4) T_cam_from_cloud fitted to the matches whose GT error is below ``threshold``
     (EPnP, then Levenberg-Marquardt on their reprojection error); None with fewer than
-    ``ORACLE_MIN_MATCHES`` such matches."""
+    ``ORACLE_MIN_MATCHES`` such matches, or when the fit is not a finite rigid pose (EPnP on
+    near-degenerate matches can return NaN): no oracle pose for that pair, not an error."""
     good = np.isfinite(errors) & (errors < threshold)
     if good.sum() < ORACLE_MIN_MATCHES:
         return None
@@ -109,7 +110,10 @@ def oracle_pose(pixels: np.ndarray, points: np.ndarray, errors: np.ndarray, K: n
         rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
     except cv2.error:        # degenerate (e.g. collinear) correct matches
         return None
-    return make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return None
+    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    return T if np.all(np.isfinite(T)) and is_rigid(T) else None
 
 
 def registration_rmse(points: np.ndarray, T_est, T_gt) -> float:

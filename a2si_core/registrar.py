@@ -14,6 +14,15 @@ the image backbone runs, so on a multi-core machine "point_pyramid" overlaps
 Pixels come back in the caller's
 image coordinates: the network works at ``cfg.image_size`` with K scaled to it, and PnP runs
 there (its threshold is in network pixels), so only the reported pixels are mapped back.
+
+Input that cannot be registered at all raises ``InputError`` (a ``ValueError``) naming the
+problem: wrong shapes or dtypes, a singular K, an image below the coarse patch grid, a cloud
+whose coordinates lie beyond ``MAX_COORDINATE_M``. Input that is well formed but degenerate is
+a normal unregistered result with its own reason: a cloud too small for the point backbone
+(fewer than two points at some pyramid level), too few matches or inliers. Points far outside
+the cloud's bulk (``localization.far_outliers``) are dropped and counted, as NaN rows are.
+``min_inliers`` holds after every pose step: a guided re-matching that leaves fewer inliers
+unregisters the pair rather than reporting a pose its correspondences do not support.
 """
 from __future__ import annotations
 
@@ -30,7 +39,10 @@ import torch
 
 from a2si_core.checkpoint import load_model
 from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
-from a2si_core.model.a2si import A2SI, ModelInputs, prepare_image, validate_pair
+from a2si_core.geometry import is_rigid
+from a2si_core.localization import MAX_COORDINATE_M, far_outliers
+from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image, validate_colors,
+                                  validate_pair)
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.guided import refine_pose_guided
 from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
@@ -38,6 +50,10 @@ from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
 log = logging.getLogger(__name__)
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "a2si_live.pt"
+
+
+class InputError(ValueError):
+    """Input ``Registrar.register`` refuses: the caller's data, not a failure of the model."""
 
 
 @dataclass
@@ -54,6 +70,7 @@ class RegistrationResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     reason: str = ""                 # "" when registered
     num_invalid_points: int = 0      # NaN/Inf rows removed from the input cloud
+    num_outlier_points: int = 0      # far outliers removed (localization.far_outliers)
 
 
 class Registrar:
@@ -71,6 +88,11 @@ class Registrar:
         self.metadata = dict(metadata or {})
         # numpy/scipy release the GIL: the pyramid really runs beside the image backbone.
         self._pyramid_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-pyramid")
+
+    @property
+    def min_image_size(self) -> tuple[int, int]:
+        """(rows, cols): smaller images are refused (the densest coarse patch grid)."""
+        return finest_grid(self.cfg)
 
     @classmethod
     def from_config(cls, cfg: ModelConfig, device: str | torch.device = "cpu",
@@ -105,29 +127,64 @@ class Registrar:
 
     # ----------------------------------------------------------------------------------------
 
-    def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray) -> RegistrationResult:
+    def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
+                 colors: np.ndarray | None = None) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
             image: HxWx3 uint8 RGB or HxW uint8, any size (resized internally, K scaled).
             K: (3, 3) intrinsics of ``image``.
-            points: (N, 3) float32/float64 cloud; NaN/Inf rows are removed and counted.
+            points: (N, 3) float32/float64 cloud; NaN/Inf rows and far outliers are removed
+                and counted.
+            colors: optional (N, 3) RGB per point, uint8 or float in [0, 1]; the rows removed
+                from ``points`` are removed here too. Used by ``point.use_color`` models only
+                (validated either way).
 
         Returns:
-            RegistrationResult.
+            RegistrationResult; a degenerate but well-formed input (a cloud too small for the
+            point backbone) is an unregistered result saying so.
 
         Raises:
-            ValueError: empty or all-NaN cloud, wrong shapes or dtypes, singular K, image
-                smaller than the coarse patch grid.
+            InputError (a ValueError): empty or all-NaN cloud, wrong shapes or dtypes, singular
+                K, image smaller than the coarse patch grid, cloud coordinates beyond
+                ``MAX_COORDINATE_M``.
         """
         t0 = time.perf_counter()
-        image, K, points, removed = validate_pair(image, K, points, self.cfg)
-        future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg)
+        try:
+            image, K, finite_points, removed = validate_pair(image, K, points, self.cfg)
+            colors = None if colors is None else validate_colors(colors, points)
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
+        points = finite_points
+        far = far_outliers(points)
+        num_far = int(far.sum())
+        if num_far:
+            points = points[~far]
+            colors = None if colors is None else colors[~far]
+        reach = float(np.abs(points).max())
+        if reach > MAX_COORDINATE_M:
+            raise InputError(f"cloud coordinates reach {reach:.3g} m, beyond {MAX_COORDINATE_M:g} m "
+                             "from its origin, where float32 points are coarser than the voxel "
+                             "grid; express the cloud in a local frame")
+        future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
         img, K_net, scale = prepare_image(image, K, self.cfg)
         timings = {"preprocess": 1000.0 * (time.perf_counter() - t0)}
+        removed_note = "".join(
+            f" ({n} {what} removed)" for n, what in ((removed, "NaN/Inf points"),
+                                                     (num_far, "far outlier points")) if n)
         with torch.no_grad():
             image_features = self.model.encode_image(img.to(self.device), timings)
             pyramid, timings["point_pyramid"] = future.result()
+            sizes = [len(level) for level in pyramid.points]
+            if min(sizes) < 2:
+                # The point backbone's group norms need two points per level: one is not an
+                # error of the caller's data format, just too little geometry to register.
+                timings["total"] = 1000.0 * (time.perf_counter() - t0)
+                voxel = self.cfg.point.input_voxel * 2 ** (len(sizes) - 1)
+                return _unregistered(
+                    f"cloud too small for the point backbone: {sizes[-1]} point(s) at its "
+                    f"coarsest level ({voxel:g} m voxels; 2 needed) from {len(points)} input "
+                    f"points{removed_note}", timings, removed, num_far)
             inputs = ModelInputs(image=img, K=K_net, pyramid=pyramid, original_size=image.shape[:2],
                                  scale=scale, num_invalid_points=removed).to(self.device)
             outputs = self.model(inputs, image_features)
@@ -146,10 +203,7 @@ class Registrar:
                                       outputs.img_coords_f, outputs.pcd_feats_f,
                                       outputs.pcd_points_f, inputs.K, self.cfg.image.fine_stride,
                                       self.cfg.pnp)
-            rvec = cv2.Rodrigues(T[:3, :3])[0]
-            inliers = reprojection_errors(pixels_net, points_m, inputs.K, rvec, T[:3, 3]
-                                          ) < self.cfg.pnp.reprojection_error
-            pnp = PnPResult(True, T, inliers, "")
+            pnp = _guided_result(T, pixels_net, points_m, inputs.K, self.cfg)
             timings["guided"] = 1000.0 * (time.perf_counter() - t2)
         timings["total"] = 1000.0 * (time.perf_counter() - t0)
 
@@ -157,17 +211,39 @@ class Registrar:
         pixels = np.stack([(pixels_net[:, 0] + 0.5) / sx - 0.5,
                            (pixels_net[:, 1] + 0.5) / sy - 0.5], axis=1)
         count = len(pixels)
-        reason = pnp.reason
-        if inputs.num_invalid_points and not pnp.registered:
-            reason += f" ({inputs.num_invalid_points} NaN/Inf points removed)"
+        reason = pnp.reason if pnp.registered else pnp.reason + removed_note
         return RegistrationResult(
             registered=pnp.registered, T_cam_from_cloud=pnp.T_cam_from_cloud, pixels=pixels,
             points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
             inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
-            reason=reason, num_invalid_points=inputs.num_invalid_points)
+            reason=reason, num_invalid_points=inputs.num_invalid_points,
+            num_outlier_points=num_far)
 
 
-def _timed_pyramid(points, cfg: ModelConfig):
+def _guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, K_net: np.ndarray,
+                   cfg: ModelConfig) -> PnPResult:
+    """The guided pose with its inliers among the correspondences, held to PnP's own rules: a
+    rigid, finite pose that at least ``pnp.min_inliers`` of them agree with."""
+    if not (np.isfinite(T).all() and is_rigid(T)):
+        return PnPResult(False, np.eye(4), np.zeros(len(pixels_net), bool),
+                         "guided re-matching returned a non-rigid pose")
+    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    inliers = reprojection_errors(pixels_net, points_m, K_net, rvec, T[:3, 3]
+                                  ) < cfg.pnp.reprojection_error
+    n = int(inliers.sum())
+    if n < cfg.pnp.min_inliers:
+        return PnPResult(False, np.eye(4), inliers, f"too few PnP inliers after guided "
+                                                    f"re-matching: {n} < {cfg.pnp.min_inliers}")
+    return PnPResult(True, T, inliers, "")
+
+
+def _unregistered(reason: str, timings: dict[str, float], removed: int, num_far: int
+                  ) -> RegistrationResult:
+    return RegistrationResult(False, np.eye(4), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0),
+                              np.zeros(0, bool), 0, 0.0, timings, reason, removed, num_far)
+
+
+def _timed_pyramid(points, cfg: ModelConfig, colors: np.ndarray | None):
     t0 = time.perf_counter()
-    pyramid = build_point_pyramid(points, cfg.point)
+    pyramid = build_point_pyramid(points, cfg.point, colors)
     return pyramid, 1000.0 * (time.perf_counter() - t0)

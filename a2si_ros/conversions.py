@@ -68,6 +68,29 @@ def ns_to_stamp(ns: int) -> Time:
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
+# CDR encapsulation ids of plain (not parameter-list) CDR and XCDR2 data; bit 0 = little endian.
+_PLAIN_CDR = (0x0000, 0x0001, 0x0006, 0x0007)
+
+
+def serialized_dims(raw: bytes) -> tuple[int, int] | None:
+    """(height, width) of a serialized sensor_msgs/Image or PointCloud2, read without decoding
+    it: both start with std_msgs/Header (int32 sec, uint32 nanosec, string frame_id) followed
+    by uint32 height and width, 4-byte aligned in either CDR version. So a message far over a
+    size limit is refused before a second copy of its payload is made. None when the bytes
+    are not plain CDR or too short for those fields (the full decoding then decides).
+    """
+    view = memoryview(raw).cast("B")
+    if len(view) < 4 + 12 or int.from_bytes(view[:2], "big") not in _PLAIN_CDR:
+        return None
+    order = "little" if view[1] & 1 else "big"
+    body = view[4:]                       # alignment counts from the end of the encapsulation
+    pos = 12 + int.from_bytes(body[8:12], order)
+    pos += -pos % 4
+    if len(body) < pos + 8:
+        return None
+    return int.from_bytes(body[pos:pos + 4], order), int.from_bytes(body[pos + 4:pos + 8], order)
+
+
 # ----------------------------------------------------------------------------- images
 
 def image_to_numpy(msg: Image, max_pixels: int | None = None) -> np.ndarray:

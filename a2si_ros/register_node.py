@@ -10,6 +10,14 @@ callback, which runs alone in its own MutuallyExclusiveCallbackGroup and always 
 newest synchronised input from a single-slot mailbox. A MultiThreadedExecutor runs both, so
 no subscription ever waits for inference and memory is bounded by the sync queues plus one
 slot. Topics, parameters, frames and the covariance are documented in docs/ros.md.
+
+Input policy (every stream): a message is dropped with a diagnostic when it is malformed, when
+its header says it is over the size limit (images and clouds are taken serialized and sized
+from their header before decoding; the subscription is then recreated, which frees the buffer
+DDS grew for it), when it is stale or stamped in the future, or when it is not newer than its
+stream's last message. A future stamp never becomes the order reference, so one bad clock
+reading cannot hold back the messages after it; a stamp far behind it means the stream's clock
+was restarted (a bag replayed again) and resets the order, the synchroniser and the jump check.
 """
 from __future__ import annotations
 
@@ -36,6 +44,7 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from a2si_core import localization
@@ -43,7 +52,8 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.conversions import (ConversionError, Undistorter, camera_info_to_K,
                                   cloud_to_numpy, image_to_numpy, make_pose_stamped,
                                   make_pose_with_covariance, numpy_to_image,
-                                  pose_msg_to_matrix, stamp_to_ns, to_model_image)
+                                  pose_msg_to_matrix, serialized_dims, stamp_to_ns,
+                                  to_model_image)
 from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
 
 # REP-103 body axes (x forward, y left, z up) expressed in the OpenCV optical frame.
@@ -54,6 +64,10 @@ T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
 # The inference group needs one thread, conversions and diagnostics one more; a third keeps
 # diagnostics flowing while a burst of large clouds is being converted.
 EXECUTOR_THREADS = 3
+# A stamp this far behind its stream's last one is a restart of that stream's clock (a bag
+# replayed again, a driver restarted), not a reordering: DDS reorders by milliseconds, and the
+# age check keeps anything older than max_image_age out before this point.
+STREAM_RESTART_S = 2.0
 
 _F, _I, _S, _B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER,
                   ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_BOOL)
@@ -94,8 +108,12 @@ PARAMETERS: dict[str, tuple] = {
                         (1, 100), True),
     "sync_camera_info": (True, "true: CameraInfo is part of the synchronised set; false: the "
                          "latest CameraInfo is used with every image", None, True),
-    "max_image_age": (1.0, "images older (or further in the future) than this many seconds "
-                      "against the node clock are rejected; 0 disables", (0.0, 3600.0), False),
+    "max_image_age": (1.0, "images, clouds and synchronised CameraInfo older than this many "
+                      "seconds against the node clock are rejected; 0 disables", (0.0, 3600.0),
+                      False),
+    "max_future_stamp": (0.1, "messages stamped more than this many seconds ahead of the node "
+                         "clock are rejected (a clock fault; as the order reference they would "
+                         "hold back every later message); 0 disables", (0.0, 3600.0), False),
     "max_image_pixels": (4096 * 4096, "larger images are rejected", (1, 1 << 28), False),
     "max_cloud_points": (2_000_000, "larger clouds (height*width) are rejected", (1, 1 << 28),
                          False),
@@ -212,10 +230,12 @@ class RegisterNode(Node):
         self.undistort = Undistorter()
         self.rates = {k: RateMeter() for k in ("image", "camera_info", "cloud", "pose")}
         self.bad_inputs: dict[str, int] = {}
-        self.counts = {"registered": 0, "rejected": 0, "not_registered": 0, "errors": 0}
+        self.counts = {"registered": 0, "rejected": 0, "not_registered": 0, "errors": 0,
+                       "stream_restarts": 0}
         self.last = {"level": DiagnosticStatus.OK, "message": "waiting for input",
                      "inliers": 0, "inlier_ratio": 0.0, "inference_ms": 0.0, "latency_ms": 0.0}
-        self.last_received = {"image": -1, "cloud": -1}
+        # newest accepted stamp per synchronised stream: the out-of-order reference
+        self.last_received = {stream: -1 for stream in streams}
         self.latest_info: tuple | None = None
         self.map_points: np.ndarray | None = None
         self.map_frame = ""
@@ -227,22 +247,25 @@ class RegisterNode(Node):
         self.infer_group = MutuallyExclusiveCallbackGroup()
         self.wake = self.create_guard_condition(self._infer, callback_group=self.infer_group)
         p, g = self.p, self._guarded
-        self.create_subscription(Image, p["image_topic"], g("image", self._on_image),
-                                 qos_profile_sensor_data)
+        # kind -> (subscription, how to create it again); see _sized_subscription
+        self._sized: dict[str, tuple[object, tuple]] = {}
+        self._sized_subscription("image", Image, p["image_topic"], self._on_image,
+                                 qos_profile_sensor_data, "max_image_pixels")
         self.create_subscription(CameraInfo, p["camera_info_topic"],
                                  g("camera_info", self._on_info), qos_profile_sensor_data)
         if self.map_mode:
             latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self.create_subscription(PointCloud2, p["map_topic"], g("map", self._on_map), latched)
+            self._sized_subscription("map", PointCloud2, p["map_topic"], self._on_map, latched,
+                                     "max_cloud_points")
             self.create_subscription(PoseStamped, p["prior_pose_topic"],
                                      g("prior", self._on_prior), 10)
             self.create_subscription(PoseWithCovarianceStamped, p["initialpose_topic"],
                                      g("prior", self._on_prior), 10)
         else:
-            self.create_subscription(PointCloud2, p["cloud_topic"], g("cloud", self._on_cloud),
-                                     qos_profile_sensor_data)
+            self._sized_subscription("cloud", PointCloud2, p["cloud_topic"], self._on_cloud,
+                                     qos_profile_sensor_data, "max_cloud_points")
         self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], 10)
         self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -296,7 +319,11 @@ class RegisterNode(Node):
             path = p["checkpoint"] or None
             if path is not None and not Path(path).is_file():
                 raise InvalidParameterValueException("checkpoint", path, "file does not exist")
-            reg = Registrar.from_checkpoint(path, device=device)
+            try:
+                reg = Registrar.from_checkpoint(path, device=device)
+            except ValueError as exc:     # unreadable, malformed or not this model's file
+                raise InvalidParameterValueException("checkpoint", path or "(shipped)",
+                                                     str(exc)) from None
         # The Registrar reads cfg.pnp on every call, so overriding it here is enough.
         reg.cfg = dataclasses.replace(reg.cfg, pnp=dataclasses.replace(reg.cfg.pnp, **pnp))
         if reg.metadata.get("weights") == "random":
@@ -357,30 +384,54 @@ class RegisterNode(Node):
         return run
 
     def _check_stamp(self, kind: str, header) -> int | None:
+        """The stamp policy of every synchronised stream; the stamp (ns), or None = dropped.
+
+        Stale and future stamps are refused before the order check, so neither ever becomes
+        the stream's order reference; a stamp far behind that reference restarts the streams.
+        """
         try:
             ns = stamp_to_ns(header.stamp)
         except ConversionError as exc:
             self._bad_input(kind, DiagnosticStatus.ERROR, str(exc))
             return None
-        max_age = self.p["max_image_age"]
-        if max_age > 0 and kind == "image":
-            age = (self.get_clock().now().nanoseconds - ns) * 1e-9
-            if age > max_age:
+        image_ns = ns if kind == "image" else None      # diagnostics name images by stamp
+        age = (self.get_clock().now().nanoseconds - ns) * 1e-9
+        max_age, max_future = self.p["max_image_age"], self.p["max_future_stamp"]
+        if max_age > 0 and age > max_age:
+            self._bad_input(kind, DiagnosticStatus.WARN,
+                            f"stale: stamp is {age:.2f} s old > max_image_age {max_age}", image_ns)
+            return None
+        if max_future > 0 and -age > max_future:
+            self._bad_input(kind, DiagnosticStatus.WARN,
+                            f"stamp {-age:.2f} s in the future > max_future_stamp {max_future} "
+                            f"(clock fault?)", image_ns)
+            return None
+        last = self.last_received[kind]
+        if ns <= last:
+            if (last - ns) * 1e-9 <= STREAM_RESTART_S:
                 self._bad_input(kind, DiagnosticStatus.WARN,
-                                f"stale: stamp is {age:.2f} s old > max_image_age {max_age}", ns)
+                                f"out-of-order: stamp {ns} not newer than {last}", image_ns)
                 return None
-            if -age > max_age:
-                self._bad_input(kind, DiagnosticStatus.WARN,
-                                f"stamp {-age:.2f} s in the future > max_image_age {max_age}", ns)
-                return None
-        if kind in self.last_received:
-            if ns <= self.last_received[kind]:
-                self._bad_input(kind, DiagnosticStatus.WARN,
-                                f"out-of-order: stamp {ns} not newer than {self.last_received[kind]}",
-                                ns)
-                return None
-            self.last_received[kind] = ns
+            self._restart_streams(kind, ns, last)
+        self.last_received[kind] = ns
         return ns
+
+    def _restart_streams(self, kind: str, ns: int, last: int) -> None:
+        """The clock of ``kind`` jumped back: start the stamp order afresh on every stream."""
+        for stream in self.last_received:
+            self.last_received[stream] = -1
+        self.sync.reset()
+        with self._lock:
+            self.counts["stream_restarts"] += 1
+            self.accepted = None          # poses before the jump say nothing about the next
+            if self.prior is not None and self.prior[1] == "estimate":
+                self.prior = None
+        message = (f"{kind}: stamp jumped back {(last - ns) * 1e-9:.2f} s (> {STREAM_RESTART_S} "
+                   f"s): stream restarted, e.g. a bag replayed again; stamp order, synchroniser "
+                   f"and jump reference reset")
+        self.get_logger().warn(message)
+        self._publish_status(self._status(DiagnosticStatus.WARN, message,
+                                          {"reason": message, "input": kind}))
 
     def _offer(self, stream: str, ns: int, item) -> None:
         match = self.sync.add(stream, ns, item)
@@ -400,12 +451,60 @@ class RegisterNode(Node):
         self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud, cloud_frame))
         self.wake.trigger()
 
+    def _sized_subscription(self, kind: str, msg_type, topic: str, callback, qos,
+                            limit: str) -> None:
+        """Subscribe to a stream whose messages can be huge (images, clouds, the map) in raw
+        form: height x width are read from the serialized header and a message over the
+        ``limit`` parameter is refused before it is decoded into a second full copy. DDS keeps
+        the receive buffer it grew for that message for the reader's lifetime, so the
+        subscription is then recreated (``_renew``), which gives the memory back."""
+        what, unit = ("image", "pixels") if msg_type is Image else ("point cloud", "points")
+
+        def on_raw(raw: bytes) -> None:
+            if kind in self.rates:
+                self.rates[kind].tick()
+            dims = serialized_dims(raw)
+            if dims is not None and dims[0] * dims[1] > self.p[limit]:
+                self._bad_input(kind, DiagnosticStatus.ERROR,
+                                f"{what} too large by its header: {dims[1]}x{dims[0]} = "
+                                f"{dims[0] * dims[1]} {unit} > {limit} {self.p[limit]}; "
+                                "not decoded")
+                self._renew(kind)
+                return
+            try:
+                msg = deserialize_message(raw, msg_type)
+            except Exception as exc:  # noqa: BLE001 - any undecodable payload is bad input
+                self._bad_input(kind, DiagnosticStatus.ERROR,
+                                f"undecodable {msg_type.__name__} ({len(raw)} bytes): {exc}")
+                return
+            callback(msg)
+
+        spec = (msg_type, topic, self._guarded(kind, on_raw), qos)
+        self._sized[kind] = (self.create_subscription(*spec, raw=True), spec)
+
+    def _renew(self, kind: str) -> None:
+        """Recreate the subscription of ``kind`` (frees what DDS buffered for an oversized
+        message). The map's comes back volatile: a transient-local reader would be handed the
+        same latched oversized map again at once; later maps still arrive as published."""
+        old, (msg_type, topic, callback, qos) = self._sized[kind]
+        if qos.durability == DurabilityPolicy.TRANSIENT_LOCAL:
+            qos = QoSProfile(depth=qos.depth, history=qos.history, reliability=qos.reliability,
+                             durability=DurabilityPolicy.VOLATILE)
+        self.destroy_subscription(old)
+        spec = (msg_type, topic, callback, qos)
+        self._sized[kind] = (self.create_subscription(*spec, raw=True), spec)
+
     def _on_image(self, msg: Image) -> None:
-        self.rates["image"].tick()
         try:
             img = image_to_numpy(msg, self.p["max_image_pixels"])
         except ConversionError as exc:
             self._bad_input("image", DiagnosticStatus.ERROR, str(exc), self._safe_ns(msg))
+            return
+        rows, cols = self.registrar.min_image_size
+        if img.shape[0] < rows or img.shape[1] < cols:
+            self._bad_input("image", DiagnosticStatus.ERROR,
+                            f"image {img.shape[1]}x{img.shape[0]} is smaller than the model's "
+                            f"coarse patch grid {cols}x{rows}", self._safe_ns(msg))
             return
         if not self._frame_ok("image", msg.header.frame_id, self.p["camera_frame_id"],
                               self._safe_ns(msg)):
@@ -418,7 +517,6 @@ class RegisterNode(Node):
         self.rates["camera_info"].tick()
         try:
             K, D, model, size = camera_info_to_K(msg)
-            ns = stamp_to_ns(msg.header.stamp)
         except ConversionError as exc:
             self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc))
             return
@@ -426,12 +524,13 @@ class RegisterNode(Node):
             return
         info = (K, D, model, size, msg.header.frame_id)
         if self.p["sync_camera_info"]:
-            self._offer("camera_info", ns, info)
+            ns = self._check_stamp("camera_info", msg.header)
+            if ns is not None:
+                self._offer("camera_info", ns, info)
         else:
-            self.latest_info = info
+            self.latest_info = info   # used with every image: its stamp plays no part
 
     def _on_cloud(self, msg: PointCloud2) -> None:
-        self.rates["cloud"].tick()
         try:
             pts = cloud_to_numpy(msg, self.p["max_cloud_points"])
         except ConversionError as exc:
@@ -454,22 +553,43 @@ class RegisterNode(Node):
         except ConversionError as exc:
             self._bad_input("map", DiagnosticStatus.ERROR, str(exc))
             return
+        # Stray far points would size the global search grid and the crops around them.
+        far = localization.far_outliers(pts)
+        if far.any():
+            pts = pts[~far]
         if len(pts) < self.p["min_cloud_points"]:
             self._bad_input("map", DiagnosticStatus.WARN,
                             f"{len(pts)} finite points < min_cloud_points")
+            return
+        reach = float(np.abs(pts).max())
+        if reach > localization.MAX_COORDINATE_M:
+            self._bad_input("map", DiagnosticStatus.ERROR,
+                            f"map coordinates reach {reach:.3g} m, beyond "
+                            f"{localization.MAX_COORDINATE_M:g} m from its origin, where float32 "
+                            "points are coarser than the model's voxels; publish it in a local "
+                            "frame")
             return
         if not self._frame_ok("map", msg.header.frame_id, self.p["frame_id"]):
             return
         with self._lock:
             self.map_points, self.map_frame, self.map_crops = pts, msg.header.frame_id, None
             self.accepted = None
-        self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'")
+        dropped = f", {int(far.sum())} far outlier point(s) dropped" if far.any() else ""
+        self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'"
+                               f"{dropped}")
 
     def _on_prior(self, msg) -> None:
         try:
             T_map_from_pose = pose_msg_to_matrix(msg)
         except ConversionError as exc:
             self._bad_input("prior", DiagnosticStatus.ERROR, str(exc))
+            return
+        reach = float(np.abs(T_map_from_pose[:3, 3]).max())
+        if reach > localization.MAX_COORDINATE_M:
+            self._bad_input("prior", DiagnosticStatus.ERROR,
+                            f"prior position {reach:.3g} m from the origin is beyond "
+                            f"{localization.MAX_COORDINATE_M:g} m, farther than any float32 map "
+                            "reaches")
             return
         expected = self.p["frame_id"] or self.map_frame
         if not self._frame_ok("prior", msg.header.frame_id, expected):
@@ -497,11 +617,16 @@ class RegisterNode(Node):
 
     # ------------------------------------------------------------------ inference
     def _infer(self) -> None:
+        # imported with the model in _build_registrar, not with this module (torch is heavy)
+        from a2si_core.registrar import InputError
         frame = self.slot.take()
         if frame is None:
             return
         try:
             self._process(frame)
+        except InputError as exc:     # the pair's data, named by the Registrar: not a fault here
+            self._bad_input("pair", DiagnosticStatus.ERROR, f"refused by the registrar: {exc}",
+                            frame.stamp_ns)
         except Exception as exc:  # the node must outlive any single bad frame
             self.counts["errors"] += 1
             self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")
@@ -602,9 +727,13 @@ class RegisterNode(Node):
         elif not p["global_search"]:
             return None, "", "no prior pose and global_search is off"
         if self.map_crops is None:
-            self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
-                                                     p["global_stride"], p["min_cloud_points"],
-                                                     p["global_max_crops"])
+            try:
+                self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
+                                                         p["global_stride"],
+                                                         p["min_cloud_points"],
+                                                         p["global_max_crops"])
+            except ValueError as exc:   # a map too large for the grid the parameters ask
+                return None, "", f"global search impossible: {exc}"
         out = localization.global_search(lambda c: self.registrar.register(image, frame.K, c),
                                          self.map_crops, pts, time.monotonic)
         self.get_logger().info(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")

@@ -102,6 +102,16 @@ class ApproximateSync:
     def pending(self) -> int:
         return sum(len(q) for q in self._queues.values())
 
+    def reset(self) -> None:
+        """Forget every queued message (counted as ``unmatched``) and every stream's last
+        delivered stamp: for when the streams' clock jumped back (a bag replayed again), after
+        which no new stamp would be newer than the old ones."""
+        with self._lock:
+            for s, q in self._queues.items():
+                self.dropped[(s, "unmatched")] += len(q)
+                q.clear()
+                self._last_out[s] = -1
+
     def drop_counts(self) -> dict[str, int]:
         """{'<stream>.<reason>': count} for the diagnostics, zeros included, so a monitor sees
         every counter from the first report on."""

@@ -26,7 +26,6 @@ import os
 import shutil
 import signal
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
@@ -43,7 +42,7 @@ from rosbags.typesys import Stores, get_typestore
 from a2si_core.data.fragments import (FRAGMENT_FRAMES, VOXEL_SIZE, fragment_windows,
                                      fuse_fragment, voxel_downsample)
 from a2si_core.data.readers import open_reader, parse_frame_range
-from a2si_core.data.synthetic import make_scene
+from a2si_core.data.synthetic import incomplete_sequences, make_scene, partial_sibling
 from a2si_core.geometry import invert_transform, orthonormalize, transform_points
 
 TOPIC_IMAGE = "/camera/image_raw"
@@ -201,14 +200,15 @@ def stamp_ns(index: int, rate_hz: float, start_time_ns: int = DEFAULT_START_TIME
 def _atomic_bag_dir(out: Path) -> Iterator[Path]:
     """Yields a path to write the bag at; renamed to ``out`` only if the block completes.
 
-    The bag is written inside a hidden sibling folder so the rename stays on one filesystem,
-    and under its final name so its storage file is already called ``<out>.mcap``.
+    The bag is written inside a hidden sibling folder (``.NAME.partial-PID-*``) so the rename
+    stays on one filesystem, and under its final name so its storage file is already called
+    ``<out>.mcap``. Partial folders left beside ``out`` by a killed conversion (no cleanup
+    runs on SIGKILL) are removed first; a running conversion's are left alone.
     """
     out = Path(out)
     if out.exists():
         raise ValueError(f"output {out} exists already; remove it or choose another --out")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    tmp = partial_sibling(out)
     try:
         yield tmp / out.name
         os.rename(tmp / out.name, out)
@@ -386,6 +386,29 @@ def open_sequence(dataset: str, root: str | Path, scene: str | None = None,
     return seqs[0]
 
 
+def _render_synthetic(root: Path, seed: int, frames: int, progress: bool) -> None:
+    """Render a 7-Scenes-layout scene at ``root``, atomically: into a hidden sibling that is
+    renamed to ``root`` once complete, so a killed render never leaves a root a rerun of the
+    same command would trust (it renders again, and removes the dead render's folder)."""
+    work = partial_sibling(root)
+    try:
+        make_scene(work, layout="7scenes", seed=seed, frames=frames, progress=progress)
+        os.rename(work, root)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _check_synthetic_complete(root: Path) -> None:
+    """An existing synthetic root is used only when every sequence in it finished rendering."""
+    incomplete = incomplete_sequences(root)
+    if incomplete:
+        names = ", ".join(str(p.relative_to(root)) for p in incomplete)
+        raise ValueError(f"synthetic root '{root}' has sequences without a completion marker "
+                         f"({names}): an interrupted or pre-marker a2si-synth render, which may "
+                         "lack frames or its intrinsics; delete the root (it is rendered again "
+                         "when absent) or rerun a2si-synth into it")
+
+
 def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | None = None,
             sequence: str | None = None, frames: str | None = None, clouds: str = "fragments",
             stride: int | None = None, storage: str = "mcap", rate_hz: float | None = None,
@@ -393,9 +416,10 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
             progress: bool = True) -> Path:
     """One dataset sequence -> one bag at ``out``; returns ``out``.
 
-    ``dataset="synthetic"`` reads a folder written by ``a2si-synth`` (either layout); when
-    ``root`` does not exist, a 7-Scenes-layout scene of ``synth_frames`` frames of room
-    ``synth_seed`` is rendered there first.
+    ``dataset="synthetic"`` reads a folder written by ``a2si-synth`` (either layout), refused
+    when a sequence in it lacks its completion marker; when ``root`` does not exist, a
+    7-Scenes-layout scene of ``synth_frames`` frames of room ``synth_seed`` is rendered there
+    first (atomically: a killed render leaves no ``root``).
     """
     if dataset not in FRAME_RATES:
         raise ValueError(f"unknown dataset '{dataset}', expected one of {sorted(FRAME_RATES)}")
@@ -404,9 +428,11 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
         raise ValueError(f"output {out} exists already; remove it or choose another --out")
     root = Path(root)
     if dataset == "synthetic":
-        if not root.exists():
-            make_scene(root, layout="7scenes", seed=synth_seed, frames=synth_frames,
-                       progress=progress)
+        if root.exists():
+            _check_synthetic_complete(root)
+        else:
+            with _sigterm_as_exit():
+                _render_synthetic(root, synth_seed, synth_frames, progress)
         # a2si-synth writes either raw layout; RGB-D v2 is the one with imgs/.
         reader_dataset = "rgbdv2" if (root / "imgs").is_dir() else "7scenes"
     else:

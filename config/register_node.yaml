@@ -52,8 +52,12 @@ register_node:
     sync_queue_size: 10
     # true: CameraInfo joins the synchronised set; false: the latest CameraInfo is used (read-only).
     sync_camera_info: true
-    # Images older, or further in the future, than this (s, node clock) are rejected; 0 = off.
+    # Images, clouds and synchronised CameraInfo older than this (s, node clock) are
+    # rejected; 0 = off.
     max_image_age: 1.0
+    # Messages stamped further than this (s) ahead of the node clock are rejected: a clock
+    # fault, which as the stream's order reference would hold back every later message; 0 = off.
+    max_future_stamp: 0.1
     # ---------------------------------------------------------------- input limits
     # Larger images are rejected with a diagnostic.
     max_image_pixels: 16777216

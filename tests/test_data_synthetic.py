@@ -1,4 +1,6 @@
 """Synthetic scenes through the real readers, preparation and supervision (small, tmp_path)."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -132,7 +134,8 @@ def test_synth_deterministic_by_seed(tmp_path):
         assert synthetic.main(["--layout", "rgbdv2", "--seed", str(seed), "--frames", "2",
                                "--out", str(tmp_path / name)]) == 0
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert len(files) == 6                                   # 2 x (color, depth), pose, ply
+    # 2 x (color, depth), pose, ply, and the completion marker written last
+    assert len(files) == 7 and Path("pc/01.a2si-synth.json") in files
     for f in files:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     color = "imgs/scene_01/00000-color.png"

@@ -27,13 +27,25 @@ Output, exactly the raw layouts ``a2si_core.data.readers`` reads:
   room's surface, coloured, 2.5 cm voxels, in that world frame).
 Room layout depends on ``seed`` only, the trajectory on (seed, sequence); the same arguments
 give byte-identical files.
+
+Writes are atomic per sequence: the frames are rendered into a hidden sibling folder
+(``.seq-KK.partial-PID-*`` / ``.scene_NN.partial-PID-*``, which the readers ignore) that is
+renamed into place at the end, and a completion marker (``COMPLETE_MARKER``, the render's
+arguments as JSON) is written last: inside the 7-Scenes sequence folder before its rename, as
+``pc/NN.a2si-synth.json`` after the RGB-D v2 files. A killed render therefore never leaves a
+sequence that looks finished; ``incomplete_sequences`` lists the ones without a marker, and the
+next render into the same place removes the partial folders whose process is gone.
 """
 from __future__ import annotations
 
 import argparse
 import functools
+import json
+import os
 import re
+import shutil
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -450,6 +462,98 @@ def encode_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
     return np.where((units > 0) & (units < 65535), units, 0).astype(np.uint16)
 
 
+# ----------------------------------------------------------------------------- atomic output
+
+COMPLETE_MARKER = "a2si-synth.json"          # 7-Scenes: inside seq-KK, written last
+RGBDV2_MARKER_SUFFIX = ".a2si-synth.json"    # RGB-D v2: pc/NN.a2si-synth.json, written last
+_PARTIAL = re.compile(r"\.(?P<name>.+)\.partial-(?:(?P<pid>\d+)-)?")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:           # someone else's process: alive
+        return True
+    return True
+
+
+def remove_stale_partials(final: Path) -> list[Path]:
+    """Remove the ``.NAME.partial-*`` folders beside ``final`` that no live process owns (left
+    by a kill, which runs no cleanup); returns what was removed. Folders of a running process
+    (its pid is in the name) are left alone, so two writers never delete each other's work."""
+    final = Path(final)
+    if not final.parent.is_dir():
+        return []
+    removed = []
+    for p in final.parent.iterdir():
+        m = _PARTIAL.match(p.name)
+        if m is None or m.group("name") != final.name:
+            continue
+        pid = m.group("pid")
+        if pid is not None and _alive(int(pid)):
+            continue
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def partial_sibling(final: Path) -> Path:
+    """A new empty hidden folder ``.NAME.partial-PID-XXXX`` beside ``final`` to build it in
+    (same filesystem, so the final ``os.rename`` is atomic); stale ones are removed first."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(final)
+    return Path(tempfile.mkdtemp(prefix=f".{final.name}.partial-{os.getpid()}-",
+                                 dir=final.parent))
+
+
+def _replace_dir(src: Path, dst: Path) -> None:
+    """Rename ``src`` to ``dst``; an existing ``dst`` is first moved aside (as a partial
+    folder, so a kill between the renames leaves it to ``remove_stale_partials``)."""
+    if dst.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{dst.name}.partial-{os.getpid()}-", dir=dst.parent))
+        os.rename(dst, old / dst.name)
+        os.rename(src, dst)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(src, dst)
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}-file")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _matrix_text(M: np.ndarray) -> str:
+    return "".join(" ".join(f"{v:.10g}" for v in row) + "\n" for row in np.asarray(M))
+
+
+def incomplete_sequences(root: str | Path) -> list[Path]:
+    """The sequence folders under an ``a2si-synth`` root (either layout) that lack their
+    completion marker: an interrupted render, or one written before markers existed."""
+    root = Path(root)
+    if (root / "imgs").is_dir():
+        scenes = [p for p in (root / "imgs").iterdir()
+                  if p.is_dir() and re.fullmatch(r"scene_\d+", p.name)]
+        return sorted(p for p in scenes
+                      if not (root / "pc" / f"{p.name[len('scene_'):]}{RGBDV2_MARKER_SUFFIX}")
+                      .is_file())
+    # 7-Scenes: the root is one scene (seq-KK inside) or holds scene folders.
+    scene_dirs = [root] + [d for d in root.iterdir() if d.is_dir()]
+    seqs = [q for d in scene_dirs for q in d.iterdir()
+            if q.is_dir() and re.fullmatch(r"seq-\d+", q.name)]
+    return sorted(q for q in seqs if not (q / COMPLETE_MARKER).is_file())
+
+
 @dataclass
 class SynthScene:
     """What ``make_scene`` wrote: its raw root, names, intrinsics and ground-truth geometry."""
@@ -506,57 +610,74 @@ def make_scene(out_dir: str | Path, layout: str = "7scenes", seed: int = 0, fram
         scene_name = seq_name = f"scene_{number:02d}"
         folder = out / "imgs" / scene_name
         T_room_from_world = poses_room[0].copy()      # world = first camera, as the real poses
-    folder.mkdir(parents=True, exist_ok=True)
-    # A rerun with fewer frames must not leave the previous run's tail behind: the readers
-    # would mix it in (7-Scenes) or find more images than poses (RGB-D v2).
-    pattern = re.compile(r"frame-(\d{6})\.(color\.png|depth\.png|pose\.txt)" if layout == "7scenes"
-                         else r"(\d{5})-(color|depth)\.png")
-    for stale in folder.iterdir():
-        m = pattern.fullmatch(stale.name)
-        if m is not None and int(m.group(1)) >= frames:
-            stale.unlink()
+    marker = {"layout": layout, "seed": seed, "frames": frames, "scene": scene_name,
+              "sequence": sequence, "split": split, "noise": noise}
     T_world_from_room = invert_transform(T_room_from_world)
     poses_world = [T_world_from_room @ T for T in poses_room]
     noise_rng = np.random.default_rng([seed, sequence, 0xD0153])
     gain = 1.0 + 0.04 * np.sin(np.arange(frames) / 37.0 + seed % 11)
     pose_lines = []
-    for i in tqdm(range(frames), desc=f"a2si-synth {layout}", disable=not progress):
-        color, depth, cos_inc = room.render(poses_room[i], K)
-        if noise:
-            depth = kinect_depth_noise(depth, cos_inc, noise_rng)
-            color = color * gain[i] * 255.0 + noise_rng.normal(size=color.shape) * COLOR_NOISE_DN
-        else:
-            color = color * 255.0
-        rgb = np.clip(np.round(color), 0, 255).astype(np.uint8)
-        raw_depth = encode_depth(depth, scale)
+    # Rendered beside the final folder and renamed at the end: a kill mid-render leaves only a
+    # hidden partial folder, never a sequence with missing frames or default intrinsics. The
+    # rename also replaces a previous run's folder whole, so no frame of a longer run survives.
+    work = partial_sibling(folder)
+    try:
+        for i in tqdm(range(frames), desc=f"a2si-synth {layout}", disable=not progress):
+            color, depth, cos_inc = room.render(poses_room[i], K)
+            if noise:
+                depth = kinect_depth_noise(depth, cos_inc, noise_rng)
+                color = (color * gain[i] * 255.0
+                         + noise_rng.normal(size=color.shape) * COLOR_NOISE_DN)
+            else:
+                color = color * 255.0
+            rgb = np.clip(np.round(color), 0, 255).astype(np.uint8)
+            raw_depth = encode_depth(depth, scale)
+            if layout == "7scenes":
+                stem = work / f"frame-{i:06d}"
+                cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                cv2.imwrite(f"{stem}.depth.png", raw_depth)
+                np.savetxt(f"{stem}.pose.txt", poses_world[i], fmt="%.18e")
+            else:
+                cv2.imwrite(str(work / f"{i:05d}-color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+                cv2.imwrite(str(work / f"{i:05d}-depth.png"), raw_depth)
+                q = quaternion_from_rotation(poses_world[i][:3, :3])
+                pose_lines.append(" ".join(f"{v:.12g}" for v in (*q, *poses_world[i][:3, 3])))
         if layout == "7scenes":
-            stem = folder / f"frame-{i:06d}"
-            cv2.imwrite(f"{stem}.color.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(f"{stem}.depth.png", raw_depth)
-            np.savetxt(f"{stem}.pose.txt", poses_world[i], fmt="%.18e")
+            # One camera renders colour and depth: say so, or the reader would register the
+            # depth as if it came from the Kinect's separate depth camera. Written before the
+            # sequence appears, so no visible sequence ever has the 7-Scenes default K.
+            scene_dir = out / scene_name
+            _write_atomic(scene_dir / "camera-intrinsics.txt", _matrix_text(K))
+            _write_atomic(scene_dir / "color-intrinsics.txt", _matrix_text(K))
+            _write_atomic(scene_dir / "depth-to-color.txt", _matrix_text(np.eye(4)))
+            _write_atomic(work / COMPLETE_MARKER, json.dumps(marker, sort_keys=True) + "\n")
+            _replace_dir(work, folder)
+            if split is not None:
+                split_file = scene_dir / ("TrainSplit.txt" if split == "train" else "TestSplit.txt")
+                lines = split_file.read_text().split() if split_file.is_file() else []
+                if f"sequence{sequence}" not in lines:
+                    _write_atomic(split_file, "\n".join(lines + [f"sequence{sequence}"]) + "\n")
         else:
-            cv2.imwrite(str(folder / f"{i:05d}-color.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(folder / f"{i:05d}-depth.png"), raw_depth)
-            q = quaternion_from_rotation(poses_world[i][:3, :3])
-            pose_lines.append(" ".join(f"{v:.12g}" for v in (*q, *poses_world[i][:3, 3])))
-    if layout == "7scenes":
-        # One camera renders colour and depth: say so, or the reader would register the depth
-        # as if it came from the Kinect's separate depth camera.
-        np.savetxt(out / scene_name / "camera-intrinsics.txt", K, fmt="%.10g")
-        np.savetxt(out / scene_name / "color-intrinsics.txt", K, fmt="%.10g")
-        np.savetxt(out / scene_name / "depth-to-color.txt", np.eye(4), fmt="%.10g")
-    if layout == "7scenes" and split is not None:
-        split_file = out / scene_name / ("TrainSplit.txt" if split == "train" else "TestSplit.txt")
-        lines = split_file.read_text().split() if split_file.is_file() else []
-        if f"sequence{sequence}" not in lines:
-            split_file.write_text("\n".join(lines + [f"sequence{sequence}"]) + "\n")
-    if layout == "rgbdv2":
-        pc_dir = out / "pc"
-        pc_dir.mkdir(parents=True, exist_ok=True)
-        (pc_dir / f"{number:02d}.pose").write_text("\n".join(pose_lines) + "\n")
-        cloud = room.sample_cloud(seed=seed)
-        cloud.transform(T_world_from_room)
-        o3d.io.write_point_cloud(str(pc_dir / f"{number:02d}.ply"), cloud)
+            # The scene's files live in two folders: the old marker goes first, the new one is
+            # written after the images are in place and the poses and cloud are complete.
+            pc_dir = out / "pc"
+            pc_dir.mkdir(parents=True, exist_ok=True)
+            done = pc_dir / f"{number:02d}{RGBDV2_MARKER_SUFFIX}"
+            done.unlink(missing_ok=True)
+            _replace_dir(work, folder)
+            _write_atomic(pc_dir / f"{number:02d}.pose", "\n".join(pose_lines) + "\n")
+            cloud = room.sample_cloud(seed=seed)
+            cloud.transform(T_world_from_room)
+            ply = pc_dir / f".{number:02d}.partial-{os.getpid()}.ply"   # open3d needs .ply
+            try:
+                if not o3d.io.write_point_cloud(str(ply), cloud):
+                    raise OSError(f"open3d could not write {ply}")
+                os.replace(ply, pc_dir / f"{number:02d}.ply")
+            finally:
+                ply.unlink(missing_ok=True)
+            _write_atomic(done, json.dumps(marker, sort_keys=True) + "\n")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return SynthScene(out, layout, scene_name, seq_name, K, poses_world, T_room_from_world, room,
                       time.perf_counter() - t0)
 
