@@ -65,6 +65,15 @@ class PointBackboneConfig:
     fine_stage: int = 0                       # pyramid level of the fine points (0 = input voxel)
     patch_max_points: int = 128               # points kept per superpoint patch (nearest first)
     patch_min_points: int = 5                 # patches with fewer points are masked out
+    # Point colour as input: the KPFCNN's input feature is [1, has_color, r, g, b] (rgb in
+    # [0, 1], averaged into the input voxels like the positions) instead of the constant 1; a
+    # cloud without colour gives [1, 0, 0, 0, 0]. The flag keeps "no colour" apart from black.
+    # False (every checkpoint made before it) builds exactly the colourless network.
+    use_color: bool = False
+    # With use_color, in training mode only: probability per sample that a coloured cloud's
+    # colours are dropped (the colourless input above), so the model also serves clouds
+    # without colour. 0.3 is a first guess, not tuned.
+    color_dropout: float = 0.3
 
 
 @dataclass

@@ -12,11 +12,13 @@ TINY_OVERRIDES = ["image_size=96,128", "point.max_points=1500"]
 TINY_SIZE = (120, 160)       # rendered image (H, W)
 
 
-def synthetic_pairs(count: int = 2, seed: int = 0, frames: int = 40, fuse: int = 3):
+def synthetic_pairs(count: int = 2, seed: int = 0, frames: int = 40, fuse: int = 3,
+                    colors: bool = False):
     """``count`` PairSamples of one procedural room, rendered at 160x120.
 
     The cloud of pair i is the depth of ``fuse`` frames around frame ``i * step + 2`` fused into
     that middle frame; its image is a frame two steps earlier, so the GT is not the identity.
+    ``colors``: each cloud point gets its pixel's rendered RGB (``PairSample.colors``).
     """
     room = make_room(seed)
     poses = handheld_trajectory(seed, 1, frames, room)
@@ -35,15 +37,17 @@ def synthetic_pairs(count: int = 2, seed: int = 0, frames: int = 40, fuse: int =
     for k in range(count):
         anchor = 4 + k * step
         T_room_from_anchor = poses[anchor]
-        parts = []
+        parts, rgb = [], []
         for j in range(anchor - fuse // 2, anchor + fuse // 2 + 1):
-            pts, _ = backproject_depth(view(j)[1], K, stride=2)
+            pts, uv = backproject_depth(view(j)[1], K, stride=2)
             parts.append(transform_points(invert_transform(T_room_from_anchor) @ poses[j], pts))
+            rgb.append(view(j)[0][uv[:, 1], uv[:, 0]])
         cloud = np.concatenate(parts).astype(np.float32)
         img_idx = anchor - 2
         image, depth = view(img_idx)
         T = invert_transform(poses[img_idx]) @ T_room_from_anchor
         out.append(PairSample(scene="synth", name=f"pair{k}", image=image, depth=depth, K=K,
                               points=cloud, T_cam_from_cloud=T, overlap=1.0, seq="seq-01",
-                              image_index=img_idx))
+                              image_index=img_idx,
+                              colors=np.concatenate(rgb) if colors else None))
     return out

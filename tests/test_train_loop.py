@@ -125,7 +125,7 @@ def test_augmentation_keeps_ground_truth_consistent():
     T = np.eye(4)
     T[:3, 3] = [0.1, -0.2, 0.3]
     cfg = AugmentConfig(jitter=0.0, max_points=1000)
-    out, T2 = augment_pair(pts, T, rng, cfg)
+    out, T2, _ = augment_pair(pts, T, rng, cfg)
     assert out.shape == (1000, 3)
     # the same physical points land at the same camera coordinates
     cam_new = transform_points(T2, out.astype(np.float64))

@@ -5,7 +5,9 @@ Protocol (the paper's, after 2D3D-MATR):
   consecutive frames; an incomplete last window is dropped. Each window's depth maps are
   back-projected (every ``FUSION_STRIDE``-th pixel), moved into one frame with the GT poses,
   fused and voxelised (``voxel_size`` 2.5 cm: one point per occupied voxel, the centroid of its
-  points).
+  points). With ``with_colors`` each point also gets the colour image's RGB at its depth
+  pixel (the readers serve depth registered to the colour camera, pixel for pixel), averaged
+  per voxel the same way as the positions.
 - Reference frame of a fragment: the camera frame of its *anchor*, the middle frame of the
   window (position ``fragment_frames // 2``, i.e. the 13th of 25). ``T_world_from_fragment`` is
   that frame's ``T_world_from_cam``. (The middle rather than the first frame keeps the pair of
@@ -42,7 +44,8 @@ FUSION_STRIDE = 2
 
 @dataclass
 class Fragment:
-    """A fused cloud: ``points`` (N,3) float32 in the anchor camera frame."""
+    """A fused cloud: ``points`` (N,3) float32 in the anchor camera frame, ``colors`` (N,3)
+    uint8 RGB per point or None (fused without colour)."""
     scene: str
     seq: str
     start: int                      # first frame index of the window
@@ -50,23 +53,26 @@ class Fragment:
     anchor: int                     # frame index whose camera frame the points are in
     T_world_from_fragment: np.ndarray
     points: np.ndarray
+    colors: np.ndarray | None = None
 
     @property
     def name(self) -> str:
         return f"{self.seq}/frag-{self.start:06d}-{self.end:06d}"
 
 
-def _voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
+def _voxel_means(points: np.ndarray, voxel_size: float, colors: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray | None]:
     """(N,3) -> (M,3) float64 centroids of the occupied voxels, sorted by voxel (x, then y,
     then z index); each voxel's points are summed in input order, so equal input gives equal
-    bits (open3d's threaded hash-map reduction does not)."""
+    bits (open3d's threaded hash-map reduction does not). ``colors`` (N,3) float64, if
+    given, are averaged over the same voxels: (M,3) float64, else None."""
     if voxel_size <= 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N,3), got shape {points.shape}")
     if len(points) == 0:
-        return points.reshape(0, 3)
+        return points.reshape(0, 3), None if colors is None else colors.reshape(0, 3)
     if not np.isfinite(points).all():
         raise ValueError("points contain NaN or Inf; they have no voxel")
     cell = np.floor(points / voxel_size).astype(np.int64)
@@ -81,15 +87,17 @@ def _voxel_centroids(points: np.ndarray, voxel_size: float) -> np.ndarray:
     order = np.argsort(key, kind="stable")
     key = key[order]
     starts = np.flatnonzero(np.concatenate(([True], key[1:] != key[:-1])))
-    sums = np.add.reduceat(points[order], starts, axis=0)
-    counts = np.diff(np.append(starts, len(key)))
-    return sums / counts[:, None]
+    counts = np.diff(np.append(starts, len(key)))[:, None]
+    means = np.add.reduceat(points[order], starts, axis=0) / counts
+    if colors is None:
+        return means, None
+    return means, np.add.reduceat(colors[order], starts, axis=0) / counts
 
 
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """(N,3) -> (M,3) float32, one point (the centroid, computed in float64) per occupied
     voxel, sorted by voxel (x, then y, then z index); bit-reproducible for equal input."""
-    return np.ascontiguousarray(_voxel_centroids(points, voxel_size), dtype=np.float32)
+    return np.ascontiguousarray(_voxel_means(points, voxel_size)[0], dtype=np.float32)
 
 
 def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
@@ -107,22 +115,41 @@ def _transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
-                  max_depth: float = MAX_DEPTH, pixel_stride: int = FUSION_STRIDE) -> Fragment:
-    """Fuse the depth of ``frames`` into one voxelised cloud in the middle frame's camera frame."""
+                  max_depth: float = MAX_DEPTH, pixel_stride: int = FUSION_STRIDE,
+                  with_colors: bool = False) -> Fragment:
+    """Fuse the depth of ``frames`` into one voxelised cloud in the middle frame's camera frame.
+
+    ``with_colors``: also decode every frame's colour image (about as costly as its depth) and
+    give each point the mean RGB of its depth pixels; positions are the same either way.
+    """
     if not frames:
         raise ValueError("fuse_fragment needs at least one frame")
     anchor = frames[len(frames) // 2]
     T_frag_from_world = invert_transform(anchor.T_world_from_cam)
-    parts = []
+    parts, color_parts = [], []
     for f in frames:
-        pts, _ = backproject_depth(f.load_depth(max_depth=max_depth), f.K, stride=pixel_stride)
+        depth = f.load_depth(max_depth=max_depth)
+        pts, uv = backproject_depth(depth, f.K, stride=pixel_stride)
+        rgb = None
+        if with_colors:
+            # depth is served on the colour camera's pixel grid (readers.DepthCamera.register),
+            # so a depth pixel's colour is the colour image's pixel at the same (u, v)
+            image = f.load_color()
+            if image.shape[:2] != depth.shape:
+                raise ValueError(f"frame {f.scene}/{f.seq}/{f.index}: colour {image.shape[:2]} "
+                                 f"and depth {depth.shape} differ in size")
+            rgb = image[uv[:, 1], uv[:, 0]].astype(np.float64)
         # voxelising each frame first bounds memory; the second pass merges the frames.
         # float64 until the end, so only the final centroids are rounded to float32
-        pts = _voxel_centroids(pts, voxel_size)
+        pts, rgb = _voxel_means(pts, voxel_size, rgb)
         parts.append(_transform(T_frag_from_world @ f.T_world_from_cam, pts))
-    points = voxel_downsample(np.concatenate(parts, axis=0), voxel_size)
+        color_parts.append(rgb)
+    points, rgb = _voxel_means(np.concatenate(parts, axis=0), voxel_size,
+                               np.concatenate(color_parts, axis=0) if with_colors else None)
+    colors = None if rgb is None else np.clip(np.round(rgb), 0, 255).astype(np.uint8)
     return Fragment(anchor.scene, anchor.seq, frames[0].index, frames[-1].index, anchor.index,
-                    anchor.T_world_from_cam.copy(), points)
+                    anchor.T_world_from_cam.copy(), np.ascontiguousarray(points, np.float32),
+                    colors)
 
 
 def image_points_world(frame: Frame, depth: np.ndarray | None = None, pixel_stride: int = 4,

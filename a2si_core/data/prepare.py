@@ -7,7 +7,8 @@ Output (resumable: fragments are written atomically and reused, each sequence's 
 cached with the settings that made it, so a second run with the same arguments does no work)::
 
     PREPARED/manifest.json                                the pair list (below)
-    PREPARED/fragments/<scene>/<seq>/frag-SSSSSS-EEEEEE.ply  float32 xyz, fragment frame
+    PREPARED/fragments/<scene>/<seq>/frag-SSSSSS-EEEEEE.ply  float32 xyz (fragment frame) +
+                                                          uint8 red/green/blue per point
     PREPARED/cache/<scene>/<seq>.json                     per-sequence pair cache
 
 ``manifest.json``: {"format": "a2si-pairs/2", "dataset", "raw_root", "settings", "pairs": [...]}
@@ -21,6 +22,11 @@ anchor}, overlap, T_cam_from_cloud (4x4, cloud -> image camera). Fragment frame 
 ``PairDataset`` reads either such a manifest (or its folder) or a raw root directly (pairs are
 then computed at construction, in memory or, with ``cache_dir``, through the same resumable
 on-disk preparation).
+
+Colour: fragments are fused with the colour of their depth pixels (``fuse_fragment``'s
+``with_colors``) and their PLY holds it; a fragment written before colour was stored has
+none, and its pairs come with ``colors=None``. Such a folder stays valid (nothing else
+changed); prepare into a new ``--out`` to get colour.
 """
 from __future__ import annotations
 
@@ -95,25 +101,38 @@ def _atomic_write_text(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_cloud(path: Path, points: np.ndarray) -> None:
-    """float32 (N,3) -> binary PLY, atomically (a crash never leaves a half-written cloud)."""
+def write_cloud(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """float32 (N,3) points and optional uint8 (N,3) RGB -> binary PLY (``red``/``green``/
+    ``blue`` uchar properties), atomically (a crash never leaves a half-written cloud)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.ply")
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)))
+    if colors is not None:
+        if colors.dtype != np.uint8 or colors.shape != (len(points), 3):
+            raise ValueError(f"cloud colours must be uint8 (N,3) for {len(points)} points, got "
+                             f"{colors.dtype} {colors.shape}")
+        cloud.point.colors = o3d.core.Tensor(np.ascontiguousarray(colors))
     if not o3d.t.io.write_point_cloud(str(tmp), cloud):
         raise ValueError(f"could not write point cloud {tmp}")
     os.replace(tmp, path)
 
 
-def read_cloud(path: str | Path) -> np.ndarray:
-    """PLY -> (N,3) float32."""
+def read_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """PLY -> (N,3) float32 points and (N,3) uint8 RGB, or None where the file has no colour."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"point cloud '{path}' does not exist")
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point:
-        return np.zeros((0, 3), np.float32)
-    return cloud.point.positions.numpy().astype(np.float32, copy=False)
+        return np.zeros((0, 3), np.float32), None
+    points = cloud.point.positions.numpy().astype(np.float32, copy=False)
+    if "colors" not in cloud.point:
+        return points, None
+    colors = cloud.point.colors.numpy()
+    if colors.dtype != np.uint8:
+        raise ValueError(f"point cloud '{path}' has {colors.dtype} colours; a2si-prepare "
+                         f"writes uint8")
+    return points, colors
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -128,7 +147,7 @@ class Preparer:
         self.settings = settings.resolved()
         self.out = None if out is None else Path(out)
         self.progress = progress
-        self.memory: dict[str, np.ndarray] = {}
+        self.memory: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}  # ref: points, colours
         self.stats = {"fragments_built": 0, "fragments_reused": 0, "sequences_computed": 0,
                       "sequences_reused": 0, "pairs": 0}
 
@@ -156,24 +175,28 @@ class Preparer:
             if path.is_file():
                 self.stats["fragments_reused"] += 1
             else:
-                write_cloud(path, fuse_fragment(window, self.settings.voxel_size,
-                                                self.settings.max_depth).points)
+                fragment = self._fuse(window)
+                write_cloud(path, fragment.points, fragment.colors)
                 self.stats["fragments_built"] += 1
             ref = _rel(path, self.out)
         else:
             ref = f"{first.scene}/{first.seq}/frag-{first.index:06d}-{last.index:06d}"
             if ref not in self.memory:
-                self.memory[ref] = fuse_fragment(window, self.settings.voxel_size,
-                                                 self.settings.max_depth).points
+                fragment = self._fuse(window)
+                self.memory[ref] = (fragment.points, fragment.colors)
                 self.stats["fragments_built"] += 1
         bar.update(1)
         return ref, info
 
+    def _fuse(self, window) -> Fragment:
+        return fuse_fragment(window, self.settings.voxel_size, self.settings.max_depth,
+                             with_colors=True)
+
     def _load_fragment(self, ref: str, window) -> Fragment:
-        points = read_cloud(self.out / ref) if self.out is not None else self.memory[ref]
+        points, colors = read_cloud(self.out / ref) if self.out is not None else self.memory[ref]
         anchor = window[len(window) // 2]
         return Fragment(anchor.scene, anchor.seq, window[0].index, window[-1].index,
-                        anchor.index, anchor.T_world_from_cam.copy(), points)
+                        anchor.index, anchor.T_world_from_cam.copy(), points, colors)
 
     def sequence_pairs(self, seq, reader_root: Path, bar) -> list[dict]:
         """Manifest entries of one sequence (cached on disk when ``out`` is set)."""
@@ -298,6 +321,9 @@ class PairSample:
     seq: str = ""
     image_index: int = -1           # frame index of the image in its sequence
     fragment_frames: tuple[int, int] | None = None  # cloud's (first, last) frame; None: unknown
+    # (N,3) uint8 RGB per point (mean colour of the depth pixels fused into it), or None: the
+    # cloud has no colour (e.g. a fragment prepared before colour was stored)
+    colors: np.ndarray | None = None
 
 
 class PairDataset:
@@ -358,7 +384,8 @@ class PairDataset:
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def load_points(self, pair: dict) -> np.ndarray:
+    def load_cloud(self, pair: dict) -> tuple[np.ndarray, np.ndarray | None]:
+        """A pair's cloud: (N,3) float32 points, (N,3) uint8 colours or None."""
         if self.memory is not None:
             return self.memory[pair["cloud"]]
         return read_cloud(self.base / pair["cloud"])
@@ -368,16 +395,18 @@ class PairDataset:
             raise IndexError(f"pair {i} out of range ({len(self.pairs)} pairs)")
         p = self.pairs[i]
         K = np.asarray(p["K"], dtype=np.float64)
+        points, colors = self.load_cloud(p)
         return PairSample(
             scene=p["scene"], name=p["name"], image=load_color(self.raw_root / p["color"]),
             depth=load_depth(self.raw_root / p["depth"], p["depth_scale"],
                              tuple(p.get("invalid_depth", ())), self.settings.get("max_depth"),
                              _depth_camera(p.get("depth_camera")), K),
-            K=K, points=self.load_points(p),
+            K=K, points=points,
             T_cam_from_cloud=np.asarray(p["T_cam_from_cloud"], dtype=np.float64),
             overlap=float(p["overlap"]), seq=p.get("seq", ""),
             image_index=int(p.get("image_index", -1)),
-            fragment_frames=(int(p["fragment"]["start"]), int(p["fragment"]["end"])))
+            fragment_frames=(int(p["fragment"]["start"]), int(p["fragment"]["end"])),
+            colors=colors)
 
 
 def frame_range_arg(text: str) -> slice:

@@ -86,10 +86,12 @@ class SequenceMap:
     frames: frame index -> Frame (GT pose of every selected frame, fused or not).
     cloud: coloured cloud at the render voxel size (world frame).
     map_points: (M,3) float32, the map crops are cut from (world = map frame).
+    map_colors: (M,3) uint8 RGB of ``map_points`` (a crop's point colours).
     """
     frames: dict[int, Frame]
     cloud: ColoredCloud
     map_points: np.ndarray
+    map_colors: np.ndarray
 
 
 class SceneMaps:
@@ -118,8 +120,9 @@ class SceneMaps:
             sequence = self.sequences[key]
             cloud = self._cloud(sequence.scene, sequence.name,
                                 sequence.frames[::self.cfg.fusion_frame_stride])
+            coarse = cloud.downsample(self.cfg.map_voxel_size)
             self._maps[key] = SequenceMap({f.index: f for f in sequence.frames}, cloud,
-                                          cloud.downsample(self.cfg.map_voxel_size).points)
+                                          coarse.points, coarse.colors)
         return self._maps[key]
 
     def _cloud(self, scene: str, seq: str, frames: list[Frame]) -> ColoredCloud:
@@ -183,7 +186,7 @@ class TrainingMix:
         s = self.base[i]
         rng = np.random.default_rng([self.seed, self.stream, self.epoch, int(i) % len(self)])
         novel, crop = rng.random(2) < (self.cfg.novel_views, self.cfg.map_crops)
-        image, depth, points, name = s.image, s.depth, s.points, s.name
+        image, depth, points, colors, name = s.image, s.depth, s.points, s.colors, s.name
         T_cam_from_cloud, overlap, fragment_frames = (s.T_cam_from_cloud, s.overlap,
                                                       s.fragment_frames)
         if novel or crop:
@@ -204,6 +207,7 @@ class TrainingMix:
                                image.shape[:2], rng, self.cfg.crop, self.cfg.map_voxel_size)
                 if cut is not None:
                     points, fragment_frames = cut.points, None
+                    colors = seqmap.map_colors[cut.indices]
                     T_cam_from_cloud = invert_transform(T_world_from_cam)
                     name += "+map"
             if name != s.name:
@@ -212,7 +216,8 @@ class TrainingMix:
             image = photometric_augment(image, rng, self.cfg.photometric)
         return PairSample(scene=s.scene, name=name, image=image, depth=depth, K=s.K,
                           points=points, T_cam_from_cloud=T_cam_from_cloud, overlap=overlap,
-                          seq=s.seq, image_index=s.image_index, fragment_frames=fragment_frames)
+                          seq=s.seq, image_index=s.image_index, fragment_frames=fragment_frames,
+                          colors=colors)
 
     def _novel_view(self, s: PairSample, seqmap: SequenceMap, T_world_from_cam: np.ndarray,
                     rng: np.random.Generator, fragment: bool

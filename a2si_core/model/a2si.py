@@ -16,7 +16,7 @@ Pipeline of ``A2SI.forward`` (no depth, no ground truth, nothing but the image a
 ``A2SI.match(outputs)`` then runs coarse patch matching and fine pixel-to-point matching;
 PnP lives in ``a2si_core.pnp`` and the user-facing pipeline in ``a2si_core.registrar``.
 ``prepare_inputs`` does the numpy side (validation, resize with K scaled, grayscale, mean
-subtraction, point pyramid).
+subtraction, point pyramid, with the cloud's colours when ``point.use_color``).
 """
 from __future__ import annotations
 
@@ -129,6 +129,38 @@ def validate_points(points) -> tuple[np.ndarray, int]:
     return np.ascontiguousarray(points[finite], dtype=np.float32), removed
 
 
+def validate_colors(colors, points: np.ndarray) -> np.ndarray:
+    """Per-point colours of a cloud -> (N', 3) float32 RGB in [0, 1] of its finite rows.
+
+    Args:
+        colors: (N, 3) RGB, uint8 (0-255) or float (0-1), row i the colour of ``points[i]``.
+        points: the caller's (N, 3) cloud, already checked by ``validate_points``; rows with
+            NaN/Inf are dropped from the colours as from the points (their colours are not
+            checked: a depth camera's organised cloud may mark invalid pixels in both).
+
+    Raises:
+        ValueError naming the problem: not an array, wrong shape or row count, another dtype,
+        NaN/Inf or values outside [0, 1] in float colours.
+    """
+    if not isinstance(colors, np.ndarray):
+        raise ValueError(f"colors must be a numpy array, got {type(colors).__name__}")
+    if colors.ndim != 2 or colors.shape[1] != 3:
+        raise ValueError(f"colors must be Nx3 RGB, got shape {colors.shape}")
+    if len(colors) != len(points):
+        raise ValueError(f"colors has {len(colors)} rows but the cloud has {len(points)} points")
+    colors = colors[np.isfinite(points).all(axis=1)]
+    if colors.dtype == np.uint8:
+        return colors.astype(np.float32) / np.float32(255.0)
+    if not np.issubdtype(colors.dtype, np.floating):
+        raise ValueError(f"colors must be uint8 (0-255) or float (0-1), got dtype {colors.dtype}")
+    if not np.isfinite(colors).all():
+        raise ValueError("colors contain NaN or Inf")
+    if colors.min() < 0.0 or colors.max() > 1.0:
+        raise ValueError(f"float colors must lie in [0, 1], got values in [{colors.min():g}, "
+                         f"{colors.max():g}] (pass 0-255 colours as uint8)")
+    return colors.astype(np.float32)
+
+
 def validate_pair(image, K, points, cfg: ModelConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Check one pair; -> (image, K float64, finite points float32, NaN/Inf rows removed).
 
@@ -171,8 +203,8 @@ def prepare_image(image: np.ndarray, K: np.ndarray, cfg: ModelConfig
     return img[None], S @ K, (sx, sy)                                            # (1, Cin, H, W)
 
 
-def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: ModelConfig
-                   ) -> ModelInputs:
+def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: ModelConfig,
+                   colors: np.ndarray | None = None) -> ModelInputs:
     """Validate and pre-process one pair on the CPU.
 
     Args:
@@ -180,6 +212,8 @@ def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: Mo
         K: 3x3 intrinsics of ``image``.
         points: Nx3 float cloud; NaN/Inf rows are dropped (counted in the result).
         cfg: ModelConfig (image_size, image.in_channels, point backbone).
+        colors: optional Nx3 per-point RGB, uint8 or float in [0, 1] (``validate_colors``);
+            always validated, used only with ``cfg.point.use_color``.
 
     Returns:
         ModelInputs (CPU tensors).
@@ -187,9 +221,11 @@ def prepare_inputs(image: np.ndarray, K: np.ndarray, points: np.ndarray, cfg: Mo
     Raises:
         ValueError naming the problem for every malformed input.
     """
-    image, K, points, removed = validate_pair(image, K, points, cfg)
+    image, K, finite_points, removed = validate_pair(image, K, points, cfg)
+    if colors is not None:
+        colors = validate_colors(colors, points)
     img, K_net, scale = prepare_image(image, K, cfg)
-    pyramid = build_point_pyramid(points, cfg.point)
+    pyramid = build_point_pyramid(finite_points, cfg.point, colors)
     return ModelInputs(image=img, K=K_net, pyramid=pyramid, original_size=image.shape[:2],
                        scale=scale, num_invalid_points=removed)
 

@@ -12,10 +12,14 @@ Pre-processing (numpy/scipy, once per cloud, outside autograd):
   ``max_points`` with a fixed seed, so the same cloud always gives the same pyramid); level l
   uses voxel ``input_voxel * 2^l``. Per level: neighbours for the KPConvs at that level,
   subsampling neighbours (queries at l+1 in support l, radius of level l) for the strided
-  KPConv, and nearest-point upsampling indices (level l into l+1) for the decoder.
+  KPConv, and nearest-point upsampling indices (level l into l+1) for the decoder. With
+  ``use_color``, per-point colours are averaged into the level-0 voxels exactly as the
+  positions are (same voxels, same thinning).
 
-Network (``KPFCNN``, sized by ``PointBackboneConfig``): input feature is the constant 1.
-    stage 0: KPConv block (1 -> C0/2), residual block (C0/2 -> C0)               at level 0
+Network (``KPFCNN``, sized by ``PointBackboneConfig``): the input feature is the constant 1,
+or with ``use_color`` [1, has_color, r, g, b] ([1, 0, 0, 0, 0] for a cloud without colour,
+and in training mode for a coloured one with probability ``color_dropout``).
+    stage 0: KPConv block (Cin -> C0/2), residual block (C0/2 -> C0)             at level 0
     stage l: strided residual block (C_{l-1}, level l-1 -> l), residual (C_{l-1} -> C_l),
              residual (C_l -> C_l)                                            at level l
     coarse head: linear C_last -> coarse_channels at the last level (the superpoints)
@@ -46,6 +50,7 @@ from scipy.spatial import cKDTree
 from a2si_core.config import PointBackboneConfig
 
 _LEAKY_SLOPE = 0.1
+_COLOR_INPUT_CHANNELS = 5       # [1, has_color, r, g, b] (``PointBackboneConfig.use_color``)
 
 
 def gather_rows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -75,6 +80,28 @@ def _as_points(points, what: str) -> np.ndarray:
     return arr
 
 
+def _voxel_groups(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Occupied voxels of a ``voxel``-sized grid: (N,) voxel of every point (0..M-1, in voxel
+    key order) and (M,) point count per voxel."""
+    if not voxel > 0:
+        raise ValueError(f"voxel size must be > 0, got {voxel}")
+    cells = np.floor(points / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    dims = cells.max(axis=0) + 1
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0 ** 62:
+        raise ValueError(f"cloud extent / voxel too large for the voxel grid ({dims.tolist()} cells)")
+    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return inverse.reshape(-1), counts
+
+
+def _group_means(values: np.ndarray, inverse: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """(N, C) float64 -> (M, C) float32 mean per voxel (``_voxel_groups``' output)."""
+    sums = np.stack([np.bincount(inverse, weights=values[:, d], minlength=len(counts))
+                     for d in range(values.shape[1])], axis=1)
+    return (sums / counts[:, None]).astype(np.float32)
+
+
 def grid_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Centroid of the points in every occupied voxel of a ``voxel``-sized grid.
 
@@ -85,20 +112,29 @@ def grid_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
     Returns:
         (M, 3) float32, one row per occupied voxel, ordered by voxel key (deterministic).
     """
-    if not voxel > 0:
-        raise ValueError(f"voxel size must be > 0, got {voxel}")
     pts = _as_points(points, "points").astype(np.float64)
-    cells = np.floor(pts / voxel).astype(np.int64)
-    cells -= cells.min(axis=0)
-    dims = cells.max(axis=0) + 1
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0 ** 62:
-        raise ValueError(f"cloud extent / voxel too large for the voxel grid ({dims.tolist()} cells)")
-    keys = (cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]
-    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    inverse = inverse.reshape(-1)
-    sums = np.stack([np.bincount(inverse, weights=pts[:, d], minlength=len(counts))
-                     for d in range(3)], axis=1)
-    return (sums / counts[:, None]).astype(np.float32)
+    inverse, counts = _voxel_groups(pts, voxel)
+    return _group_means(pts, inverse, counts)
+
+
+def grid_subsample_colors(points: np.ndarray, colors: np.ndarray, voxel: float
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """``grid_subsample`` and the mean colour of each voxel's points (same voxels, same order).
+
+    Args:
+        points: (N, 3) float.
+        colors: (N, 3) float RGB in [0, 1], one row per point.
+        voxel: voxel edge in the points' unit (> 0).
+
+    Returns:
+        (M, 3) float32 centroids (equal to ``grid_subsample``'s) and (M, 3) float32 colours.
+    """
+    pts = _as_points(points, "points").astype(np.float64)
+    colors = np.asarray(colors, dtype=np.float64)
+    if colors.shape != pts.shape:
+        raise ValueError(f"colors must be (N, 3) like the points {pts.shape}, got {colors.shape}")
+    inverse, counts = _voxel_groups(pts, voxel)
+    return _group_means(pts, inverse, counts), _group_means(colors, inverse, counts)
 
 
 def radius_neighbors(queries, support, radius: float, limit: int,
@@ -135,6 +171,9 @@ class PointPyramid:
     neighbors: list[torch.Tensor]    # (N_l, K_l) long into level l, pad = N_l
     subsampling: list[torch.Tensor]  # l < L-1: (N_{l+1}, K_l) long into level l, pad = N_l
     upsampling: list[torch.Tensor]   # l < L-1: (N_l, 1) long into level l+1 (nearest, no pad)
+    # (N_0, 3) float32 RGB in [0, 1], mean colour of each level-0 point's input points; None
+    # for a cloud without colour, or when the config does not use colour (nothing reads it)
+    colors: torch.Tensor | None = None
 
     @property
     def num_levels(self) -> int:
@@ -142,26 +181,37 @@ class PointPyramid:
 
     def to(self, device) -> "PointPyramid":
         """A copy with every tensor on ``device``."""
-        return dataclasses.replace(self, **{
-            f.name: [t.to(device) for t in getattr(self, f.name)]
-            for f in dataclasses.fields(self)})
+        levels = {f.name: [t.to(device) for t in getattr(self, f.name)]
+                  for f in dataclasses.fields(self) if f.name != "colors"}
+        return dataclasses.replace(
+            self, colors=None if self.colors is None else self.colors.to(device), **levels)
 
 
-def build_point_pyramid(points: np.ndarray, cfg: PointBackboneConfig) -> PointPyramid:
+def build_point_pyramid(points: np.ndarray, cfg: PointBackboneConfig,
+                        colors: np.ndarray | None = None) -> PointPyramid:
     """Voxelise, thin deterministically, and build every level's neighbour structures.
 
     Args:
         points: (N, 3) float cloud (metres).
         cfg: point backbone config (voxel, stages, radius factor, neighbour limits, max_points).
+        colors: optional (N, 3) float RGB in [0, 1] per point; carried (voxel means at level
+            0) only with ``cfg.use_color``, ignored otherwise.
 
     Returns:
         PointPyramid with cfg.num_stages levels (CPU tensors).
     """
     _check_config(cfg)
-    level = grid_subsample(points, cfg.input_voxel)
+    level_colors = None
+    if cfg.use_color and colors is not None:
+        level, level_colors = grid_subsample_colors(points, colors, cfg.input_voxel)
+    else:
+        level = grid_subsample(points, cfg.input_voxel)
     if len(level) > cfg.max_points:
         rng = np.random.default_rng(cfg.thinning_seed)
-        level = level[np.sort(rng.choice(len(level), cfg.max_points, replace=False))]
+        keep = np.sort(rng.choice(len(level), cfg.max_points, replace=False))
+        level = level[keep]
+        if level_colors is not None:
+            level_colors = level_colors[keep]
     levels = [level]
     for stage in range(1, cfg.num_stages):
         levels.append(grid_subsample(levels[-1], cfg.input_voxel * 2 ** stage))
@@ -180,7 +230,8 @@ def build_point_pyramid(points: np.ndarray, cfg: PointBackboneConfig) -> PointPy
     return PointPyramid(points=[torch.from_numpy(p) for p in levels],
                         neighbors=[torch.from_numpy(a) for a in neighbors],
                         subsampling=[torch.from_numpy(a) for a in subsampling],
-                        upsampling=[torch.from_numpy(a) for a in upsampling])
+                        upsampling=[torch.from_numpy(a) for a in upsampling],
+                        colors=None if level_colors is None else torch.from_numpy(level_colors))
 
 
 def _check_config(cfg: PointBackboneConfig) -> None:
@@ -196,6 +247,8 @@ def _check_config(cfg: PointBackboneConfig) -> None:
         raise ValueError(f"point.input_voxel must be > 0, got {cfg.input_voxel}")
     if cfg.max_points < 1:
         raise ValueError(f"point.max_points must be >= 1, got {cfg.max_points}")
+    if not 0.0 <= cfg.color_dropout <= 1.0:
+        raise ValueError(f"point.color_dropout must lie in [0, 1], got {cfg.color_dropout}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -407,7 +460,7 @@ class KPFCNN(nn.Module):
         self.sigmas = [cfg.sigma_factor * cfg.input_voxel * 2 ** l for l in range(cfg.num_stages)]
 
         self.encoders = nn.ModuleList([nn.ModuleList([
-            ConvBlock(1, ch[0] // 2, cfg, 0),
+            ConvBlock(_COLOR_INPUT_CHANNELS if cfg.use_color else 1, ch[0] // 2, cfg, 0),
             ResidualBlock(ch[0] // 2, ch[0], cfg, 0),
         ])])
         for level in range(1, cfg.num_stages):
@@ -439,6 +492,24 @@ class KPFCNN(nn.Module):
                 geometry[key] = _Geometry(idx, idx.clamp_max(support.shape[0] - 1), influence)
         return geometry
 
+    def input_features(self, pyramid: PointPyramid) -> torch.Tensor:
+        """(N_0, 1) ones, or with ``use_color`` (N_0, 5) [1, has_color, r, g, b].
+
+        Colour dropout (training mode only) draws from torch's global generator, which the
+        trainer seeds per step, so a resumed run drops the same samples' colours.
+        """
+        points0 = pyramid.points[0]
+        ones = points0.new_ones((points0.shape[0], 1))
+        if not self.cfg.use_color:
+            return ones
+        colors = pyramid.colors
+        if (colors is not None and self.training and self.cfg.color_dropout > 0
+                and float(torch.rand(())) < self.cfg.color_dropout):
+            colors = None
+        if colors is None:
+            return torch.cat([ones, points0.new_zeros((points0.shape[0], 4))], dim=1)
+        return torch.cat([ones, ones, colors.to(points0.dtype)], dim=1)
+
     def forward(self, pyramid: PointPyramid) -> tuple[torch.Tensor, torch.Tensor]:
         """Extract superpoint and fine point features.
 
@@ -453,8 +524,7 @@ class KPFCNN(nn.Module):
             raise ValueError(f"pyramid has {pyramid.num_levels} levels, the KPFCNN expects "
                              f"{self.cfg.num_stages} (point.num_stages)")
         geometry = self._geometry(pyramid)
-        points0 = pyramid.points[0]
-        feats = points0.new_ones((points0.shape[0], 1))                        # (N_0, 1)
+        feats = self.input_features(pyramid)                                   # (N_0, Cin)
         skips = []
         for encoder in self.encoders:
             for block in encoder:

@@ -5,7 +5,8 @@
               --json OUT.json [--out-dir DIR] [--max-pairs N] [--pictures 4]
               [--train-data SPEC ... [--train-frames START:END[,...]]]
 
-Every pair goes through ``Registrar.register`` (image, K, cloud only; no depth, no GT). The GT
+Every pair goes through ``Registrar.register`` (image, K, cloud and the cloud's colours where
+it has them, unless ``--no-colors``; no depth, no GT). The GT
 depth and pose are used afterwards, for the metrics of ``a2si_core.metrics``: IR, FMR, RR, PIR,
 RRE, RTE (and the ORR diagnostic) per pair, per scene and their mean. PIR needs the coarse
 patch pairs, which the registration result does not carry: they are recomputed from the
@@ -87,7 +88,8 @@ def _json_safe(value):
 
 def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device="cpu",
                    max_pairs: int = 0, progress: bool = True, pictures: int = 0,
-                   out_dir: str | Path | None = None, pir_pixel_stride: int = 2) -> dict:
+                   out_dir: str | Path | None = None, pir_pixel_stride: int = 2,
+                   colors: bool = True) -> dict:
     """Register every pair of ``dataset`` and aggregate the metrics.
 
     Args:
@@ -96,6 +98,8 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
         max_pairs: evaluate at most this many pairs, evenly spread (0 = all).
         pictures: correspondence pictures to save into ``out_dir`` (evenly spread pairs).
         pir_pixel_stride: pixel stride of the GT patch overlaps behind PIR.
+        colors: pass the clouds' colours (where they have them); False evaluates a colour
+            model on colourless clouds.
 
     Returns:
         ``a2si_core.metrics.aggregate`` output plus "seconds" (wall time per pair, mean).
@@ -120,7 +124,7 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
         for i in tqdm(idx, desc="a2si-eval", disable=not progress, mininterval=5.0):
             s = dataset[int(i)]
             t0 = time.perf_counter()
-            res = reg.register(s.image, s.K, s.points)
+            res = reg.register(s.image, s.K, s.points, s.colors if colors else None)
             times.append(time.perf_counter() - t0)
             outputs, inputs = cap.outputs, cap.inputs
             coarse = coarse_matching(outputs.img_feats_c, outputs.pcd_feats_c,
@@ -370,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the training run's --frames (e.g. 0:275,475:600; default all)")
     ap.add_argument("--train-split", default="all", choices=["train", "val", "test", "all"],
                     help="the training run's --split")
+    ap.add_argument("--no-colors", action="store_true",
+                    help="register without the clouds' colours (a point.use_color model's "
+                         "colourless mode)")
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -412,7 +419,7 @@ def main(argv=None) -> int:
         res = evaluate_pairs(reg, None, data, device=args.device, max_pairs=args.max_pairs,
                              progress=not args.quiet,
                              pictures=args.pictures if args.out_dir else 0,
-                             out_dir=args.out_dir)
+                             out_dir=args.out_dir, colors=not args.no_colors)
         generalisation = generalisation_report(res["pairs"], train_cams, evaluated_cams)
     except (ValueError, FileNotFoundError) as exc:
         print(f"a2si-eval: error: {exc}", file=sys.stderr)
@@ -433,7 +440,7 @@ def main(argv=None) -> int:
                "dataset": {"dataset": args.dataset, "root": str(args.root), "split": args.split,
                            "frames": args.frames, "image_stride": args.image_stride,
                            "fragment_frames": args.fragment_frames,
-                           "max_pairs": args.max_pairs},
+                           "max_pairs": args.max_pairs, "colors": not args.no_colors},
                "overrides": args.overrides, "config": reg.cfg.to_dict()}
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -288,19 +288,25 @@ class ConcatPairs:
 
 
 def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.random.Generator,
-                 cfg: AugmentConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The baseline's cloud augmentation; returns (points', T_cam_from_cloud') consistent.
+                 cfg: AugmentConfig, colors: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The baseline's cloud augmentation; returns (points', T_cam_from_cloud', colors')
+    consistent.
 
     points' = R (p - c) + c + t (+ jitter), c the cloud centre, R a rotation by at most
     ``max_rotation_deg`` about a random axis, t ~ N(0, translation_std^2) per axis; the GT
-    becomes ``T_cam_from_cloud @ inv(A)`` with A that rigid motion. Then at most
-    ``max_points`` points are kept at random.
+    becomes ``T_cam_from_cloud @ inv(A)`` with A that rigid motion. At most ``max_points``
+    points are kept at random, first; ``colors`` ((N,3) per point, or None) keep the same
+    rows. The random draws do not depend on ``colors``.
     """
     points = np.asarray(points, dtype=np.float32)
     if len(points) > cfg.max_points:
-        points = points[np.sort(rng.choice(len(points), cfg.max_points, replace=False))]
+        keep = np.sort(rng.choice(len(points), cfg.max_points, replace=False))
+        points = points[keep]
+        if colors is not None:
+            colors = colors[keep]
     if not cfg.enabled:
-        return points, T_cam_from_cloud
+        return points, T_cam_from_cloud, colors
     axis = rng.normal(size=3)
     axis /= max(np.linalg.norm(axis), 1e-12)
     angle = np.radians(rng.uniform(0.0, cfg.max_rotation_deg))
@@ -310,7 +316,7 @@ def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.rando
     A = make_transform(R, c - R @ c + t)
     out = transform_points(A, points.astype(np.float64))
     out += rng.uniform(-cfg.jitter, cfg.jitter, size=out.shape)
-    return out.astype(np.float32), T_cam_from_cloud @ invert_transform(A)
+    return out.astype(np.float32), T_cam_from_cloud @ invert_transform(A), colors
 
 
 # --------------------------------------------------------------------------------------------
@@ -643,8 +649,9 @@ class Trainer:
         rng = np.random.default_rng(seed)
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed)
-        points, T = augment_pair(sample.points, sample.T_cam_from_cloud, rng, self.tcfg.augment)
-        inputs = prepare_inputs(sample.image, sample.K, points, self.cfg).to(self.device)
+        points, T, colors = augment_pair(sample.points, sample.T_cam_from_cloud, rng,
+                                         self.tcfg.augment, sample.colors)
+        inputs = prepare_inputs(sample.image, sample.K, points, self.cfg, colors).to(self.device)
         net = self.ddp if self.ddp is not None else self.model
         outputs = net(inputs)
         targets = build_targets(outputs, sample.depth, inputs.K, T, self.cfg, self.tcfg.loss,
