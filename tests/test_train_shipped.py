@@ -59,16 +59,10 @@ def test_shipped_checkpoint_registers_a_validation_pair(shipped, shared_data):
 COMPARISON = Path(__file__).resolve().parents[1] / "weights" / "comparison"
 
 
-# (file, variant, what it was --init from, the steps of its own run: --init restarts the count)
-COMPARED = [("scratch-m8-12k.pt", "M8", None, 12_000),
-            ("scratch-m1-12k.pt", "M1", None, 12_000),
-            ("scratch-m8-24k.pt", "M8", "scratch-m8/epoch_119.pt", 12_000),
-            ("scratch-m1-24k.pt", "M1", "scratch-m1/epoch_119.pt", 12_000),
-            ("scratch-m8-27.6k.pt", "M8", "scratch2-m8/epoch_119.pt", 3_600),
-            ("scratch-m1-27.6k.pt", "M1", "scratch2-m1/epoch_119.pt", 3_600),
-            ("scratch-m8-33.7k.pt", "M8", "scratch3-m8/epoch_035.pt", 6_100),
-            ("scratch-m1-33.7k.pt", "M1", "scratch3-m1/epoch_035.pt", 6_100),
-            ("m1-same-budget-as-shipped.pt", "M1", "scratch4-m1/epoch_060.pt", 6_100)]
+# (file, variant, what it was --init from, the steps of its own run: --init restarts the count).
+# Only the baseline beside the shipped model is kept in the tree; the earlier comparison
+# checkpoints' figures stay in docs/experiments.md.
+COMPARED = [("m1-same-budget-as-shipped.pt", "M1", "scratch4-m1/epoch_060.pt", 6_100)]
 
 
 @pytest.mark.parametrize("name,variant,init,steps", COMPARED)
