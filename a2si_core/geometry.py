@@ -9,6 +9,7 @@ Conventions used everywhere in a2si:
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def orthonormalize(R: np.ndarray) -> np.ndarray:
@@ -85,21 +86,7 @@ def is_rigid(T: np.ndarray, atol: float = 1e-5) -> bool:
 
 
 def quaternion_from_rotation(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
-    R = orthonormalize(R)
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-        q = np.zeros(4)
-        q[0] = (R[k, j] - R[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.asarray(q, dtype=np.float64)
-    q /= np.linalg.norm(q)
+    """Rotation matrix -> unit quaternion (w, x, y, z) with w >= 0."""
+    x, y, z, w = Rotation.from_matrix(orthonormalize(R)).as_quat()
+    q = np.array([w, x, y, z], dtype=np.float64)
     return -q if q[0] < 0 else q

@@ -94,8 +94,10 @@ def test_depth_camera_register_geometry():
 
 def test_7scenes_splits_and_frame_ranges(shared_data):
     root = shared_data / "7scenes"
-    names = lambda split: sorted(s.name for s in open_reader("7scenes", root, split=split,
-                                                               scenes=["stairs"]).sequences())
+    def names(split):
+        return sorted(s.name for s in open_reader("7scenes", root, split=split,
+                                                  scenes=["stairs"]).sequences())
+
     assert names("test") == ["seq-01", "seq-04"]                # TestSplit.txt
     assert names("train") == ["seq-02"] and names("val") == ["seq-03"]
     train = next(open_reader("7scenes", root, scenes=["redkitchen"], frames=range(0, 450)).sequences())

@@ -49,5 +49,6 @@ def test_ddp_two_cpu_processes_one_step(tmp_path):
     assert ranks[0]["after"] == ranks[1]["after"]
     # rank 0 alone writes the checkpoint and the log, one record per process-step
     assert (tmp_path / "run" / "last.pt").is_file()
-    recs = [json.loads(l) for l in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    recs = [json.loads(line) for line in
+            (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert len([r for r in recs if r["kind"] == "train"]) == 1

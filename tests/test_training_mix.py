@@ -15,7 +15,8 @@ from a2si_core.data.readers import open_reader
 from a2si_core.data.supervision import gt_correspondences
 from a2si_core.data.training_mix import MixConfig, SceneMaps, TrainingMix
 from a2si_core.geometry import invert_transform
-from a2si_core.train.train import TrainConfig, main as train_main, mix_config, open_frames
+from a2si_core.data.sources import open_frames
+from a2si_core.train.train import TrainConfig, main as train_main, mix_config
 
 FRAGMENT_FRAMES = 5
 IMAGE_STRIDE = 3

@@ -454,10 +454,10 @@ class KPFCNN(nn.Module):
         ch = cfg.stage_channels
         # Every KPConv of a level shares one rigid kernel, scaled to that level's radius.
         unit_kernel = torch.from_numpy(kernel_disposition(cfg.kernel_points)).float()
-        radii = [cfg.radius_factor * cfg.input_voxel * 2 ** l for l in range(cfg.num_stages)]
+        radii = [cfg.radius_factor * cfg.input_voxel * 2 ** lv for lv in range(cfg.num_stages)]
         self.register_buffer("kernel_points", torch.stack(
             [unit_kernel * cfg.kernel_extent * r for r in radii]), persistent=False)  # (L, Kp, 3)
-        self.sigmas = [cfg.sigma_factor * cfg.input_voxel * 2 ** l for l in range(cfg.num_stages)]
+        self.sigmas = [cfg.sigma_factor * cfg.input_voxel * 2 ** lv for lv in range(cfg.num_stages)]
 
         self.encoders = nn.ModuleList([nn.ModuleList([
             ConvBlock(_COLOR_INPUT_CHANNELS if cfg.use_color else 1, ch[0] // 2, cfg, 0),

@@ -41,11 +41,13 @@ import torch
 from tqdm import tqdm
 
 from a2si_core.config import PRESETS, ModelConfig, apply_inference_overrides, make_config
+from a2si_core.data.sources import open_pairs, parse_frames, raw_source
 from a2si_core.geometry import project, transform_points
 from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
                                evaluate_pair, format_table1)
 from a2si_core.model.matching import coarse_matching
 from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
+from a2si_core.train.targets import network_depth, patch_overlap_matrix
 from a2si_core.view_distance import (DEFAULT_MAX_ANGLE_DEG, Cameras, bucket_report,
                                      format_report, fragment_gap, read_cameras)
 
@@ -104,8 +106,6 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
     Returns:
         ``a2si_core.metrics.aggregate`` output plus "seconds" (wall time per pair, mean).
     """
-    from a2si_core.train.train import network_depth, patch_overlap_matrix   # (circular)
-
     reg = (model_or_registrar if isinstance(model_or_registrar, Registrar)
            else Registrar(model_or_registrar, cfg, device))
     n = len(dataset)
@@ -268,8 +268,6 @@ def save_generalisation_plot(path: Path, report: dict) -> None:
 def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
                       image_stride: int, cache_dir: str | None, progress: bool,
                       fragment_frames: int | None = None):
-    from a2si_core.train.train import open_pairs
-
     return open_pairs(eval_spec(dataset, root), split, frames, image_stride,
                       Path(cache_dir) if cache_dir else None, progress, fragment_frames)
 
@@ -279,29 +277,9 @@ def eval_spec(dataset: str, root: str) -> str:
     return root if dataset == "manifest" else f"{dataset}:{root}"
 
 
-def raw_source(spec: str) -> tuple[str, Path]:
-    """A --data SPEC -> (reader dataset, raw root) holding its frames and GT poses.
-
-    ``7scenes:ROOT`` / ``rgbdv2:ROOT`` as given, ``synthetic:DIR`` in the layout a2si-synth
-    wrote, anything else a prepared manifest (file or folder): its dataset and raw_root.
-    """
-    from a2si_core.data.prepare import load_manifest
-    from a2si_core.train.train import synthetic_layout
-
-    dataset, _, root = spec.partition(":")
-    if dataset in ("7scenes", "rgbdv2"):
-        return dataset, Path(root)
-    if dataset == "synthetic":
-        return synthetic_layout(root), Path(root)
-    manifest, _ = load_manifest(spec)
-    return manifest["dataset"], Path(manifest["raw_root"])
-
-
 def read_spec_cameras(specs: list[str], frames: str | None, split: str) -> Cameras:
     """Camera poses of the frames of ``specs`` (--data SPECs) in ``frames`` (START:END[,...])
     and ``split``, as a2si-train selects them."""
-    from a2si_core.train.train import parse_frames
-
     ranges = parse_frames(frames)
     cams = Cameras()
     for spec in specs:

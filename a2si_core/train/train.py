@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -51,13 +50,13 @@ from tqdm import tqdm
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
 from a2si_core.config import (PRESETS, ModelConfig, apply_inference_overrides, apply_overrides,
                               make_config, parse_value)
-from a2si_core.data.supervision import (gt_correspondences, grid_patch_map, patch_overlaps)
-from a2si_core.geometry import (invert_transform, make_transform, project, transform_points)
-from a2si_core.model.a2si import A2SI, ModelOutputs, prepare_inputs
+from a2si_core.data.sources import ConcatPairs, open_frames, open_pairs
+from a2si_core.geometry import invert_transform, make_transform, transform_points
+from a2si_core.model.a2si import A2SI, prepare_inputs
 from a2si_core.model.agents import STAGE_REINFORCE, TriStageSchedule, reinforce_loss
 from a2si_core.train.evaluate import evaluate_pairs
-from a2si_core.train.losses import (LossConfig, coarse_matching_loss, fine_matching_loss,
-                                    sample_pairs, total_loss)
+from a2si_core.train.losses import LossConfig, total_loss
+from a2si_core.train.targets import build_targets, matching_losses
 
 log = logging.getLogger("a2si.train")
 
@@ -136,124 +135,6 @@ _RESUMABLE_CHANGES = {"epochs", "checkpoint_every", "val_every", "val_max_pairs"
 # Data
 # --------------------------------------------------------------------------------------------
 
-def parse_frames(text: str | None) -> list[range] | None:
-    """'START:END[,START:END...]' -> ranges (END exclusive); None -> None.
-
-    Several ranges select their union, e.g. '0:275,475:600' to train around a held-out
-    stretch; each range is prepared on its own, so no fragment straddles a gap.
-    """
-    if text is None:
-        return None
-    ranges = []
-    for part in text.split(","):
-        try:
-            start, end = (int(x) for x in part.split(":"))
-        except ValueError:
-            raise ValueError(f"frames '{text}' is not START:END[,START:END...]") from None
-        if end <= start or start < 0:
-            raise ValueError(f"frames '{text}': '{part}' is an empty or negative range")
-        ranges.append(range(start, end))
-    ranges.sort(key=lambda r: r.start)
-    for a, b in zip(ranges, ranges[1:]):
-        if b.start < a.stop:
-            raise ValueError(f"frames '{text}': ranges {a.start}:{a.stop} and "
-                             f"{b.start}:{b.stop} overlap")
-    return ranges
-
-
-def synthetic_layout(root: str | Path) -> str:
-    """Raw layout of an ``a2si-synth`` folder: rgbdv2 when it has imgs/ and pc/, else 7scenes."""
-    root = Path(root)
-    return "rgbdv2" if (root / "imgs").is_dir() and (root / "pc").is_dir() else "7scenes"
-
-
-def open_pairs(spec: str, split: str, frames: str | None, image_stride: int,
-               cache_root: Path | None, progress: bool, fragment_frames: int | None = None):
-    """One --data entry -> a PairDataset.
-
-    ``dataset:root`` reads a raw 7scenes / rgbdv2 root, or ``synthetic:DIR`` a folder written
-    by ``a2si-synth`` (either layout), prepared once into ``cache_root``; anything else is a
-    prepared manifest (file or folder). ``fragment_frames`` (raw roots only): depth frames
-    fused per cloud (None = the paper's 25).
-    """
-    from a2si_core.data.prepare import PairDataset
-    from a2si_core.data.readers import open_reader
-
-    ranges = parse_frames(frames)
-    raw = ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic")
-    if ranges is not None and len(ranges) > 1:
-        if raw:
-            # a shorter root (e.g. a 60-frame synthetic room beside redkitchen) may hold frames
-            # of only some of the ranges; a range it has no frames in is not an error
-            dataset, root = _raw_spec(spec)
-            kept = [r for r in ranges
-                    if any(seq.frames for seq in
-                           open_reader(dataset, root, split=split, frames=r).sequences())]
-            ranges = kept or ranges[:1]     # none: the first one raises the reader's error
-        return ConcatPairs([open_pairs(spec, split, f"{r.start}:{r.stop}", image_stride,
-                                       cache_root, progress, fragment_frames) for r in ranges])
-    rng = ranges[0] if ranges else None
-    if raw:
-        dataset, root = _raw_spec(spec)
-        cache = None
-        if cache_root is not None:
-            resolved = Path(root).resolve()
-            digest = hashlib.sha1(str(resolved).encode()).hexdigest()[:8]
-            tag = f"{dataset}-{resolved.name}-{digest}-s{image_stride}-{split}"
-            if fragment_frames is not None:
-                tag += f"-w{fragment_frames}"
-            if rng is not None:
-                tag += f"-f{rng.start}-{rng.stop}"
-            cache = cache_root / tag
-        return PairDataset(root, dataset=dataset, split=split, image_stride=image_stride,
-                           frames=rng, cache_dir=cache, progress=progress,
-                           fragment_frames=fragment_frames)
-    return PairDataset(spec, split=split, frames=rng, progress=progress)
-
-
-def _raw_spec(spec: str) -> tuple[str, str]:
-    """'7scenes:ROOT' / 'rgbdv2:ROOT' / 'synthetic:DIR' -> (reader dataset, existing root)."""
-    dataset, root = spec.split(":", 1)
-    if dataset == "synthetic":
-        dataset = synthetic_layout(root)
-    if not Path(root).is_dir():
-        raise ValueError(f"data root '{root}' does not exist")
-    return dataset, root
-
-
-def open_frames(spec: str, split: str, frames: str | None) -> tuple[Path, list]:
-    """The raw frames behind one --data entry: (raw root, Sequences). The training maps of
-    novel views and map crops are fused from them, so they are exactly the frames the pairs
-    may use: the split and --frames ranges, and for a manifest only the frames its pairs'
-    fragments and images span (a folder prepared with --frames 0:450 must not bring the
-    validation frames of its raw root into a map)."""
-    from a2si_core.data.prepare import load_manifest
-    from a2si_core.data.readers import open_reader
-
-    ranges = parse_frames(frames)
-    selection = None if ranges is None else sorted(set().union(*ranges))
-    covered = None
-    if ":" in spec and spec.split(":", 1)[0] in ("7scenes", "rgbdv2", "synthetic"):
-        dataset, root = _raw_spec(spec)
-    else:
-        manifest, _ = load_manifest(spec)
-        dataset, root = manifest["dataset"], manifest["raw_root"]
-        covered = {}
-        for p in manifest["pairs"]:
-            if split == "all" or p.get("split") in (None, split):
-                span = range(p["fragment"]["start"], p["fragment"]["end"] + 1)
-                covered.setdefault((p["scene"], p.get("seq", "")), set()).update(
-                    span, [p["image_index"]])
-    sequences = []
-    for seq in open_reader(dataset, root, split=split, frames=selection).sequences():
-        if covered is not None:
-            keep = covered.get((seq.scene, seq.name), set())
-            seq.frames = [f for f in seq.frames if f.index in keep]
-        if seq.frames:
-            sequences.append(seq)
-    return Path(root), sequences
-
-
 def mix_config(tcfg: TrainConfig):
     """The MixConfig of --novel-views / --map-crops / --photometric, or None when all are off
     (the pairs are then used as they are)."""
@@ -264,27 +145,6 @@ def mix_config(tcfg: TrainConfig):
         return None
     return MixConfig(novel_views=tcfg.novel_views, map_crops=tcfg.map_crops,
                      photometric=PhotometricConfig() if tcfg.photometric else None)
-
-
-class ConcatPairs:
-    """Several PairDatasets as one index space (no copies)."""
-
-    def __init__(self, parts: list):
-        self.parts = [p for p in parts if len(p)]
-        self.offsets = np.cumsum([0] + [len(p) for p in self.parts])
-
-    def __len__(self) -> int:
-        return int(self.offsets[-1])
-
-    def set_epoch(self, epoch: int) -> None:
-        """Forwarded to the parts that draw per-epoch samples (``TrainingMix``)."""
-        for part in self.parts:
-            if hasattr(part, "set_epoch"):
-                part.set_epoch(epoch)
-
-    def __getitem__(self, i: int):
-        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
-        return self.parts[k][i - int(self.offsets[k])]
 
 
 def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.random.Generator,
@@ -317,115 +177,6 @@ def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.rando
     out = transform_points(A, points.astype(np.float64))
     out += rng.uniform(-cfg.jitter, cfg.jitter, size=out.shape)
     return out.astype(np.float32), T_cam_from_cloud @ invert_transform(A), colors
-
-
-# --------------------------------------------------------------------------------------------
-# Supervision targets (GT depth + pose, never inside forward)
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class Targets:
-    """Supervision of one pair at the network input resolution.
-
-    overlaps: (M, N_c) float32 GT overlap of every image patch with every superpoint.
-    pcd_valid: (N_c,) bool, superpoints with a usable patch.
-    fine_pixel_index: (F,) long into the flattened fine map; fine_point_index: (F,) long
-    into the fine points; fine_pix_uv (F,2), fine_pix_xyz (F,3), fine_pcd_uv (F,2),
-    fine_pcd_xyz (F,3) float32 (camera frame, network pixels).
-    """
-    overlaps: torch.Tensor
-    pcd_valid: torch.Tensor
-    fine_pixel_index: torch.Tensor
-    fine_point_index: torch.Tensor
-    fine_pix_uv: torch.Tensor
-    fine_pix_xyz: torch.Tensor
-    fine_pcd_uv: torch.Tensor
-    fine_pcd_xyz: torch.Tensor
-
-
-def network_depth(depth: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-    """GT depth resized to the network input (nearest: depth must not be blended across edges)."""
-    h, w = image_size
-    if depth.shape == (h, w):
-        return depth
-    return cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-
-
-def point_patch_labels(patch_indices: np.ndarray, num_points: int) -> np.ndarray:
-    """(N_c, P) padded patch members -> (N_f,) superpoint of every fine point, -1 = none."""
-    labels = np.full(num_points, -1, dtype=np.int64)
-    rows = np.repeat(np.arange(patch_indices.shape[0]), patch_indices.shape[1])
-    flat = patch_indices.reshape(-1)
-    ok = flat < num_points
-    labels[flat[ok]] = rows[ok]
-    return labels
-
-
-def patch_overlap_matrix(outputs: ModelOutputs, depth_net: np.ndarray, K_net: np.ndarray,
-                         T_cam_from_cloud: np.ndarray, levels, pixel_stride: int) -> np.ndarray:
-    """(M, N_c) GT overlap of the model's image patches (all levels) with its superpoints."""
-    h, w = outputs.image_size
-    points_f = outputs.pcd_points_f.detach().cpu().numpy()
-    labels = point_patch_labels(outputs.pcd_patch_indices.cpu().numpy(), len(points_f))
-    n_c = outputs.pcd_points_c.shape[0]
-    blocks = []
-    for gh, gw in levels:
-        ov = patch_overlaps(depth_net, K_net, points_f, T_cam_from_cloud,
-                            grid_patch_map(h, w, gh, gw), labels, num_img_patches=gh * gw,
-                            num_pcd_patches=n_c, pixel_stride=pixel_stride)
-        blocks.append(ov.overlap)
-    return np.concatenate(blocks, axis=0)
-
-
-def build_targets(outputs: ModelOutputs, depth: np.ndarray, K_net: np.ndarray,
-                  T_cam_from_cloud: np.ndarray, cfg: ModelConfig, loss_cfg: LossConfig,
-                  pixel_stride: int) -> Targets:
-    """GT patch overlaps and fine pixel-point pairs for one forward pass's structures."""
-    h, w = outputs.image_size
-    depth_net = network_depth(depth, (h, w))
-    device = outputs.img_feats_c.device
-    overlaps = patch_overlap_matrix(outputs, depth_net, K_net, T_cam_from_cloud,
-                                    cfg.interaction.image_levels, pixel_stride)
-    fs = cfg.image.fine_stride
-    points_f = outputs.pcd_points_f.detach().cpu().numpy()
-    # candidate pixels: the top-left input pixel of every fine-map cell, so pixel -> cell is u // fs
-    pixels, point_idx = gt_correspondences(depth_net, K_net, points_f, T_cam_from_cloud,
-                                           pixel_stride=fs,
-                                           max_dist_3d=loss_cfg.fine_pos_radius_3d,
-                                           max_reproj_px=loss_cfg.fine_pos_radius_2d)
-    wf = w // fs
-    cell = (pixels[:, 1] // fs) * wf + pixels[:, 0] // fs
-    z = depth_net[pixels[:, 1], pixels[:, 0]].astype(np.float64)
-    fx, fy, cx, cy = K_net[0, 0], K_net[1, 1], K_net[0, 2], K_net[1, 2]
-    coords = outputs.img_coords_f.detach().cpu().numpy()[cell] if len(cell) else np.zeros((0, 2))
-    pix_xyz = np.stack([(coords[:, 0] - cx) * z / fx, (coords[:, 1] - cy) * z / fy, z], 1)
-    pcd_xyz = transform_points(T_cam_from_cloud, points_f[point_idx].astype(np.float64))
-    pcd_uv, _ = project(K_net, pcd_xyz) if len(pcd_xyz) else (np.zeros((0, 2)), None)
-
-    def t(a, dtype=torch.float32):
-        return torch.as_tensor(np.asarray(a), dtype=dtype, device=device)
-
-    return Targets(overlaps=t(overlaps), pcd_valid=outputs.pcd_patch_mask.to(device),
-                   fine_pixel_index=t(cell, torch.long), fine_point_index=t(point_idx, torch.long),
-                   fine_pix_uv=t(coords), fine_pix_xyz=t(pix_xyz.reshape(-1, 3)),
-                   fine_pcd_uv=t(np.asarray(pcd_uv).reshape(-1, 2)),
-                   fine_pcd_xyz=t(pcd_xyz.reshape(-1, 3)))
-
-
-def matching_losses(outputs: ModelOutputs, targets: Targets, loss_cfg: LossConfig,
-                    generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """(coarse loss, fine loss, number of GT fine pairs) of one pass."""
-    valid = targets.pcd_valid
-    coarse = coarse_matching_loss(outputs.img_feats_c, outputs.pcd_feats_c[valid],
-                                  targets.overlaps[:, valid], loss_cfg)
-    n = targets.fine_pixel_index.numel()
-    sel = sample_pairs(n, loss_cfg.fine_max_pairs, generator, outputs.img_feats_c.device)
-    img_f = outputs.img_feats_f.flatten(1).T                            # (Hf*Wf, Cf)
-    fine = fine_matching_loss(img_f[targets.fine_pixel_index[sel]],
-                              outputs.pcd_feats_f[targets.fine_point_index[sel]],
-                              targets.fine_pix_uv[sel], targets.fine_pix_xyz[sel],
-                              targets.fine_pcd_uv[sel], targets.fine_pcd_xyz[sel], loss_cfg)
-    return coarse, fine, n
 
 
 # --------------------------------------------------------------------------------------------
