@@ -1,29 +1,38 @@
-"""Map-mode math for the live node: frustum crops of a map, the coarse global search, pose
-jumps and the PnP pose covariance. No ROS imports; everything is numpy / OpenCV.
+"""Map-mode math for the live node: frustum crops of a map (through a per-map cell index), the
+coarse global search, pose jumps and the PnP pose covariance. No ROS imports; everything is
+numpy / OpenCV.
 
 Frames follow docs/ARCHITECTURE.md: ``T_cam_from_map`` takes map points into the OpenCV
 camera frame (x right, y down, z forward).
 
-Cost of the coarse global search (no prior pose): the map is cut into overlapping cubic
-crops of side ``crop_size`` whose centres lie on a grid of pitch ``stride``; every non-empty
-crop (at least ``min_points``) is one ``Registrar.register`` call, so the search costs
-``num_crops x (one inference)``. With the ``live`` preset (~0.1-0.3 s per call on 2 CPU
-cores) a 10 m x 10 m x 3 m room at crop 4 m / stride 2 m is ~5 x 5 x 2 = 50 candidate
-centres, i.e. 5-15 s once; ``max_crops`` bounds it (the most populated crops are kept).
-It runs only while no prior exists; afterwards each image costs one crop and one call.
-A grid of more than ``MAX_GRID_CANDIDATES`` centres is refused with the numbers; the node drops
-a map's far outliers (``far_outliers``) first, so one stray point cannot ask for one.
+Per-frame crop: ``MapIndex`` is built once per map (its points bucketed into cubic cells of
+``MAP_CELL_M``, keyed by the map's content hash so that a map published again is not indexed
+again); per frame ``MapIndex.crop`` looks up only the cells within reach of the prior's frustum
+and runs ``frustum_mask`` on their points, so its cost depends on the points near the camera,
+not on the map's size. It returns exactly ``np.flatnonzero(frustum_mask(...))`` over the whole
+map (``frustum_mask`` is elementwise, so a point's verdict does not depend on which other points
+are tested with it).
+
+Cost of the coarse global search (no trusted prior): the map is cut into overlapping cubic
+crops of side ``crop_size`` whose centres lie on a grid of pitch ``stride``, over the map's
+occupied cells only (``search_grid.occupied_grid_crops``: one stray point far away adds one
+candidate, not a grid across the gap); every crop with at least ``min_points`` is one
+``Registrar.register`` call, at most ``max_crops`` of them (the most populated), so the search
+costs at most ``max_crops x (one inference)`` whatever the map's extent: 50 crops at the shipped
+model's ~0.5 s per call on 2 CPU cores is ~25 s. A grid the bounded counter cannot afford (a
+very fine stride over a large occupied volume) is refused with the numbers (ValueError).
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Callable
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
-from a2si_core.geometry import invert_transform, rotation_error_deg, transform_points
+from a2si_core.geometry import invert_transform, rotation_error_deg
+from a2si_core.search_grid import occupied_grid_crops
 
 
 # Clouds are float32: at 1e5 m their spacing is 7.8 mm, under a third of the 2.5 cm voxel of
@@ -80,23 +89,169 @@ def frustum_mask(points: np.ndarray, T_cam_from_map: np.ndarray, K: np.ndarray,
     if margin < 0:
         raise ValueError(f"margin must be >= 0, got {margin}")
     h, w = image_size
-    pts_cam = transform_points(T_cam_from_map, points.astype(np.float64, copy=False))
-    z = pts_cam[:, 2]
-    ok = (z >= max(depth_min, 1e-6)) & (z <= depth_max)
-    uv = np.full((len(points), 2), np.inf)
-    uv[ok] = (pts_cam[ok] @ np.asarray(K, np.float64).T)[:, :2] / z[ok, None]
+    return _frustum_test(points, T_cam_from_map, K, (h, w), depth_min, depth_max, margin)
+
+
+def _frustum_test(points: np.ndarray, T_cam_from_map: np.ndarray, K: np.ndarray,
+                  image_size: tuple[int, int], depth_min: float, depth_max: float,
+                  margin: float) -> np.ndarray:
+    """``frustum_mask`` without the argument checks. Elementwise column arithmetic in float64
+    rather than one matrix product: a point's verdict is then bit-for-bit the same whichever
+    points are tested with it (BLAS kernels round the tail rows of a product differently), which
+    is what lets ``MapIndex.crop`` test a subset and equal the whole-map crop; it also keeps
+    numpy's BLAS threads out of the per-frame path."""
+    T = np.asarray(T_cam_from_map, np.float64)
+    K = np.asarray(K, np.float64)
+    x, y, z = (points[:, d].astype(np.float64) for d in range(3))
+    cam = [x * T[r, 0] + y * T[r, 1] + z * T[r, 2] + T[r, 3] for r in range(3)]
+    zc = cam[2]
+    ok = (zc >= max(depth_min, 1e-6)) & (zc <= depth_max)
+    h, w = image_size
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # K's last row is (0, 0, 1) (pinhole): u = (K00 x + K01 y + K02 z) / z
+        u = (cam[0] * K[0, 0] + cam[1] * K[0, 1] + zc * K[0, 2]) / zc
+        v = (cam[0] * K[1, 0] + cam[1] * K[1, 1] + zc * K[1, 2]) / zc
     mu, mv = margin * w, margin * h
-    ok &= (uv[:, 0] >= -mu) & (uv[:, 0] < w + mu) & (uv[:, 1] >= -mv) & (uv[:, 1] < h + mv)
+    ok &= (u >= -mu) & (u < w + mu) & (v >= -mv) & (v < h + mv)
     return ok
 
 
-# Crop centres grid_crops may lay out: 2e7 centres are ~0.5 GB of coordinates and counts.
-MAX_GRID_CANDIDATES = 2e7
+# Side of the cubic cells of ``MapIndex`` (m). With the node's crop_depth_max of 6 m the
+# frustum's bounding sphere (radius ~8.6 m at 640x480 with margin 0.25) spans ~18^3 cells to look
+# up, a few milliseconds; smaller cells would mean more lookups, larger ones more points tested
+# past the frustum's faces.
+MAP_CELL_M = 1.0
+# Conservative slack (m) of the cell-versus-frustum tests: cell keys and the tests are computed
+# differently from frustum_mask, so a point on a face must never be culled by rounding.
+_CELL_SLACK_M = 1e-3
+
+
+def map_content_hash(points: np.ndarray) -> str:
+    """Hex digest of a map's dtype, shape and coordinates: the key that tells a map published
+    again (same content) from a new one."""
+    pts = np.ascontiguousarray(points)
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{pts.dtype.str}{pts.shape}".encode())
+    h.update(memoryview(pts).cast("B"))
+    return h.hexdigest()
+
+
+class MapIndex:
+    """The map's points bucketed into cubic cells, built once per map, for per-frame frustum
+    crops whose cost does not grow with the map (module docstring).
+
+        index = MapIndex(points)                  # O(N log N), once per map
+        idx = index.crop(T_cam_from_map, K, (H, W), depth_min, depth_max, margin)
+        # idx == np.flatnonzero(frustum_mask(points, T_cam_from_map, K, (H, W), ...))
+    """
+
+    def __init__(self, points: np.ndarray, cell_size: float = MAP_CELL_M,
+                 key: str | None = None):
+        """``points`` (N,3) finite map points, kept by reference (not copied); ``key`` their
+        ``map_content_hash`` when the caller has it already."""
+        points = np.asarray(points)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+            raise ValueError(f"points must be a non-empty (N,3) array, got shape {points.shape}")
+        if not np.isfinite(points).all():
+            raise ValueError("map points contain NaN or Inf: remove them before indexing")
+        if not cell_size > 0:
+            raise ValueError(f"cell_size must be > 0, got {cell_size}")
+        self.points = points
+        self.cell_size = float(cell_size)
+        self.key = key if key is not None else map_content_hash(points)
+        self.origin = points.min(axis=0).astype(np.float64)
+        extent = points.max(axis=0).astype(np.float64) - self.origin
+        self.dims = (np.floor(extent / cell_size) + 1).astype(np.int64)
+        if not float(np.prod(self.dims.astype(np.float64))) < 2.0 ** 62:
+            raise ValueError(f"map extent {np.round(extent, 1).tolist()} m at {cell_size} m "
+                             f"cells is too large to index in int64")
+        cell = self._cell_of(points)
+        keys = self._key(cell)
+        # stable: each cell's point indices come out ascending
+        self.order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[self.order]
+        first = np.flatnonzero(np.r_[True, sorted_keys[1:] != sorted_keys[:-1]])
+        self.cell_keys = sorted_keys[first]                               # (C,) ascending
+        self.starts = np.r_[first, len(points)].astype(np.int64)         # (C+1,)
+        self.cell_centres = self.origin + (cell[self.order[first]] + 0.5) * cell_size
+
+    @property
+    def num_cells(self) -> int:
+        return len(self.cell_keys)
+
+    def _cell_of(self, points: np.ndarray) -> np.ndarray:
+        cell = np.floor((points.astype(np.float64) - self.origin) / self.cell_size)
+        return np.clip(cell, 0, self.dims - 1).astype(np.int64)
+
+    def _key(self, cell: np.ndarray) -> np.ndarray:
+        return (cell[..., 0] * self.dims[1] + cell[..., 1]) * self.dims[2] + cell[..., 2]
+
+    def _candidate_cells(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of the occupied cells that may hold a point within ``radius`` of
+        ``centre``: a lookup of every cell key of the sphere's bounding box, or all occupied
+        cells when there are fewer of them than keys to look up (a small map, a huge depth)."""
+        lo = np.floor((centre - radius - self.origin) / self.cell_size)
+        hi = np.floor((centre + radius - self.origin) / self.cell_size)
+        lo = np.clip(lo, 0, self.dims - 1).astype(np.int64)
+        hi = np.clip(hi, -1, self.dims - 1).astype(np.int64)
+        if (hi < lo).any():
+            return np.zeros(0, np.int64)
+        if float(np.prod((hi - lo + 1).astype(np.float64))) >= self.num_cells:
+            return np.arange(self.num_cells)
+        axes = [np.arange(lo[d], hi[d] + 1) for d in range(3)]
+        keys = self._key(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+        pos = np.minimum(np.searchsorted(self.cell_keys, keys), self.num_cells - 1)
+        return pos[self.cell_keys[pos] == keys]
+
+    def crop(self, T_cam_from_map: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
+             depth_min: float, depth_max: float, margin: float) -> np.ndarray:
+        """(M,) ascending int64 indices of the map points ``frustum_mask`` keeps (same args).
+
+        Only cells that can intersect the frustum are tested: those within the frustum's
+        bounding sphere around the camera (radius ``depth_max`` times the longest corner ray
+        per unit depth), then those not entirely outside one of its six planes (a cell's
+        bounding sphere against each plane: conservative, never culls a visible point).
+        """
+        # the checks of frustum_mask, on an empty array
+        frustum_mask(np.zeros((0, 3)), T_cam_from_map, K, image_size, depth_min, depth_max,
+                     margin)
+        T = np.asarray(T_cam_from_map, np.float64)
+        K = np.asarray(K, np.float64)
+        h, w = image_size
+        mu, mv = margin * w, margin * h
+        R, t = T[:3, :3], T[:3, 3]
+        camera = -R.T @ t                                    # camera centre in the map
+        Kinv = np.linalg.inv(K)
+        corners = np.array([[u, v, 1.0] for u in (-mu, w + mu) for v in (-mv, h + mv)])
+        rays = corners @ Kinv.T                              # (4,3), unit depth
+        radius = depth_max * float(np.sqrt((rays[:, :2] ** 2).sum(axis=1).max() + 1.0))
+        half_diag = 0.5 * np.sqrt(3.0) * self.cell_size + _CELL_SLACK_M
+        cells = self._candidate_cells(camera, radius + half_diag)
+        if len(cells) == 0:
+            return np.zeros(0, np.int64)
+        # cell centres in the camera frame, then the six half-spaces of the frustum
+        c = self.cell_centres[cells] @ R.T + t
+        keep = ((c[:, 2] >= depth_min - half_diag) & (c[:, 2] <= depth_max + half_diag)
+                & (np.linalg.norm(c, axis=1) <= radius + half_diag))
+        # u >= -mu  <=>  (K0 + mu e_z) . p >= 0 for z > 0; u < w + mu <=> ((w + mu) e_z - K0) . p > 0
+        e_z = np.array([0.0, 0.0, 1.0])
+        for n in (K[0] + mu * e_z, (w + mu) * e_z - K[0], K[1] + mv * e_z, (h + mv) * e_z - K[1]):
+            keep &= c @ (n / np.linalg.norm(n)) >= -half_diag
+        cells = cells[keep]
+        if len(cells) == 0:
+            return np.zeros(0, np.int64)
+        # the point indices of the kept cells, gathered without a Python loop
+        lengths = self.starts[cells + 1] - self.starts[cells]
+        offsets = np.repeat(self.starts[cells] - np.cumsum(lengths) + lengths, lengths)
+        idx = self.order[offsets + np.arange(int(lengths.sum()))]
+        inside = _frustum_test(self.points[idx], T, K, (h, w), depth_min, depth_max, margin)
+        return np.sort(idx[inside])
 
 
 def grid_crops(points: np.ndarray, crop_size: float, stride: float, min_points: int,
                max_crops: int) -> list[np.ndarray]:
-    """Overlapping cubic crops of the map for the global search.
+    """Overlapping cubic crops of the map for the global search, over its occupied cells only
+    (``search_grid.occupied_grid_crops``: bounded whatever the map's extent).
 
     Args:
         points: (N,3) map points.
@@ -105,31 +260,12 @@ def grid_crops(points: np.ndarray, crop_size: float, stride: float, min_points: 
         min_points: crops with fewer points are skipped.
         max_crops: at most this many crops, the most populated first.
     Returns:
-        list of (M_i,) int index arrays into ``points``.
+        list of (M_i,) sorted int64 index arrays into ``points``.
+    Raises:
+        ValueError: bad inputs, or a grid too large to count within the search grid's bound
+            (the message names the numbers and what to raise).
     """
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"points must be a non-empty (N,3) array, got shape {points.shape}")
-    if crop_size <= 0 or stride <= 0:
-        raise ValueError(f"crop_size and stride must be > 0, got {crop_size}, {stride}")
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    steps = np.floor((hi.astype(np.float64) - lo) / stride) + 1
-    total = float(np.prod(steps))
-    if not total <= MAX_GRID_CANDIDATES:
-        # refused before the grid is built: a far-flung map would otherwise ask for billions
-        raise ValueError(f"global search grid too large: the map spans "
-                         f"{np.round(hi.astype(np.float64) - lo, 1).tolist()} m, which at "
-                         f"stride {stride} m gives {total:.3g} crop centres (limit "
-                         f"{MAX_GRID_CANDIDATES:.0e}); raise global_stride or drop the far points")
-    counts = steps.astype(np.int64)
-    axes = [lo[d] + stride * np.arange(counts[d]) for d in range(3)]
-    centres = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    # Chebyshev ball = axis-aligned cube around each centre.
-    tree = cKDTree(points)
-    sizes = tree.query_ball_point(centres, r=crop_size / 2, p=np.inf, return_length=True)
-    order = [i for i in np.argsort(-sizes, kind="stable") if sizes[i] >= min_points][:max_crops]
-    crops = tree.query_ball_point(centres[order], r=crop_size / 2, p=np.inf)
-    return [np.asarray(sorted(c), dtype=np.int64) for c in crops]
+    return occupied_grid_crops(points, crop_size, stride, min_points, max_crops)
 
 
 @dataclass

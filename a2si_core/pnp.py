@@ -8,6 +8,12 @@ clean data. ``refine="cauchy"`` then re-fits the pose to all correspondences wit
 loss (scipy's least squares); the inlier mask is recomputed at the refined pose. Too few
 correspondences or inliers is a normal outcome (``registered=False`` with a reason), never an
 exception.
+
+Seeding (map-mode tracking, ``a2si_core.tracking.pnp_seeding``): ``seed`` is a predicted pose
+that RANSAC's best hypothesis must beat on inlier count; when RANSAC finds no pose, or a pose
+with fewer inliers, the seed is kept and the robust refit starts from it. With a seed the caller
+runs fewer RANSAC iterations (``cfg.iterations``): RANSAC then only checks that no better pose
+is near, the seed already being one the matches agree with.
 """
 from __future__ import annotations
 
@@ -36,8 +42,8 @@ class PnPResult:
 _FLAGS = {"p3p": cv2.SOLVEPNP_P3P, "usac_magsac": cv2.USAC_MAGSAC}
 
 
-def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPConfig
-              ) -> PnPResult:
+def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPConfig,
+              seed: np.ndarray | None = None) -> PnPResult:
     """Robust camera pose from 2-D/3-D correspondences.
 
     Args:
@@ -45,6 +51,8 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
         points: (M, 3) float, cloud frame.
         K: (3, 3) intrinsics.
         cfg: PnPConfig.
+        seed: optional (4, 4) ``T_cam_from_cloud`` hypothesis RANSAC's pose must beat (module
+            docstring); None = RANSAC alone.
 
     Returns:
         PnPResult; ``inliers`` has one entry per correspondence.
@@ -70,11 +78,22 @@ def solve_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, cfg: PnPCon
             iterationsCount=cfg.iterations, reprojectionError=cfg.reprojection_error,
             confidence=cfg.confidence, flags=_FLAGS[cfg.method])
     except cv2.error as exc:   # degenerate samples (e.g. all points collinear)
-        return PnPResult(False, np.eye(4), no_inliers, f"PnP failed: {exc.msg.strip()}")
-    if not ok or inlier_idx is None:
-        return PnPResult(False, np.eye(4), no_inliers, "PnP-RANSAC found no consistent pose")
+        if seed is None:
+            return PnPResult(False, np.eye(4), no_inliers, f"PnP failed: {exc.msg.strip()}")
+        ok, inlier_idx = False, None
+    ok = bool(ok) and inlier_idx is not None
     inliers = no_inliers.copy()
-    inliers[inlier_idx.reshape(-1)] = True
+    if ok:
+        inliers[inlier_idx.reshape(-1)] = True
+    if seed is not None:
+        seed = np.asarray(seed, np.float64)
+        seed_rvec, seed_tvec = cv2.Rodrigues(seed[:3, :3])[0], seed[:3, 3].reshape(3, 1)
+        seed_inliers = reprojection_errors(pixels, points, K, seed_rvec, seed_tvec
+                                           ) < cfg.reprojection_error
+        if seed_inliers.sum() > inliers.sum():
+            ok, rvec, tvec, inliers = True, seed_rvec, seed_tvec, seed_inliers
+    if not ok:
+        return PnPResult(False, np.eye(4), no_inliers, "PnP-RANSAC found no consistent pose")
     if cfg.refine == "cauchy":
         rvec, tvec = refine_pose_robust(pixels, points, K, rvec, tvec, cfg.refine_scale)
         inliers = reprojection_errors(pixels, points, K, rvec, tvec) < cfg.reprojection_error

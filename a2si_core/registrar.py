@@ -23,6 +23,13 @@ a normal unregistered result with its own reason: a cloud too small for the poin
 the cloud's bulk (``localization.far_outliers``) are dropped and counted, as NaN rows are.
 ``min_inliers`` holds after every pose step: a guided re-matching that leaves fewer inliers
 unregisters the pair rather than reporting a pose its correspondences do not support.
+
+PnP seeding (map-mode tracking): ``register(..., prior=T)`` counts the correspondences that
+reproject within ``tracking.agree_reprojection_px`` at the predicted pose
+(``tracking.prior_agreement``); when enough agree (``tracking.pnp_seeding``, thresholds in
+``Registrar.tracking``) PnP runs ``tracking.seeded_iterations`` RANSAC iterations with the prior
+as the hypothesis to beat, otherwise the configuration's full RANSAC, exactly as without a
+prior. ``res.pnp_iterations`` / ``res.pnp_seeding`` say which ran.
 """
 from __future__ import annotations
 
@@ -45,7 +52,8 @@ from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image,
                                   validate_pair)
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.guided import refine_pose_guided
-from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
+from a2si_core.pnp import PnPResult, reprojection_errors
+from a2si_core.tracking import TrackingConfig, seeded_pnp
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +79,8 @@ class RegistrationResult:
     reason: str = ""                 # "" when registered
     num_invalid_points: int = 0      # NaN/Inf rows removed from the input cloud
     num_outlier_points: int = 0      # far outliers removed (localization.far_outliers)
+    pnp_iterations: int = 0          # RANSAC iterations run (fewer when a prior agreed)
+    pnp_seeding: str = ""            # the seeding decision ("no prior", "prior agrees: ...")
 
 
 class Registrar:
@@ -86,6 +96,8 @@ class Registrar:
         self.model = model.to(self.device).eval()
         self.cfg = cfg
         self.metadata = dict(metadata or {})
+        # thresholds of the PnP seeding with a prior (register's ``prior``); read on every call
+        self.tracking = TrackingConfig()
         # numpy/scipy release the GIL: the pyramid really runs beside the image backbone.
         self._pyramid_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-pyramid")
 
@@ -128,7 +140,8 @@ class Registrar:
     # ----------------------------------------------------------------------------------------
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
-                 colors: np.ndarray | None = None) -> RegistrationResult:
+                 colors: np.ndarray | None = None, prior: np.ndarray | None = None
+                 ) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -139,6 +152,9 @@ class Registrar:
             colors: optional (N, 3) RGB per point, uint8 or float in [0, 1]; the rows removed
                 from ``points`` are removed here too. Used by ``point.use_color`` models only
                 (validated either way).
+            prior: optional (4, 4) predicted ``T_cam_from_cloud`` (e.g. the motion model's):
+                seeds PnP when the matches agree with it (module docstring); None = full
+                RANSAC, the same result as without it.
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -147,12 +163,13 @@ class Registrar:
         Raises:
             InputError (a ValueError): empty or all-NaN cloud, wrong shapes or dtypes, singular
                 K, image smaller than the coarse patch grid, cloud coordinates beyond
-                ``MAX_COORDINATE_M``.
+                ``MAX_COORDINATE_M``, a prior that is not a finite rigid (4, 4) transform.
         """
         t0 = time.perf_counter()
         try:
             image, K, finite_points, removed = validate_pair(image, K, points, self.cfg)
             colors = None if colors is None else validate_colors(colors, points)
+            prior = None if prior is None else _check_prior(prior)
         except ValueError as exc:
             raise InputError(str(exc)) from None
         points = finite_points
@@ -195,7 +212,9 @@ class Registrar:
         pixels_net = corr.pixels.double().cpu().numpy()
         points_m = corr.points.double().cpu().numpy()
         scores = corr.scores.double().cpu().numpy()
-        pnp = solve_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp)
+        # the pose is the same at the network's resolution: only K is scaled
+        pnp, seeding = seeded_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp, prior,
+                                  self.tracking)
         timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
         if pnp.registered and self.cfg.pnp.guided:
             t2 = time.perf_counter()
@@ -217,7 +236,8 @@ class Registrar:
             points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
             inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
             reason=reason, num_invalid_points=inputs.num_invalid_points,
-            num_outlier_points=num_far)
+            num_outlier_points=num_far, pnp_iterations=seeding.iterations,
+            pnp_seeding=seeding.reason)
 
 
 def _guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, K_net: np.ndarray,
@@ -235,6 +255,13 @@ def _guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, 
         return PnPResult(False, np.eye(4), inliers, f"too few PnP inliers after guided "
                                                     f"re-matching: {n} < {cfg.pnp.min_inliers}")
     return PnPResult(True, T, inliers, "")
+
+
+def _check_prior(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all() or not is_rigid(T):
+        raise ValueError(f"prior must be a finite rigid (4,4) transform, got shape {T.shape}")
+    return T
 
 
 def _unregistered(reason: str, timings: dict[str, float], removed: int, num_far: int

@@ -11,10 +11,12 @@ the TRACKING / LOST / SEARCHING state machine and the PnP seeding decision.
     tracker.on_rejected()                  # N consecutive ones while TRACKING -> LOST
     tracker.relocalize()                   # the ~/relocalize service: -> SEARCHING
     tracker.seed(stamp_s, T)               # an external prior (initialpose): -> TRACKING
+    pnp, how = seeded_pnp(pixels, points, K, pnp_cfg, prior, cfg)   # PnP, seeded if it agrees
 
 Poses are ``T_cam_from_map`` (map points -> OpenCV camera frame, docs/ARCHITECTURE.md), as the
 node publishes and ``localization.frustum_mask`` takes. Stamps are seconds (the image stamp,
-e.g. ``stamp_ns * 1e-9``), strictly increasing between accepted poses.
+e.g. ``stamp_ns * 1e-9``); ``Tracker.on_accepted`` restarts the motion model on a pose not newer
+than its last (a restarted stream), whose stamps must otherwise increase.
 
 Motion model: the camera pose in the map ``P(t) = T_map_from_cam(t)`` is assumed to move with a
 constant body-frame twist ``xi`` (a screw motion: constant angular velocity and constant
@@ -26,6 +28,7 @@ constant-twist trajectory, whatever the time gaps, is predicted exactly.
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
@@ -34,8 +37,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from a2si_core.config import PnPConfig
 from a2si_core.geometry import invert_transform
-from a2si_core.pnp import reprojection_errors
+from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
 
 # Below this rotation angle (rad) the SE(3) coefficients use their Taylor series: the closed
 # forms divide 0 by 0 at theta = 0 and lose digits well before (1 - cos(theta) at 1e-4 rad).
@@ -64,10 +68,9 @@ class TrackingConfig:
     # ``reprojection_error``) for counting a correspondence as agreeing with the prior.
     agree_reprojection_px: float = 4.0
     # RANSAC iterations when the prior agrees: a check that no better pose is nearby, started
-    # from the prior (1/10 of the live preset's 1,000).
+    # from the prior (1/10 of the live preset's 1,000). Without an agreeing prior PnP runs its
+    # configuration's full iterations (``pnp_seeding``'s ``full_iterations``).
     seeded_iterations: int = 100
-    # RANSAC iterations without an agreeing prior: the live preset's full search.
-    full_iterations: int = 1000
 
     def __post_init__(self) -> None:
         if self.max_rejections < 1:
@@ -82,9 +85,8 @@ class TrackingConfig:
         if not self.agree_reprojection_px > 0:
             raise ValueError(f"agree_reprojection_px must be > 0, got "
                              f"{self.agree_reprojection_px}")
-        if not 1 <= self.seeded_iterations <= self.full_iterations:
-            raise ValueError(f"need 1 <= seeded_iterations <= full_iterations, got "
-                             f"{self.seeded_iterations}, {self.full_iterations}")
+        if self.seeded_iterations < 1:
+            raise ValueError(f"seeded_iterations must be >= 1, got {self.seeded_iterations}")
 
 
 # ---------------------------------------------------------------------------- SE(3) maths
@@ -145,6 +147,11 @@ class ConstantVelocityModel:
     @property
     def has_pose(self) -> bool:
         return self._last is not None
+
+    @property
+    def last_stamp(self) -> float | None:
+        """Stamp (s) of the last accepted pose, None without one."""
+        return None if self._last is None else self._last[0]
 
     @property
     def has_velocity(self) -> bool:
@@ -222,6 +229,12 @@ class Tracker:
         return self.motion.predict(stamp_s)
 
     def on_accepted(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
+        """An accepted pose -> TRACKING. A pose not newer than the last one (the stream's clock
+        restarted, or a seed applied at this very image's stamp) restarts the motion model:
+        two such poses give no velocity, and the model's stamps must increase."""
+        last = self.motion.last_stamp
+        if last is not None and float(stamp_s) <= last:
+            self.motion.reset()
         self.motion.update(stamp_s, T_cam_from_map)
         self.state = TrackingState.TRACKING
         self.consecutive_rejections = 0
@@ -295,21 +308,39 @@ def prior_agreement(T_prior: np.ndarray, pixels: np.ndarray, points: np.ndarray,
     return int(np.count_nonzero(errors < threshold_px))
 
 
-def pnp_seeding(prior_inliers: int | None, num_correspondences: int,
-                cfg: TrackingConfig) -> PnPSeeding:
+def pnp_seeding(prior_inliers: int | None, num_correspondences: int, cfg: TrackingConfig,
+                full_iterations: int) -> PnPSeeding:
     """The seeding policy, a pure function: a prior the matches agree with (``prior_inliers``
     from ``prior_agreement``, None without a prior) seeds PnP and cuts RANSAC to
-    ``seeded_iterations``; otherwise full RANSAC from scratch."""
+    ``seeded_iterations`` (never more than ``full_iterations``); otherwise full RANSAC from
+    scratch, ``full_iterations`` (the PnP configuration's)."""
     if num_correspondences < 0:
         raise ValueError(f"num_correspondences must be >= 0, got {num_correspondences}")
+    if full_iterations < 1:
+        raise ValueError(f"full_iterations must be >= 1, got {full_iterations}")
     if prior_inliers is None:
-        return PnPSeeding(cfg.full_iterations, False, "no prior")
+        return PnPSeeding(full_iterations, False, "no prior")
     if not 0 <= prior_inliers <= num_correspondences:
         raise ValueError(f"prior_inliers must lie in [0, {num_correspondences}], got "
                          f"{prior_inliers}")
     ratio = prior_inliers / num_correspondences if num_correspondences else 0.0
     if prior_inliers >= cfg.agree_min_inliers and ratio >= cfg.agree_min_inlier_ratio:
-        return PnPSeeding(cfg.seeded_iterations, True,
+        return PnPSeeding(min(cfg.seeded_iterations, full_iterations), True,
                           f"prior agrees: {prior_inliers} inliers ({ratio:.0%})")
-    return PnPSeeding(cfg.full_iterations, False,
+    return PnPSeeding(full_iterations, False,
                       f"prior disagrees: {prior_inliers} inliers ({ratio:.0%})")
+
+
+def seeded_pnp(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, pnp_cfg: PnPConfig,
+               prior: np.ndarray | None, cfg: TrackingConfig) -> tuple[PnPResult, PnPSeeding]:
+    """PnP with the seeding policy: ``prior_agreement`` of the correspondences with ``prior``
+    decides (``pnp_seeding``) between ``cfg.seeded_iterations`` RANSAC iterations seeded with
+    the prior and ``pnp_cfg``'s full RANSAC, which is then exactly ``solve_pnp`` without a
+    prior. ``pixels`` / ``K`` at the network's resolution (``pnp_cfg.reprojection_error``'s)."""
+    agreeing = (None if prior is None else
+                prior_agreement(prior, pixels, points, K, cfg.agree_reprojection_px))
+    seeding = pnp_seeding(agreeing, len(pixels), cfg, pnp_cfg.iterations)
+    if not seeding.use_prior:
+        return solve_pnp(pixels, points, K, pnp_cfg), seeding
+    fewer = dataclasses.replace(pnp_cfg, iterations=seeding.iterations)
+    return solve_pnp(pixels, points, K, fewer, seed=prior), seeding

@@ -31,6 +31,9 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+# Before numpy (which cv2 and rclpy import too): a2si_core caps numpy's OpenBLAS pool at one
+# thread and sets OpenMP's passive wait, settings that only take effect before the first import.
+import a2si_core  # noqa: F401  isort: skip
 import cv2
 import numpy as np
 import rclpy
@@ -45,12 +48,15 @@ from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
+from std_srvs.srv import Trigger
 
 from a2si_core import localization
 from a2si_core.geometry import invert_transform
+from a2si_core.tracking import Tracker, TrackingConfig, TrackingState
 from a2si_ros.conversions import (ConversionError, Undistorter, camera_info_to_K,
-                                  cloud_to_numpy, image_to_numpy, make_pose_stamped,
+                                  cloud_to_numpy, compressed_image_to_numpy, image_to_numpy,
+                                  make_pose_stamped,
                                   make_pose_with_covariance, numpy_to_image,
                                   pose_msg_to_matrix, serialized_dims, stamp_to_ns,
                                   to_model_image)
@@ -85,6 +91,11 @@ PARAMETERS: dict[str, tuple] = {
                                                           "M7", "M8"), True),
     "device": ("cpu", "torch device: cpu, cuda or cuda:N", None, True),
     "image_topic": ("image", "sensor_msgs/Image input", None, True),
+    "image_transport": ("raw", "raw: sensor_msgs/Image on image_topic; compressed: "
+                        "sensor_msgs/CompressedImage (jpeg/png) on <image_topic>/compressed",
+                        ("raw", "compressed"), True),
+    "image_rect": (False, "the image is already rectified (image_proc's image_rect): "
+                   "intrinsics from CameraInfo P, no undistortion", None, True),
     "camera_info_topic": ("camera_info", "sensor_msgs/CameraInfo input", None, True),
     "cloud_topic": ("cloud", "fragment mode: local sensor_msgs/PointCloud2", None, True),
     "map_topic": ("map_cloud", "map mode: latched (transient-local) map PointCloud2", None, True),
@@ -138,6 +149,12 @@ PARAMETERS: dict[str, tuple] = {
     "global_stride": (2.0, "global search crop-centre pitch (m)", (0.05, 1000.0), False),
     "global_max_crops": (50, "global search: at most this many crops (most populated)",
                          (1, 100_000), False),
+    "max_rejections": (5, "map mode: consecutive frames without an accepted pose while "
+                       "TRACKING before the node is LOST and searches the map globally",
+                       (1, 1_000_000), False),
+    "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
+                              "predicted pose (it then seeds PnP); 0 = always full RANSAC",
+                              (0, 1_000_000), False),
     "pnp_reprojection_error": (0.0, "PnP RANSAC threshold in network-input pixels; 0 = the "
                                "model config's", (0.0, 100.0), True),
     "pnp_iterations": (0, "PnP RANSAC iterations; 0 = the model config's", (0, 1_000_000), True),
@@ -145,10 +162,17 @@ PARAMETERS: dict[str, tuple] = {
     "pnp_guided": ("model", "guided re-matching after PnP (more accurate on scenes unlike the "
                    "training data, costs CPU time): on, off, or model = the model config's",
                    ("model", "on", "off"), True),
+    "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
+                        "(colour models use it, others ignore it)", None, True),
     "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
                                    (0.01, 100.0), False),
     "publish_match_image": (False, "publish the match visualisation", None, False),
     "diagnostics_period": (1.0, "seconds between periodic /diagnostics", (0.05, 60.0), True),
+    "log_throttle": (5.0, "seconds between terminal WARN lines of one rejection reason or "
+                     "bad-input kind (the rest are counted in the next line); 0 = every one",
+                     (0.0, 3600.0), False),
+    "status_log_period": (5.0, "seconds between one-line INFO status reports (rates, "
+                          "counts, drops); 0 = none", (0.0, 3600.0), True),
 }
 
 _DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
@@ -200,6 +224,7 @@ class Frame:
     info_frame: str
     cloud: np.ndarray | None
     cloud_frame: str
+    cloud_colors: np.ndarray | None = None   # (N,3) uint8 RGB rows of ``cloud``
 
 
 class RegisterNode(Node):
@@ -238,10 +263,19 @@ class RegisterNode(Node):
         self.last_received = {stream: -1 for stream in streams}
         self.latest_info: tuple | None = None
         self.map_points: np.ndarray | None = None
+        self.map_colors: np.ndarray | None = None   # (N,3) uint8 rows of map_points
         self.map_frame = ""
         self.map_crops: list[np.ndarray] | None = None
-        self.prior: tuple[np.ndarray, str] | None = None   # (T_cam_from_map, source)
+        # per-map cell index for the frustum crop, built when the map arrives (content-keyed)
+        self.map_index: localization.MapIndex | None = None
+        # an external prior (topic) not yet applied: it seeds the tracker at the next image
+        self.prior: np.ndarray | None = None   # T_cam_from_map
         self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
+        # map mode: motion model and TRACKING / LOST / SEARCHING; touched by the inference
+        # thread only (the service only raises relocalize_requested)
+        self.tracker = Tracker(self._tracking_config(self.p))
+        self.registrar.tracking = self.tracker.cfg
+        self.relocalize_requested = False
         self._lock = threading.Lock()
 
         self.infer_group = MutuallyExclusiveCallbackGroup()
@@ -249,8 +283,14 @@ class RegisterNode(Node):
         p, g = self.p, self._guarded
         # kind -> (subscription, how to create it again); see _sized_subscription
         self._sized: dict[str, tuple[object, tuple]] = {}
-        self._sized_subscription("image", Image, p["image_topic"], self._on_image,
-                                 qos_profile_sensor_data, "max_image_pixels")
+        if p["image_transport"] == "compressed":
+            # image_transport's naming; its size limit is read from the jpeg/png header
+            self.create_subscription(CompressedImage, p["image_topic"] + "/compressed",
+                                     g("image", self._on_compressed_image),
+                                     qos_profile_sensor_data)
+        else:
+            self._sized_subscription("image", Image, p["image_topic"], self._on_image,
+                                     qos_profile_sensor_data, "max_image_pixels")
         self.create_subscription(CameraInfo, p["camera_info_topic"],
                                  g("camera_info", self._on_info), qos_profile_sensor_data)
         if self.map_mode:
@@ -270,7 +310,12 @@ class RegisterNode(Node):
         self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.pub_match = self.create_publisher(Image, p["match_image_topic"], 1)
+        self.create_service(Trigger, "~/relocalize", self._on_relocalize)
         self.create_timer(p["diagnostics_period"], g("diagnostics", self._periodic_diagnostics))
+        # log key -> (monotonic time of its last line, lines suppressed since): see _log_event
+        self._log_last: dict[str, tuple[float, int]] = {}
+        if p["status_log_period"] > 0:
+            self.create_timer(p["status_log_period"], g("status_log", self._status_log))
         self.get_logger().info(f"register_node ready in {p['mode']} mode on {p['device']}")
 
     # ------------------------------------------------------------------ parameters
@@ -297,7 +342,15 @@ class RegisterNode(Node):
             self.map_crops = None
         self.p = new
         self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
+        self.tracker.cfg = self.registrar.tracking = self._tracking_config(new)
         return SetParametersResult(successful=True)
+
+    @staticmethod
+    def _tracking_config(values: dict) -> TrackingConfig:
+        # seeded_iterations 0 (no seeding) is honoured by not passing the prior; the config
+        # itself needs >= 1
+        return TrackingConfig(max_rejections=values["max_rejections"],
+                              seeded_iterations=max(values["pnp_seeded_iterations"], 1))
 
     def _build_registrar(self):
         from a2si_core.config import make_config
@@ -341,6 +394,9 @@ class RegisterNode(Node):
         values.update({f"dropped.{k}": str(v) for k, v in self.sync.drop_counts().items()})
         values["dropped.busy"] = str(self.slot.busy_drops)
         values["sync_pending"] = str(self.sync.pending())
+        if self.map_mode:
+            values["tracking_state"] = self.tracker.state.value
+            values["consecutive_rejections"] = str(self.tracker.consecutive_rejections)
         with self._lock:
             values.update({f"bad_input.{k}": str(v) for k, v in sorted(self.bad_inputs.items())})
             values.update({k: str(v) for k, v in self.counts.items()})
@@ -361,6 +417,42 @@ class RegisterNode(Node):
         if stamp_ns is not None:
             extra["image_stamp"] = str(stamp_ns)
         self._publish_status(self._status(level, f"{kind}: {reason}", extra))
+        self._log_event(level, kind, reason)
+
+    def _log_event(self, level, kind: str, message: str) -> None:
+        """A terminal line for a problem, at most one per ``log_throttle`` seconds for each
+        kind of it, so a pip install without ``ros2 topic echo /diagnostics`` still says what
+        goes wrong without flooding. The kind is ``kind`` plus the message with its numbers
+        and its parenthesised details blanked ("9 inliers < min_inliers 15" and "12 inliers
+        < ..." are one reason); the next line says how many were held back."""
+        key = kind + ": " + re.sub(r"\d+(\.\d+)?", "#", message.split(" (", 1)[0])
+        now = time.monotonic()
+        with self._lock:
+            if len(self._log_last) > 1000:   # endless distinct frame names: forget, stay bounded
+                self._log_last.clear()
+            last, held = self._log_last.get(key, (None, 0))
+            if last is not None and now - last < self.p["log_throttle"]:
+                self._log_last[key] = (last, held + 1)
+                return
+            self._log_last[key] = (now, 0)
+        more = f" [+{held} more like it in the last {now - last:.0f} s]" if held else ""
+        # two call sites: rclpy refuses one site that logs at two severities
+        if level == DiagnosticStatus.ERROR:
+            self.get_logger().error(f"{kind}: {message}{more}")
+        else:
+            self.get_logger().warn(f"{kind}: {message}{more}")
+
+    def _status_log(self) -> None:
+        """One INFO line per ``status_log_period``: rates, outcomes and drops at a glance."""
+        with self._lock:
+            counts, bad = dict(self.counts), sum(self.bad_inputs.values())
+        unmatched = sum(v for k, v in self.sync.drop_counts().items() if k.endswith("unmatched"))
+        rates = ", ".join(f"{k} {m.rate():.1f}" for k, m in self.rates.items())
+        self.get_logger().info(
+            f"status: rates (Hz) {rates}; registered {counts['registered']}, rejected "
+            f"{counts['rejected']}, not registered {counts['not_registered']}, bad inputs {bad}, "
+            f"errors {counts['errors']}; dropped busy {self.slot.busy_drops}, unmatched "
+            f"{unmatched}; last: {self.last['message']}")
 
     def _periodic_diagnostics(self) -> None:
         last = self.last
@@ -369,7 +461,8 @@ class RegisterNode(Node):
                  "inference_ms": f"{last['inference_ms']:.1f}",
                  "latency_ms": f"{last['latency_ms']:.1f}",
                  "map_points": 0 if self.map_points is None else len(self.map_points),
-                 "has_prior": self.prior is not None}
+                 "has_prior": (self.prior is not None
+                               or self.tracker.state is TrackingState.TRACKING)}
         self._publish_status(self._status(last["level"], last["message"], extra))
 
     # ------------------------------------------------------------------ subscriptions
@@ -424,8 +517,9 @@ class RegisterNode(Node):
         with self._lock:
             self.counts["stream_restarts"] += 1
             self.accepted = None          # poses before the jump say nothing about the next
-            if self.prior is not None and self.prior[1] == "estimate":
-                self.prior = None
+            # nor does the motion model built from them: search again (an external prior
+            # still pending seeds the tracker instead)
+            self.relocalize_requested = self.map_mode
         message = (f"{kind}: stamp jumped back {(last - ns) * 1e-9:.2f} s (> {STREAM_RESTART_S} "
                    f"s): stream restarted, e.g. a bag replayed again; stamp order, synchroniser "
                    f"and jump reference reset")
@@ -447,8 +541,9 @@ class RegisterNode(Node):
                             f"no CameraInfo received on '{self.p['camera_info_topic']}' yet",
                             image_ns)
             return
-        cloud, cloud_frame = match["cloud"][1] if "cloud" in match else (None, "")
-        self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud, cloud_frame))
+        cloud, cloud_frame, colors = match["cloud"][1] if "cloud" in match else (None, "", None)
+        self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud, cloud_frame,
+                            colors))
         self.wake.trigger()
 
     def _sized_subscription(self, kind: str, msg_type, topic: str, callback, qos,
@@ -500,6 +595,19 @@ class RegisterNode(Node):
         except ConversionError as exc:
             self._bad_input("image", DiagnosticStatus.ERROR, str(exc), self._safe_ns(msg))
             return
+        self._accept_image(msg, img)
+
+    def _on_compressed_image(self, msg: CompressedImage) -> None:
+        self.rates["image"].tick()
+        try:
+            img = compressed_image_to_numpy(msg, self.p["max_image_pixels"])
+        except ConversionError as exc:
+            self._bad_input("image", DiagnosticStatus.ERROR, str(exc), self._safe_ns(msg))
+            return
+        self._accept_image(msg, img)
+
+    def _accept_image(self, msg: Image | CompressedImage, img: np.ndarray) -> None:
+        """The checks after decoding, the same for raw and compressed images."""
         rows, cols = self.registrar.min_image_size
         if img.shape[0] < rows or img.shape[1] < cols:
             self._bad_input("image", DiagnosticStatus.ERROR,
@@ -516,7 +624,7 @@ class RegisterNode(Node):
     def _on_info(self, msg: CameraInfo) -> None:
         self.rates["camera_info"].tick()
         try:
-            K, D, model, size = camera_info_to_K(msg)
+            K, D, model, size = camera_info_to_K(msg, rectified=self.p["image_rect"])
         except ConversionError as exc:
             self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc))
             return
@@ -530,9 +638,16 @@ class RegisterNode(Node):
         else:
             self.latest_info = info   # used with every image: its stamp plays no part
 
+    def _read_cloud(self, msg: PointCloud2) -> tuple[np.ndarray, np.ndarray | None]:
+        """Points and, with ``use_cloud_color``, their colours (None when the cloud has none).
+        Without it a colour field is not even read, so a malformed one costs nothing."""
+        if self.p["use_cloud_color"]:
+            return cloud_to_numpy(msg, self.p["max_cloud_points"], with_colors=True)
+        return cloud_to_numpy(msg, self.p["max_cloud_points"]), None
+
     def _on_cloud(self, msg: PointCloud2) -> None:
         try:
-            pts = cloud_to_numpy(msg, self.p["max_cloud_points"])
+            pts, colors = self._read_cloud(msg)
         except ConversionError as exc:
             self._bad_input("cloud", DiagnosticStatus.ERROR, str(exc))
             return
@@ -545,11 +660,11 @@ class RegisterNode(Node):
             return
         ns = self._check_stamp("cloud", msg.header)
         if ns is not None:
-            self._offer("cloud", ns, (pts, msg.header.frame_id))
+            self._offer("cloud", ns, (pts, msg.header.frame_id, colors))
 
     def _on_map(self, msg: PointCloud2) -> None:
         try:
-            pts = cloud_to_numpy(msg, self.p["max_cloud_points"])
+            pts, colors = self._read_cloud(msg)
         except ConversionError as exc:
             self._bad_input("map", DiagnosticStatus.ERROR, str(exc))
             return
@@ -557,6 +672,7 @@ class RegisterNode(Node):
         far = localization.far_outliers(pts)
         if far.any():
             pts = pts[~far]
+            colors = None if colors is None else colors[~far]
         if len(pts) < self.p["min_cloud_points"]:
             self._bad_input("map", DiagnosticStatus.WARN,
                             f"{len(pts)} finite points < min_cloud_points")
@@ -571,12 +687,30 @@ class RegisterNode(Node):
             return
         if not self._frame_ok("map", msg.header.frame_id, self.p["frame_id"]):
             return
+        # The same map published again (a latched map re-sent, a renewed subscription) keeps
+        # its index and search crops; a new one is indexed once, here, not per frame.
+        t0 = time.monotonic()
+        key = localization.map_content_hash(pts)
+        index = self.map_index
+        same = index is not None and index.key == key
+        if not same:
+            try:
+                index = localization.MapIndex(pts, key=key)
+            except ValueError as exc:
+                self._bad_input("map", DiagnosticStatus.ERROR, f"cannot index the map: {exc}")
+                return
         with self._lock:
-            self.map_points, self.map_frame, self.map_crops = pts, msg.header.frame_id, None
+            self.map_points, self.map_frame = pts, msg.header.frame_id
+            self.map_colors = colors
+            self.map_index = index
+            if not same:
+                self.map_crops = None
             self.accepted = None
         dropped = f", {int(far.sum())} far outlier point(s) dropped" if far.any() else ""
+        indexed = ("same content as the current map, index kept" if same else
+                   f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s")
         self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'"
-                               f"{dropped}")
+                               f"{dropped}; {indexed}")
 
     def _on_prior(self, msg) -> None:
         try:
@@ -597,9 +731,27 @@ class RegisterNode(Node):
         if self.p["pose_convention"] == "body":
             T_map_from_pose = T_map_from_pose @ invert_transform(T_OPTICAL_FROM_BODY)
         with self._lock:
-            self.prior = (invert_transform(T_map_from_pose), "topic")
+            self.prior = invert_transform(T_map_from_pose)   # seeds the tracker at the next image
             self.accepted = None  # an external prior is a re-initialisation, not a jump
         self.get_logger().info("prior pose received")
+
+    def _on_relocalize(self, request: Trigger.Request, response: Trigger.Response
+                       ) -> Trigger.Response:
+        """``~/relocalize``: forget the pose and search the map globally from the next image.
+        Only raises a flag: the tracker belongs to the inference thread."""
+        if not self.map_mode:
+            response.success, response.message = False, "relocalize needs mode:=map"
+        elif not self.p["global_search"]:
+            response.success = False
+            response.message = "global_search is off: publish a prior pose instead"
+        else:
+            with self._lock:
+                self.relocalize_requested = True
+                self.prior = None       # the request overrides a prior not yet applied
+            response.success = True
+            response.message = "global search from the next image"
+            self.get_logger().info("relocalization requested")
+        return response
 
     def _frame_ok(self, kind: str, got: str, expected: str, stamp_ns: int | None = None) -> bool:
         if expected and got and got != expected:
@@ -625,9 +777,11 @@ class RegisterNode(Node):
         try:
             self._process(frame)
         except InputError as exc:     # the pair's data, named by the Registrar: not a fault here
+            self._track_rejection()   # a prior that keeps failing must still end in LOST
             self._bad_input("pair", DiagnosticStatus.ERROR, f"refused by the registrar: {exc}",
                             frame.stamp_ns)
         except Exception as exc:  # the node must outlive any single bad frame
+            self._track_rejection()
             self.counts["errors"] += 1
             self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")
             self._outcome(frame, DiagnosticStatus.ERROR, f"internal error: {exc}")
@@ -644,6 +798,8 @@ class RegisterNode(Node):
         if res is not None:
             extra.update({f"stage_ms.{k}": f"{v:.1f}" for k, v in res.timings_ms.items()})
         self._publish_status(self._status(level, message, extra))
+        if level == DiagnosticStatus.WARN:    # internal errors are logged with their traceback
+            self._log_event(level, "registration", message)
 
     def _prepare(self, frame: Frame) -> np.ndarray | None:
         """Checks that need the pair (sizes, frames, age) and undistorts; None = rejected."""
@@ -671,6 +827,11 @@ class RegisterNode(Node):
             self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc), frame.stamp_ns)
             return None
 
+    def _track_rejection(self) -> None:
+        """Map mode: this image got no accepted pose; ``max_rejections`` in a row -> LOST."""
+        if self.map_mode:
+            self.tracker.on_rejected()
+
     def _process(self, frame: Frame) -> None:
         image = self._prepare(frame)
         if image is None:
@@ -680,52 +841,75 @@ class RegisterNode(Node):
             res, cloud_frame, note = self._register_map(frame, image)
             if res is None:
                 self.counts["not_registered"] += 1
+                self._track_rejection()
                 self._outcome(frame, DiagnosticStatus.WARN, note, None, time.monotonic() - t0)
                 return
         else:
-            res = self.registrar.register(image, frame.K, frame.cloud)
+            res = self.registrar.register(image, frame.K, frame.cloud, frame.cloud_colors)
             cloud_frame, note = frame.cloud_frame, ""
         t_infer = time.monotonic() - t0
         if not res.registered:
             self.counts["not_registered"] += 1
+            self._track_rejection()
             self._outcome(frame, DiagnosticStatus.WARN, f"not registered: {res.reason}{note}",
                           res, t_infer)
             return
         reject = self._rejection(frame, res, cloud_frame)
         if reject:
             self.counts["rejected"] += 1
+            self._track_rejection()
             self._outcome(frame, DiagnosticStatus.WARN, f"rejected: {reject}{note}", res,
                           t_infer)
             return
         self._publish_pose(frame, image, res, cloud_frame)
         with self._lock:
             self.accepted = (frame.stamp_ns, res.T_cam_from_cloud, cloud_frame)
-            if self.map_mode:
-                self.prior = (res.T_cam_from_cloud, "estimate")
+        if self.map_mode:
+            self.tracker.on_accepted(frame.stamp_ns * 1e-9, res.T_cam_from_cloud)
         self.counts["registered"] += 1
         self.rates["pose"].tick()
         self._outcome(frame, DiagnosticStatus.OK,
                       f"registered with {res.num_inliers} inliers{note}", res, t_infer)
 
     def _register_map(self, frame: Frame, image: np.ndarray):
+        """Register against the crop at the tracker's prediction, or search the map globally
+        (no trusted pose: the first image, LOST after ``max_rejections``, ``~/relocalize``)."""
         with self._lock:
-            pts, map_frame, prior = self.map_points, self.map_frame, self.prior
-        if pts is None:
-            return None, "", f"no map received on '{self.p['map_topic']}' yet"
-        p = self.p
+            pts, map_frame, index = self.map_points, self.map_frame, self.map_index
+            colors = self.map_colors
+            if pts is None:
+                return None, "", f"no map received on '{self.p['map_topic']}' yet"
+            external, self.prior = self.prior, None
+            relocalize, self.relocalize_requested = self.relocalize_requested, False
+        p, tracker, stamp_s = self.p, self.tracker, frame.stamp_ns * 1e-9
+        if relocalize:
+            tracker.relocalize()
+        if external is not None:
+            tracker.seed(stamp_s, external)
+        prior = tracker.prior(stamp_s)
         if prior is not None:
-            mask = localization.frustum_mask(pts, prior[0], frame.K, image.shape[:2],
-                                             p["crop_depth_min"], p["crop_depth_max"],
-                                             p["crop_margin"])
-            n = int(mask.sum())
+            source = "topic" if external is not None else "motion model"
+            idx = index.crop(prior, frame.K, image.shape[:2], p["crop_depth_min"],
+                             p["crop_depth_max"], p["crop_margin"])
+            n = len(idx)
             if n >= p["min_cloud_points"]:
-                res = self.registrar.register(image, frame.K, pts[mask])
-                return res, map_frame, f" (prior from {prior[1]}, crop of {n} points)"
+                seed = prior if p["pnp_seeded_iterations"] > 0 else None
+                res = self.registrar.register(image, frame.K, pts[idx],
+                                              None if colors is None else colors[idx],
+                                              prior=seed)
+                return res, map_frame, (f" (prior from {source}, crop of {n} points; PnP "
+                                        f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
             if not p["global_search"]:
                 return None, "", (f"prior frustum crop has {n} points < min_cloud_points "
                                   f"{p['min_cloud_points']}")
+            # the prediction sees (almost) none of the map: search now, not after N frames
+            tracker.relocalize()
         elif not p["global_search"]:
             return None, "", "no prior pose and global_search is off"
+        if tracker.state is TrackingState.LOST:
+            tracker.begin_search()
+        with self._lock:
+            self.accepted = None   # a relocalization is a re-initialisation, not a jump
         if self.map_crops is None:
             try:
                 self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
@@ -734,8 +918,12 @@ class RegisterNode(Node):
                                                          p["global_max_crops"])
             except ValueError as exc:   # a map too large for the grid the parameters ask
                 return None, "", f"global search impossible: {exc}"
-        out = localization.global_search(lambda c: self.registrar.register(image, frame.K, c),
-                                         self.map_crops, pts, time.monotonic)
+        # global_search hands the callback points[crop]; given the identity index array as
+        # the points, it hands over the crop's indices, which select the colours as well.
+        out = localization.global_search(
+            lambda idx: self.registrar.register(image, frame.K, pts[idx],
+                                                None if colors is None else colors[idx]),
+            self.map_crops, np.arange(len(pts)), time.monotonic)
         self.get_logger().info(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
         if out.result is None:
             return None, "", f"global search: none of {out.num_tried} map crops registered"

@@ -7,8 +7,8 @@ Bag layout (docs/bags.md is the user-facing copy of this list):
 | --- | --- | --- | --- |
 | /camera/image_raw | sensor_msgs/msg/Image (rgb8) | camera_color_optical_frame | every image |
 | /camera/camera_info | sensor_msgs/msg/CameraInfo (plumb_bob, d=0) | same | every image |
-| /cloud/fragment | sensor_msgs/msg/PointCloud2 (x,y,z float32) | fragment_XXXXXX | every image (fragments mode) |
-| /map/cloud | sensor_msgs/msg/PointCloud2 | map | once, latched (map mode) |
+| /cloud/fragment | sensor_msgs/msg/PointCloud2 (x,y,z float32, rgb) | fragment_XXXXXX | every image (fragments mode) |
+| /map/cloud | sensor_msgs/msg/PointCloud2 (x,y,z float32, rgb) | map | once, latched (map mode) |
 | /ground_truth/pose | geometry_msgs/msg/PoseStamped | the cloud's frame | every image |
 | /tf_static | tf2_msgs/msg/TFMessage | map -> cloud frames, camera_link -> optical | once, latched |
 
@@ -40,7 +40,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from a2si_core.data.fragments import (FRAGMENT_FRAMES, VOXEL_SIZE, fragment_windows,
-                                     fuse_fragment, voxel_downsample)
+                                     fuse_fragment, voxel_means)
 from a2si_core.data.readers import open_reader, parse_frame_range
 from a2si_core.data.synthetic import incomplete_sequences, make_scene, partial_sibling
 from a2si_core.geometry import invert_transform, orthonormalize, transform_points
@@ -121,18 +121,32 @@ def camera_info_msg(ns: int, frame_id: str, K: np.ndarray, height: int, width: i
                               binning_y=0, roi=roi)
 
 
-def cloud_msg(ns: int, frame_id: str, points: np.ndarray):
-    """(N,3) float32 -> unorganised PointCloud2 with x, y, z float32 fields."""
+def cloud_msg(ns: int, frame_id: str, points: np.ndarray, colors: np.ndarray | None = None):
+    """(N,3) float32 -> unorganised PointCloud2 with x, y, z float32 fields; ``colors`` (N,3)
+    uint8 RGB add an ``rgb`` field: FLOAT32 whose bits are 0x00RRGGBB, as PCL, RViz and
+    ``a2si_ros.conversions`` read it."""
     points = np.ascontiguousarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N,3), got {points.shape}")
     T = _types()
+    names = "xyz" if colors is None else ("x", "y", "z", "rgb")
     fields = [T["sensor_msgs/msg/PointField"](name=n, offset=4 * i, datatype=7, count=1)
-              for i, n in enumerate("xyz")]        # 7 = PointField.FLOAT32
+              for i, n in enumerate(names)]        # 7 = PointField.FLOAT32
+    if colors is None:
+        data = points.view(np.uint8).reshape(-1)
+    else:
+        colors = np.asarray(colors)
+        if colors.shape != points.shape or colors.dtype != np.uint8:
+            raise ValueError(f"colors must be {points.shape} uint8, got {colors.shape} "
+                             f"{colors.dtype}")
+        c = colors.astype(np.uint32)
+        packed = ((c[:, 0] << 16) | (c[:, 1] << 8) | c[:, 2]).astype("<u4")
+        data = np.concatenate([points.astype("<f4").view(np.uint8).reshape(-1, 12),
+                               packed.view(np.uint8).reshape(-1, 4)], axis=1).reshape(-1)
+    step = 4 * len(names)
     return T[MSG_CLOUD](header=header(ns, frame_id), height=1, width=len(points), fields=fields,
-                        is_bigendian=False, point_step=12, row_step=12 * len(points),
-                        data=points.view(np.uint8).reshape(-1),
-                        is_dense=bool(np.all(np.isfinite(points))))
+                        is_bigendian=False, point_step=step, row_step=step * len(points),
+                        data=data, is_dense=bool(np.all(np.isfinite(points))))
 
 
 def _pose_parts(T_parent_from_child: np.ndarray):
@@ -178,6 +192,7 @@ class BagImage:
     T_cloud_from_cam: np.ndarray     # ground truth, camera pose in the cloud's frame
     cloud_frame: str                 # frame_id of the paired cloud
     cloud: np.ndarray | None = None  # (N,3) float32 fragment; None in map mode
+    colors: np.ndarray | None = None  # (N,3) uint8 RGB of ``cloud``
 
 
 @dataclass
@@ -188,6 +203,7 @@ class BagPlan:
     num_images: int
     static_frames: dict[str, np.ndarray]              # cloud frame -> T_map_from_cloud
     map_cloud: np.ndarray | None = None               # (N,3) float32, map mode
+    map_colors: np.ndarray | None = None              # (N,3) uint8 RGB of map_cloud
     custom: dict[str, str] | None = None              # rosbag2 metadata custom_data
     start_time_ns: int = DEFAULT_START_TIME_NS
 
@@ -279,12 +295,13 @@ def write_bag(out: Path, plan: BagPlan, images: Iterable[BagImage], storage: str
                     statics.append((CAMERA_BODY_FRAME, CAMERA_FRAME, body))
                     put(c_tf, ns, tf_msg(ns, statics))
                     if plan.clouds == "map":
-                        put(c_cloud, ns, cloud_msg(ns, MAP_FRAME, plan.map_cloud))
+                        put(c_cloud, ns, cloud_msg(ns, MAP_FRAME, plan.map_cloud,
+                                                   plan.map_colors))
                     first = False
                 if plan.clouds == "fragments":
                     if item.cloud is None:
                         raise ValueError(f"frame {item.index}: fragments mode needs a cloud")
-                    put(c_cloud, ns, cloud_msg(ns, item.cloud_frame, item.cloud))
+                    put(c_cloud, ns, cloud_msg(ns, item.cloud_frame, item.cloud, item.colors))
                 h, w = item.rgb.shape[:2]
                 put(c_info, ns, camera_info_msg(ns, CAMERA_FRAME, item.K, h, w))
                 put(c_image, ns, image_msg(ns, CAMERA_FRAME, item.rgb))
@@ -312,6 +329,7 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
     window have no fragment and are left out.
     map: one cloud fused from every selected frame (voxel ``map_voxel``) in the sequence's
     world frame, published once; images every ``stride``-th frame (default 1).
+    Both carry each point's colour (the voxel's mean RGB) in an ``rgb`` field.
     """
     frames = list(seq.frames)
     if not frames:
@@ -345,24 +363,30 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
                 key = window[0].index
                 if key not in cache:
                     cache.clear()            # windows come in order: keep only the current one
-                    cache[key] = fuse_fragment(window)
+                    cache[key] = fuse_fragment(window, with_colors=True)
                 frag = cache[key]
                 yield BagImage(frame.index, frame.load_color(), frame.K,
                                invert_transform(frag.T_world_from_fragment)
-                               @ frame.T_world_from_cam, fragment_frame_id(frag), frag.points)
+                               @ frame.T_world_from_cam, fragment_frame_id(frag), frag.points,
+                               frag.colors)
         return plan, images()
 
     # Fused window by window (bounded memory, visible progress), merged in the world frame.
     chunks = [frames[i:i + FRAGMENT_FRAMES] for i in range(0, len(frames), FRAGMENT_FRAMES)]
-    parts = []
+    parts, color_parts = [], []
     for chunk in tqdm(chunks, desc="map: fusing depth", unit="window", disable=not progress):
-        fused = fuse_fragment(chunk, voxel_size=map_voxel)
+        fused = fuse_fragment(chunk, voxel_size=map_voxel, with_colors=True)
         parts.append(transform_points(fused.T_world_from_fragment,
                                       fused.points.astype(np.float64)))
-    map_cloud = voxel_downsample(np.concatenate(parts), map_voxel)
+        color_parts.append(fused.colors.astype(np.float64))
+    # Windows overlap in space: merge their voxels again, averaging the colours with the points.
+    points, rgb = voxel_means(np.concatenate(parts), map_voxel, np.concatenate(color_parts))
+    map_cloud = np.ascontiguousarray(points, dtype=np.float32)
+    map_colors = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
     picked = frames[::stride]
     custom["a2si.map_voxel_m"] = f"{map_voxel:g}"
-    plan = BagPlan("map", rate_hz, len(picked), {}, map_cloud=map_cloud, custom=custom)
+    plan = BagPlan("map", rate_hz, len(picked), {}, map_cloud=map_cloud, map_colors=map_colors,
+                   custom=custom)
     return plan, (BagImage(f.index, f.load_color(), f.K, f.T_world_from_cam, MAP_FRAME)
                   for f in picked)
 

@@ -167,28 +167,35 @@ def node_parameters(node_args: list[str] | None) -> dict:
 class MapLocalizer:
     """Map mode offline, the node's way (a2si_ros/register_node.py, its parameters):
     register against the map crop in the frustum of the last accepted estimate; without one
-    (or with an empty crop), search grid crops of the map and keep the best registration."""
+    (or with an empty crop), search grid crops of the map and keep the best registration.
+    ``colors`` (N,3) uint8 of the map's points go with every crop, as in the node."""
 
-    def __init__(self, registrar, points: np.ndarray, params: dict):
+    def __init__(self, registrar, points: np.ndarray, params: dict,
+                 colors: np.ndarray | None = None):
         self.p = params
-        self.reg, self.points = registrar, points
+        self.reg, self.points, self.colors = registrar, points, colors
         self.prior: np.ndarray | None = None
         self.crops: list[np.ndarray] | None = None
 
     def register(self, image: np.ndarray, K: np.ndarray):
-        p, pts = self.p, self.points
+        p, pts, colors = self.p, self.points, self.colors
         res = None
         if self.prior is not None:
             mask = frustum_mask(pts, self.prior, K, image.shape[:2], p["crop_depth_min"],
                                 p["crop_depth_max"], p["crop_margin"])
             if mask.sum() >= p["min_cloud_points"]:
-                res = self.reg.register(image, K, pts[mask])
+                res = self.reg.register(image, K, pts[mask],
+                                        None if colors is None else colors[mask])
         if res is None and p["global_search"]:
             if self.crops is None:
                 self.crops = grid_crops(pts, p["global_crop_size"], p["global_stride"],
                                         p["min_cloud_points"], p["global_max_crops"])
-            res = global_search(lambda c: self.reg.register(image, K, c), self.crops, pts,
-                                time.monotonic).result
+            # given the identity index array as its points, global_search hands each crop's
+            # indices to the callback, which select the colours as well (as the node does)
+            res = global_search(
+                lambda idx: self.reg.register(image, K, pts[idx],
+                                              None if colors is None else colors[idx]),
+                self.crops, np.arange(len(pts)), time.monotonic).result
         return res
 
     def accept(self, T_cam_from_map: np.ndarray) -> None:
@@ -243,11 +250,12 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
                                disable=not progress)):
         t0 = f.stamp_ns if t0 is None else t0
         start = time.perf_counter()
+        colors = f.colors if params["use_cloud_color"] else None
         if info.clouds == "map":
-            localizer = localizer or MapLocalizer(reg, f.points, params)
+            localizer = localizer or MapLocalizer(reg, f.points, params, colors)
             res = localizer.register(f.image, f.K)
         else:
-            res = reg.register(f.image, f.K, f.points)
+            res = reg.register(f.image, f.K, f.points, colors)
         latency = (time.perf_counter() - start) * 1e3
         ok = res is not None and res.registered
         reason = "no map crop registered" if res is None else res.reason

@@ -59,8 +59,9 @@ def decode_camera_info(msg) -> np.ndarray:
     return K
 
 
-def decode_cloud(msg) -> np.ndarray:
-    """PointCloud2 with float32 x, y, z fields (any point_step) -> (N,3) float32."""
+def decode_cloud(msg) -> tuple[np.ndarray, np.ndarray | None]:
+    """PointCloud2 with float32 x, y, z fields (any point_step) -> ((N,3) float32 points,
+    (N,3) uint8 RGB from a packed ``rgb`` / ``rgba`` field, or None when it has neither)."""
     offsets = {f.name: (int(f.offset), int(f.datatype)) for f in msg.fields}
     if any(offsets.get(n, (0, 0))[1] != 7 for n in "xyz"):
         raise ValueError("PointCloud2 needs float32 x, y, z fields, has "
@@ -75,7 +76,16 @@ def decode_cloud(msg) -> np.ndarray:
     rows = raw[:n * step].reshape(n, step)
     cols = [rows[:, offsets[c][0]:offsets[c][0] + 4].copy().view(np.float32) for c in "xyz"]
     pts = np.concatenate(cols, axis=1)
-    return pts[np.all(np.isfinite(pts), axis=1)]
+    finite = np.all(np.isfinite(pts), axis=1)
+    name = next((c for c in ("rgb", "rgba") if c in offsets), None)
+    if name is None:
+        return pts[finite], None
+    off = offsets[name][0]
+    if off + 4 > step:
+        raise ValueError(f"PointCloud2 field '{name}' at offset {off} does not fit point_step {step}")
+    packed = rows[finite, off:off + 4].copy().view("<u4")[:, 0]     # the float's bits
+    rgb = np.stack([(packed >> 16) & 0xFF, (packed >> 8) & 0xFF, packed & 0xFF], axis=1)
+    return pts[finite], rgb.astype(np.uint8)
 
 
 def decode_pose(pose) -> np.ndarray:
@@ -198,6 +208,7 @@ class BagFrame:
     points: np.ndarray                   # (N,3) float32, in ``cloud_frame``
     cloud_frame: str
     T_cam_from_cloud_gt: np.ndarray | None   # None where the bag has no ground truth here
+    colors: np.ndarray | None = None     # (N,3) uint8 RGB of ``points``; None: none in the bag
 
 
 def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFrame]:
@@ -208,17 +219,17 @@ def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFr
     """
     info = info or inspect_bag(path)
     want = [TOPIC_IMAGE, TOPIC_CAMERA_INFO, info.cloud_topic, TOPIC_GT]
-    K = cloud = cloud_frame = None
+    K = cloud = colors = cloud_frame = None
     pending: list = []                   # images of the current stamp, waiting for their GT
     gts: dict[int, tuple[str, np.ndarray]] = {}
 
     def flush():
-        for stamp, img, K_, pts, frame in pending:
+        for stamp, img, K_, pts, rgb, frame in pending:
             gt = gts.get(stamp)
             T = None
             if gt is not None and gt[0] == frame:
                 T = invert_transform(gt[1])
-            yield BagFrame(stamp, img, K_, pts, frame, T)
+            yield BagFrame(stamp, img, K_, pts, frame, T, rgb)
         pending.clear()
         gts.clear()
 
@@ -232,14 +243,14 @@ def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFr
         if topic == TOPIC_CAMERA_INFO:
             K = decode_camera_info(msg)
         elif topic == info.cloud_topic:
-            cloud, cloud_frame = decode_cloud(msg), msg.header.frame_id
+            (cloud, colors), cloud_frame = decode_cloud(msg), msg.header.frame_id
         elif topic == TOPIC_GT:
             gts[stamp] = (msg.header.frame_id, decode_pose(msg.pose))
         elif topic == TOPIC_IMAGE:
             if K is None or cloud is None:
                 warnings.warn(f"image at {stamp} ns has no camera_info or cloud before it; skipped")
                 continue
-            pending.append((stamp, decode_image(msg), K, cloud, cloud_frame))
+            pending.append((stamp, decode_image(msg), K, cloud, colors, cloud_frame))
     yield from flush()
 
 

@@ -18,8 +18,15 @@ register_node:
     # Torch device: cpu, cuda or cuda:N (refused at start-up when CUDA is unavailable).
     device: cpu
     # ---------------------------------------------------------------- topics (read-only)
-    # sensor_msgs/Image input (rgb8, bgr8, rgba8, bgra8, mono8, mono16), sensor-data QoS.
+    # sensor_msgs/Image input (rgb8, bgr8, rgba8, bgra8, mono8, mono16 and the OpenCV names
+    # 8UC1, 8UC3 / 8UC4 = bgr8 / bgra8, 16UC1 = mono16), sensor-data QoS.
     image_topic: image
+    # raw: sensor_msgs/Image on image_topic; compressed: sensor_msgs/CompressedImage (jpeg/png,
+    # decoded with OpenCV) on <image_topic>/compressed, as image_transport names it.
+    image_transport: raw
+    # true: the image is already rectified (image_proc's image_rect): its intrinsics are
+    # CameraInfo P's 3x3 and it is not undistorted again; the pose is the rectified camera's.
+    image_rect: false
     # sensor_msgs/CameraInfo input (K; D undistorted with OpenCV), sensor-data QoS.
     camera_info_topic: camera_info
     # Fragment mode: the local sensor_msgs/PointCloud2, sensor-data QoS.
@@ -90,7 +97,16 @@ register_node:
     # Global search: pitch (m) of the crop-centre grid (< crop size gives overlap).
     global_stride: 2.0
     # Global search: at most this many crops (the most populated), i.e. this many inferences.
+    # Crop centres are laid over the map's occupied cells only, so the cost is bounded by this
+    # whatever the map's extent (a stray far point adds one candidate, not a grid).
     global_max_crops: 50
+    # ---------------------------------------------------------------- tracking (map mode)
+    # Consecutive images without an accepted pose while TRACKING before the node is LOST and
+    # runs the global search by itself (SEARCHING); ~/relocalize (std_srvs/Trigger) forces it.
+    max_rejections: 5
+    # RANSAC iterations when the matches agree with the pose the motion model predicts (the
+    # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
+    pnp_seeded_iterations: 100
     # ---------------------------------------------------------------- PnP (read-only)
     # RANSAC reprojection threshold in network-input pixels; 0 = the model config's.
     pnp_reprojection_error: 0.0
@@ -100,6 +116,10 @@ register_node:
     pnp_confidence: 0.0
     # Guided re-matching after PnP (a2si_core/guided.py): on, off, or model (the checkpoint's).
     pnp_guided: model
+    # ---------------------------------------------------------------- point colour (read-only)
+    # Pass the rgb/rgba field of clouds and the map to the model; models trained with colour
+    # use it, colourless models ignore it. false: the colour field is not even read.
+    use_cloud_color: true
     # ---------------------------------------------------------------- outputs
     # Floor (px) of the reprojection noise in the pose covariance (no over-confident poses).
     covariance_min_pixel_sigma: 1.0
@@ -107,3 +127,9 @@ register_node:
     publish_match_image: false
     # Seconds between periodic /diagnostics (events are reported at once too; read-only).
     diagnostics_period: 1.0
+    # Terminal: at most one WARN/ERROR line per this many seconds for each kind of bad input
+    # and each rejection reason (the next says how many were held back); 0 = every one.
+    log_throttle: 5.0
+    # Terminal: one INFO status line (rates, registered/rejected/bad-input counts, drops) per
+    # this many seconds; 0 = none (read-only).
+    status_log_period: 5.0

@@ -276,17 +276,26 @@ def test_map_far_outlier_is_dropped_and_a_far_map_refused(make_node):
     assert len(n.node.map_points) == len(CLOUD)                 # the good map is kept
 
 
-def test_map_too_spread_for_the_search_grid_is_an_outcome(make_node):
-    """Two halves 90 km apart (neither an outlier): the global search's grid would have 1e14
-    centres; the image gets an outcome naming that instead of the node building it."""
-    n = make_node(mode="map")
+def test_map_too_spread_for_a_dense_grid_is_searched_over_its_occupied_cells(make_node):
+    """Two halves 90 km apart (neither an outlier): a dense grid of crop centres would have
+    1e14 of them; the search visits the occupied cells only, at most global_max_crops
+    registrations. A stride too fine for the bounded counter is an outcome naming it."""
+    n = make_node(mode="map", global_max_crops=2)
     spread = np.concatenate([CLOUD, CLOUD + np.float32([9e4, 9e4, 9e4])])
     n.raw("map", numpy_to_cloud(spread, WORLD, ns_to_stamp(n.now())))
     assert len(n.node.map_points) == len(spread)
     mark = len(n.statuses)
     n.node.slot.put(_frame(n, None))
     n.node._infer()
-    assert any("global search impossible: global search grid too large" in r
+    assert any(re.search(r"global search.* of 2 (map )?crops", r) for r in n.reasons(mark)), \
+        n.reasons(mark)
+    assert n.node.counts["errors"] == 0
+
+    assert n.node.set_parameters([Parameter("global_stride", value=0.05)])[0].successful
+    mark = len(n.statuses)
+    n.node.slot.put(_frame(n, None))
+    n.node._infer()
+    assert any("global search impossible" in r and "stride 0.05" in r
                for r in n.reasons(mark)), n.reasons(mark)
     assert n.node.counts["errors"] == 0
 

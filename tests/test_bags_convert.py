@@ -92,6 +92,7 @@ def test_round_trip_fragments_bit_exact(tiny, frag_bag):
         frag = fragments[(f.index // 25) * 25]
         assert g.cloud_frame == f"fragment_{frag.start:06d}"
         assert g.points.dtype == np.float32 and np.array_equal(g.points, frag.points)
+        assert g.colors.dtype == np.uint8 and np.array_equal(g.colors, frag.colors)
         T_gt = invert_transform(f.T_world_from_cam) @ frag.T_world_from_fragment
         np.testing.assert_allclose(g.T_cam_from_cloud_gt, T_gt, atol=1e-12)
     static = read_static_transforms(frag_bag)
@@ -108,6 +109,22 @@ def test_round_trip_fragments_bit_exact(tiny, frag_bag):
     assert bytes(images[0].ros_msg.data) == picked[0].load_color().tobytes()
     infos = list(read_ros2_messages(str(mcap_file), topics=["/camera/camera_info"]))
     np.testing.assert_array_equal(np.reshape(infos[0].ros_msg.k, (3, 3)), picked[0].K)
+
+
+def test_bag_cloud_colour_reads_the_same_in_the_node(frag_bag):
+    """The fragment's colours, in the rgb field the node reads (a2si_ros.conversions on the
+    recorded bytes, as a replay delivers them), rows aligned with the points."""
+    pytest.importorskip("rclpy")
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import PointCloud2
+    from a2si_ros.conversions import cloud_to_numpy
+    with Reader(frag_bag) as r:
+        raw = next(raw for conn, _, raw in r.messages() if conn.topic == "/cloud/fragment")
+    msg = deserialize_message(bytes(raw), PointCloud2)
+    assert [f.name for f in msg.fields] == ["x", "y", "z", "rgb"]
+    points, colors = cloud_to_numpy(msg, with_colors=True)
+    frag = FUSED[int(msg.header.frame_id.split("_")[1])]
+    assert np.array_equal(points, frag.points) and np.array_equal(colors, frag.colors)
 
 
 def test_stamps_topics_and_types(frag_bag):
@@ -154,6 +171,12 @@ def test_map_mode_sqlite3_latched(tiny, tmp_path):
     # every map point lies on the wall seen by the frames: z_world in [1.85, 2.15]
     assert got[0].points.shape[0] > 1000
     assert got[0].points[:, 2].min() > 1.8 and got[0].points[:, 2].max() < 2.2
+    # and has the wall's colour there (a texture of the world x, y; voxel means blur it a bit)
+    X, Y = got[0].points[:, 0].astype(np.float64), got[0].points[:, 1].astype(np.float64)
+    texture = np.stack([127 + 120 * np.sin(9 * X), 127 + 120 * np.cos(7 * Y),
+                        127 + 120 * np.sin(5 * (X + Y))], axis=1)
+    assert got[0].colors.shape == got[0].points.shape
+    assert np.median(np.abs(got[0].colors - texture)) < 6
 
 
 def test_truncated_bag_gives_clear_error(frag_bag, tmp_path):

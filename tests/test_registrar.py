@@ -305,3 +305,32 @@ def test_bench_smoke(tmp_path):
     assert row["image"] == [240, 320] and row["points"] == 2000 and row["total_ms"] > 0
     assert {r["variant"] for r in data["interaction_scaling"]} == {"M1", "M8"}
     assert set(data["slopes"]) == {"M1", "M8"}
+
+
+def test_prior_seeds_pnp_only_when_the_matches_agree_with_it(monkeypatch):
+    """Oracle matches: a prior near the truth cuts RANSAC to the seeded iterations and keeps
+    the pose; a wrong prior gets the configuration's full RANSAC, the very result of no prior."""
+    reg = Registrar.from_config(make_config("live", "M8"))
+    h, w = reg.cfg.image_size
+    sx, sy = w / W0, h / H0
+    K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
+    monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, T_CAM_FROM_CLOUD, (h, w)))
+    plain = reg.register(IMAGE, K0, CLOUD)
+    assert plain.registered and plain.pnp_iterations == reg.cfg.pnp.iterations
+    assert plain.pnp_seeding == "no prior"
+
+    near = make_transform(cv2.Rodrigues(np.array([0.003, 0, 0]))[0], [0.01, 0, 0]) @ T_CAM_FROM_CLOUD
+    seeded = reg.register(IMAGE, K0, CLOUD, prior=near)
+    assert seeded.pnp_iterations == reg.tracking.seeded_iterations < reg.cfg.pnp.iterations
+    assert seeded.pnp_seeding.startswith("prior agrees")
+    assert rotation_error_deg(seeded.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
+    assert translation_error(seeded.T_cam_from_cloud[:3, 3], T_CAM_FROM_CLOUD[:3, 3]) < 0.01
+
+    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.6, 0]))[0], [1.0, 0, 0]) @ T_CAM_FROM_CLOUD
+    full = reg.register(IMAGE, K0, CLOUD, prior=wrong)
+    assert full.pnp_iterations == reg.cfg.pnp.iterations
+    assert full.pnp_seeding.startswith("prior disagrees")
+    np.testing.assert_array_equal(full.T_cam_from_cloud, plain.T_cam_from_cloud)
+    np.testing.assert_array_equal(full.inliers, plain.inliers)
+    with pytest.raises(ValueError, match="prior must be a finite rigid"):
+        reg.register(IMAGE, K0, CLOUD, prior=np.full((4, 4), np.nan))

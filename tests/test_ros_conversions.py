@@ -11,10 +11,10 @@ from hypothesis import strategies as st  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField  # noqa: E402
 
 from a2si_ros.conversions import (IMAGE_ENCODINGS, ConversionError, Undistorter,  # noqa: E402
-                                  camera_info_to_K, cloud_to_numpy, image_to_numpy,
-                                  make_pose_with_covariance, matrix_to_pose, numpy_to_cloud,
-                                  numpy_to_image, pose_msg_to_matrix, pose_to_matrix,
-                                  to_model_image)
+                                  camera_info_to_K, cloud_to_numpy, compressed_image_to_numpy,
+                                  image_to_numpy, make_pose_with_covariance, matrix_to_pose,
+                                  numpy_to_cloud, numpy_to_compressed_image, numpy_to_image,
+                                  pose_msg_to_matrix, pose_to_matrix, to_model_image)
 
 SETTINGS = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])
@@ -88,6 +88,112 @@ def test_cloud_round_trip_any_layout(case):
     finite = np.isfinite(pts).all(axis=1)
     assert out.dtype == np.float32 and out.shape == (finite.sum(), 3)
     assert np.array_equal(out, pts[finite])
+
+
+@SETTINGS
+@given(clouds(), st.sampled_from(["rgb", "rgba"]))
+def test_cloud_colour_round_trip_any_layout(case, field):
+    """Colour in and out of PointCloud2: rows stay aligned with the points that survive."""
+    pts, dtype, offsets, point_step, rows, pad, big = case
+    colors = np.random.default_rng(len(pts)).integers(0, 256, (len(pts), 3), np.uint8)
+    size = 4 if dtype == "f4" else 8
+    color_end = -(-(max(offsets) + size) // 4) * 4 + 4
+    msg = numpy_to_cloud(pts, "map", dtype=dtype, offsets=offsets,
+                         point_step=max(point_step, color_end), height=rows, row_padding=pad,
+                         big_endian=big, colors=colors, color_field=field)
+    out, got = cloud_to_numpy(msg, with_colors=True)
+    finite = np.isfinite(pts).all(axis=1)
+    assert np.array_equal(out, pts[finite])
+    assert got.dtype == np.uint8 and np.array_equal(got, colors[finite])
+    assert np.array_equal(cloud_to_numpy(msg), out)            # colour-blind callers unchanged
+
+
+def test_cloud_rgb_is_pcl_packing_and_absent_colour_is_none():
+    pts = np.zeros((2, 3), np.float32)
+    msg = numpy_to_cloud(pts, colors=np.array([[255, 0, 0], [1, 2, 3]], np.uint8))
+    (rgb,) = [f for f in msg.fields if f.name == "rgb"]
+    assert rgb.datatype == PointField.FLOAT32 and rgb.offset == 12 and msg.point_step == 16
+    raw = np.frombuffer(bytes(msg.data), np.uint8).reshape(2, 16)
+    # PCL: the float's bits are 0x00RRGGBB (little endian here)
+    assert raw[:, 12:16].copy().view("<u4")[:, 0].tolist() == [0xFF0000, 0x010203]
+    assert cloud_to_numpy(numpy_to_cloud(pts), with_colors=True)[1] is None
+    rgba = numpy_to_cloud(pts, colors=np.zeros((2, 3), np.uint8), color_field="rgba")
+    assert rgba.fields[-1].datatype == PointField.UINT32
+    assert np.frombuffer(bytes(rgba.data), np.uint8).reshape(2, 16)[:, 15].tolist() == [255, 255]
+    rgba.fields[-1].offset = 14
+    with pytest.raises(ConversionError, match="'rgba' at offset 14"):
+        cloud_to_numpy(rgba, with_colors=True)
+    assert cloud_to_numpy(rgba).shape == (2, 3)    # a broken colour field is read only on request
+    rgba.fields[-1].offset, rgba.fields[-1].datatype = 12, PointField.UINT8
+    with pytest.raises(ConversionError, match="'rgba' is u1"):
+        cloud_to_numpy(rgba, with_colors=True)
+
+
+def _smooth_rgb(h=48, w=64) -> np.ndarray:
+    v, u = np.mgrid[0:h, 0:w]
+    return np.stack([u * 255 // w, v * 255 // h, (u + v) * 255 // (h + w)], 2).astype(np.uint8)
+
+
+def test_compressed_jpeg_and_png_decode_to_rgb():
+    img = _smooth_rgb()
+    png = compressed_image_to_numpy(numpy_to_compressed_image(img, "png"))
+    assert png.shape == img.shape and np.array_equal(png, img)        # lossless, RGB order
+    jpg = compressed_image_to_numpy(numpy_to_compressed_image(img, "jpeg", quality=98))
+    assert jpg.shape == img.shape and np.abs(jpg.astype(int) - img).mean() < 3
+    mono = compressed_image_to_numpy(numpy_to_compressed_image(img[:, :, 1], "png"))
+    assert mono.ndim == 2 and np.array_equal(mono, img[:, :, 1])
+    deep = (img[:, :, 0].astype(np.uint16) * 4)                        # a 10-bit sensor
+    out = compressed_image_to_numpy(numpy_to_compressed_image(deep, "png"))
+    assert out.dtype == np.uint16 and np.array_equal(out, deep)
+    assert to_model_image(out).max() == 255
+
+
+def test_compressed_image_refusals_name_the_problem():
+    img = _smooth_rgb()
+    for fmt in ("jpeg", "png"):
+        with pytest.raises(ConversionError, match="too large by its .*header.*not decoded"):
+            compressed_image_to_numpy(numpy_to_compressed_image(img, fmt), max_pixels=1000)
+    bad = numpy_to_compressed_image(img, "png")
+    bad.data = b"\x89PNG but then garbage"
+    with pytest.raises(ConversionError, match="could not be decoded"):
+        compressed_image_to_numpy(bad)
+    bad.data = b""
+    with pytest.raises(ConversionError, match="empty"):
+        compressed_image_to_numpy(bad)
+    bad.format = "16UC1; compressedDepth png"
+    with pytest.raises(ConversionError, match="compressedDepth"):
+        compressed_image_to_numpy(bad)
+
+
+def test_opencv_encoding_aliases():
+    img = _smooth_rgb(4, 5)
+    bgr = numpy_to_image(img[:, :, ::-1], "rgb8")
+    bgr.encoding = "8UC3"                  # OpenCV's order: the bytes are B, G, R
+    assert np.array_equal(image_to_numpy(bgr), img[:, :, ::-1][:, :, ::-1])
+    raw = numpy_to_image(img, "bgr8")
+    raw.encoding = "8UC3"
+    assert np.array_equal(image_to_numpy(raw), img)
+    mono = numpy_to_image(img[:, :, 0], "mono8")
+    mono.encoding = "8UC1"
+    assert np.array_equal(image_to_numpy(mono), img[:, :, 0])
+    deep = numpy_to_image(np.array([[0, 1023], [512, 256]], np.uint16), "mono16")
+    deep.encoding = "16UC1"                # depth-camera IR / mono16 under its OpenCV name
+    out = to_model_image(image_to_numpy(deep))
+    assert out.dtype == np.uint8 and out.max() == 255 and out.min() == 0
+
+
+def test_rectified_camera_info_uses_P_and_skips_undistortion():
+    msg = _info(K0, (-0.3, 0.05, 0, 0, 0))
+    P = np.array([[40.0, 0, 30, -4.0], [0, 41.0, 22, 0], [0, 0, 1, 0]])   # a stereo right camera
+    msg.p = [float(v) for v in P.reshape(-1)]
+    K, D, _, size = camera_info_to_K(msg, rectified=True)
+    assert np.array_equal(K, P[:, :3]) and len(D) == 0 and size == (64, 48)
+    img = np.random.default_rng(0).integers(0, 255, (48, 64), np.uint8)
+    assert Undistorter()(img, K, D, "plumb_bob") is img              # not undistorted twice
+    K_raw, D_raw, _, _ = camera_info_to_K(msg)
+    assert np.array_equal(K_raw, K0) and Undistorter.needed(D_raw)
+    with pytest.raises(ConversionError, match="camera_info P has non-positive focal"):
+        camera_info_to_K(_info(K0), rectified=True)                  # P left all zero
 
 
 def _mutate_image(msg: Image, what: int, value: int) -> Image:

@@ -237,6 +237,46 @@ def test_map_mode_global_search_without_prior(ros):
         assert got.header.frame_id == WORLD
 
 
+def test_map_mode_lost_after_max_rejections_searches_and_relocalize_forces_a_search(ros):
+    """Every pose is rejected (min_inliers out of reach): TRACKING from the prior for
+    max_rejections frames, then LOST and the global search by itself (SEARCHING); a new prior
+    tracks again and ~/relocalize forces the search; state and count are in /diagnostics."""
+    from std_srvs.srv import Trigger
+    scene = make_scene(frames=MAP_FRAMES, max_points=6000)
+    h = Harness(ros, {"mode": "map", "min_inliers": 1_000_000, "max_rejections": 2,
+                      "global_crop_size": 3.0, "global_stride": 3.0, "global_max_crops": 1},
+                map_mode=True)
+    h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
+    prior = make_pose_stamped(invert_transform(scene.T_cam_from_cloud), WORLD, h.c.now_stamp())
+
+    def publish_prior():
+        since = time.time()
+        h.pub_prior.publish(prior)
+        assert wait_for(lambda: [1 for t, a in h.diags if t >= since and (v := diag_values(a))
+                                 .get("has_prior") == "True" and v.get("map_points") != "0"], 15)
+
+    def step(expected_state, expected_text):
+        ns, kind, got = h.process(scene, cloud_msg=False)
+        assert kind == "diag", got
+        assert got["tracking_state"] == expected_state, got
+        assert expected_text in got["reason"], got["reason"]
+        return int(got["consecutive_rejections"])
+
+    publish_prior()
+    assert step("TRACKING", "prior from topic") == 1
+    assert step("LOST", "prior from motion model") == 2                  # max_rejections
+    assert step("SEARCHING", "global search") >= 3                        # by itself
+    publish_prior()
+    assert step("TRACKING", "prior from topic") == 1                      # a prior re-seeds
+    client = h.c.node.create_client(Trigger, "/register_node/relocalize")
+    assert client.wait_for_service(timeout_sec=10.0)
+    future = client.call_async(Trigger.Request())
+    assert wait_for(future.done, 10.0)
+    assert future.result().success, future.result().message
+    step("SEARCHING", "global search")                                    # forced
+    assert h.node.alive
+
+
 HUGE_CLOUD = 20_000        # points: over the test's max_cloud_points, above the scene's 3000
 
 

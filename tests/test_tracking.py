@@ -94,23 +94,31 @@ def test_state_machine_lost_after_n_rejections_searching_on_request_tracking_on_
     tracker.on_accepted(1.3, pose_at(1.3))
     assert tracker.seed(1.4, pose_at(0.0)) is TrackingState.TRACKING
     np.testing.assert_allclose(tracker.prior(1.6), pose_at(0.0), atol=1e-12)
+    # a pose at the seed's own stamp (the node seeds at the image's stamp) or older restarts
+    # the motion model instead of failing on a non-increasing stamp
+    assert tracker.on_accepted(1.4, pose_at(1.4)) is TrackingState.TRACKING
+    assert tracker.on_accepted(0.5, pose_at(0.5)) is TrackingState.TRACKING
+    assert not tracker.motion.has_velocity and tracker.motion.last_stamp == 0.5
     with pytest.raises(ValueError, match="max_rejections"):
         TrackingConfig(max_rejections=0)
 
 
 def test_pnp_seeding_policy():
     cfg = TrackingConfig(agree_min_inliers=30, agree_min_inlier_ratio=0.1,
-                         seeded_iterations=100, full_iterations=1000)
-    assert pnp_seeding(None, 500, cfg) == PnPSeeding(1000, False, "no prior")
-    agree = pnp_seeding(120, 1000, cfg)
+                         seeded_iterations=100)
+    assert pnp_seeding(None, 500, cfg, 1000) == PnPSeeding(1000, False, "no prior")
+    agree = pnp_seeding(120, 1000, cfg, 1000)
     assert (agree.iterations, agree.use_prior) == (100, True)
-    assert pnp_seeding(29, 100, cfg).iterations == 1000               # too few inliers
-    assert pnp_seeding(60, 1000, cfg).iterations == 1000              # 6 % < 10 %
-    assert pnp_seeding(0, 0, cfg).iterations == 1000
+    assert pnp_seeding(120, 1000, cfg, 50).iterations == 50          # never above the full count
+    assert pnp_seeding(29, 100, cfg, 1000).iterations == 1000         # too few inliers
+    assert pnp_seeding(60, 1000, cfg, 1000).iterations == 1000        # 6 % < 10 %
+    assert pnp_seeding(0, 0, cfg, 1000).iterations == 1000
     with pytest.raises(ValueError, match="prior_inliers"):
-        pnp_seeding(11, 10, cfg)
+        pnp_seeding(11, 10, cfg, 1000)
+    with pytest.raises(ValueError, match="full_iterations"):
+        pnp_seeding(None, 10, cfg, 0)
     with pytest.raises(ValueError, match="seeded_iterations"):
-        TrackingConfig(seeded_iterations=2000, full_iterations=1000)
+        TrackingConfig(seeded_iterations=0)
 
 
 def test_prior_agreement_counts_reprojections_at_the_prior():
@@ -126,3 +134,40 @@ def test_prior_agreement_counts_reprojections_at_the_prior():
     assert prior_agreement(far, pixels, points, K, threshold_px=4.0) < 10
     behind = make_transform(Rotation.from_euler("y", np.pi).as_matrix(), np.zeros(3)) @ T
     assert prior_agreement(behind, pixels, points, K, threshold_px=1e9) == 0
+
+
+def test_seeded_pnp_runs_fewer_ransac_iterations_only_with_an_agreeing_prior(monkeypatch):
+    """The iterations OpenCV is asked for, spied: the seeded count with a prior the matches
+    agree with, the full count with a wrong one or none; the pose is right in every case."""
+    import cv2 as cv2_mod
+
+    from a2si_core.config import PnPConfig
+    from a2si_core.geometry import rotation_error_deg
+    from a2si_core.tracking import seeded_pnp
+    rng = np.random.default_rng(5)
+    K = np.array([[200.0, 0, 160], [0, 200.0, 120], [0, 0, 1]])
+    T = invert_transform(pose_at(0.3))
+    cam = np.c_[rng.uniform(-1, 1, (300, 2)), rng.uniform(2, 5, 300)]
+    points = (invert_transform(T) @ np.c_[cam, np.ones(300)].T).T[:, :3]
+    pixels = (cam @ K.T)[:, :2] / cam[:, 2:] + rng.normal(0, 0.5, (300, 2))
+    pixels[:120] = rng.uniform(0, 320, (120, 2))                        # 40 % outliers
+    asked = []
+    real = cv2_mod.solvePnPRansac
+
+    def spy(*args, **kwargs):
+        asked.append(kwargs["iterationsCount"])
+        return real(*args, **kwargs)
+    monkeypatch.setattr(cv2_mod, "solvePnPRansac", spy)
+    pnp_cfg = PnPConfig(iterations=1000, reprojection_error=4.0)
+    cfg = TrackingConfig(seeded_iterations=50)
+    near = make_transform(Rotation.from_rotvec([0.002, 0, 0]).as_matrix(), [0.01, 0, 0]) @ T
+    wrong = make_transform(Rotation.from_rotvec([0, 0.5, 0]).as_matrix(), [0.8, 0, 0]) @ T
+    outcomes = {name: seeded_pnp(pixels, points, K, pnp_cfg, prior, cfg)
+                for name, prior in (("near", near), ("wrong", wrong), ("none", None))}
+    assert asked == [50, 1000, 1000]
+    assert outcomes["near"][1].use_prior and not outcomes["wrong"][1].use_prior
+    for res, _ in outcomes.values():
+        assert res.registered and rotation_error_deg(res.T_cam_from_cloud[:3, :3], T[:3, :3]) < 0.5
+    # a seed that beats what RANSAC finds is kept: with one iteration RANSAC alone is a gamble
+    one = seeded_pnp(pixels, points, K, pnp_cfg, near, TrackingConfig(seeded_iterations=1))[0]
+    assert one.registered and rotation_error_deg(one.T_cam_from_cloud[:3, :3], T[:3, :3]) < 0.5

@@ -60,7 +60,7 @@ class Fragment:
         return f"{self.seq}/frag-{self.start:06d}-{self.end:06d}"
 
 
-def _voxel_means(points: np.ndarray, voxel_size: float, colors: np.ndarray | None = None
+def voxel_means(points: np.ndarray, voxel_size: float, colors: np.ndarray | None = None
                  ) -> tuple[np.ndarray, np.ndarray | None]:
     """(N,3) -> (M,3) float64 centroids of the occupied voxels, sorted by voxel (x, then y,
     then z index); each voxel's points are summed in input order, so equal input gives equal
@@ -97,7 +97,7 @@ def _voxel_means(points: np.ndarray, voxel_size: float, colors: np.ndarray | Non
 def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     """(N,3) -> (M,3) float32, one point (the centroid, computed in float64) per occupied
     voxel, sorted by voxel (x, then y, then z index); bit-reproducible for equal input."""
-    return np.ascontiguousarray(_voxel_means(points, voxel_size)[0], dtype=np.float32)
+    return np.ascontiguousarray(voxel_means(points, voxel_size)[0], dtype=np.float32)
 
 
 def fragment_windows(frames: list[Frame], fragment_frames: int = FRAGMENT_FRAMES
@@ -141,10 +141,10 @@ def fuse_fragment(frames: list[Frame], voxel_size: float = VOXEL_SIZE,
             rgb = image[uv[:, 1], uv[:, 0]].astype(np.float64)
         # voxelising each frame first bounds memory; the second pass merges the frames.
         # float64 until the end, so only the final centroids are rounded to float32
-        pts, rgb = _voxel_means(pts, voxel_size, rgb)
+        pts, rgb = voxel_means(pts, voxel_size, rgb)
         parts.append(_transform(T_frag_from_world @ f.T_world_from_cam, pts))
         color_parts.append(rgb)
-    points, rgb = _voxel_means(np.concatenate(parts, axis=0), voxel_size,
+    points, rgb = voxel_means(np.concatenate(parts, axis=0), voxel_size,
                                np.concatenate(color_parts, axis=0) if with_colors else None)
     colors = None if rgb is None else np.clip(np.round(rgb), 0, 255).astype(np.uint8)
     return Fragment(anchor.scene, anchor.seq, frames[0].index, frames[-1].index, anchor.index,
