@@ -32,6 +32,8 @@ setup(
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config", [str(p) for p in sorted(Path("config").glob("*"))
                                            if p.is_file()]),
+        ("share/" + PACKAGE + "/launch", [str(p) for p in sorted(Path("launch").glob("*.xml"))]),
+        ("share/" + PACKAGE + "/rviz", [str(p) for p in sorted(Path("rviz").glob("*.rviz"))]),
     ],
     install_requires=[r for r in _requirements("requirements.txt") if not r.startswith("ros-")],
     extras_require={"test": _requirements("requirements-test.txt"),

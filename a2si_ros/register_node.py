@@ -51,7 +51,8 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
-from a2si_core import localization
+from a2si_core import frames, localization
+from a2si_core.frames import OPTICAL_RPY
 from a2si_core.geometry import invert_transform
 from a2si_core.tracking import Tracker, TrackingConfig, TrackingState
 from a2si_ros.conversions import (ConversionError, Undistorter, camera_info_to_K,
@@ -114,6 +115,15 @@ PARAMETERS: dict[str, tuple] = {
                         "or of the REP-103 body frame (x forward, y left, z up) at the same "
                         "origin; priors are read in the same convention", ("optical", "body"),
                         False),
+    "initialpose_frame": ("base_link", "initialpose is the pose of: base_link (RViz's 2D Pose "
+                          "Estimate; the camera prior goes through base_from_camera_xyz_rpy "
+                          "and camera_height) or camera (read like prior_pose)",
+                          ("base_link", "camera"), False),
+    "camera_height": (1.0, "m the camera is lifted above base_link, on top of the extrinsic's "
+                      "z (for users without a measured extrinsic)", (-100.0, 100.0), False),
+    "base_from_camera_xyz_rpy": ([0.0, 0.0, 0.0, *OPTICAL_RPY], "camera optical frame in "
+                                 "base_link: x, y, z (m), roll, pitch, yaw (rad, URDF order); "
+                                 "default: looking along base +x", None, False),
     "sync_slop": (0.05, "max stamp spread (s) within one synchronised set", (0.0, 10.0), False),
     "sync_queue_size": (10, "messages kept per input stream while waiting for a match",
                         (1, 100), True),
@@ -186,6 +196,8 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
         d.type = _I
     elif isinstance(default, float):
         d.type = _F
+    elif isinstance(default, list):
+        d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
     else:
         d.type = _S
     if isinstance(spec, tuple) and not isinstance(default, str):
@@ -207,6 +219,11 @@ def _check_value(name: str, value) -> str:
         return f"{name}={value!r} is not one of {list(spec)}"
     if name == "device" and not _DEVICE.match(value):
         return f"device={value!r} is not cpu, cuda or cuda:N"
+    if name == "base_from_camera_xyz_rpy":
+        try:
+            frames.xyz_rpy_to_matrix(value)
+        except ValueError as exc:
+            return f"{name}: {exc}"
     return ""
 
 
@@ -270,6 +287,11 @@ class RegisterNode(Node):
         self.map_index: localization.MapIndex | None = None
         # an external prior (topic) not yet applied: it seeds the tracker at the next image
         self.prior: np.ndarray | None = None   # T_cam_from_map
+        # an /initialpose base pose's uncertainty, pending with ``prior`` (under the lock), then,
+        # once it seeded the tracker, ``seed_uncertainty`` (inference thread only): it widens the
+        # crops around that seed until a pose is accepted (None: crop_margin alone)
+        self.prior_uncertainty: frames.PlanarUncertainty | None = None
+        self.seed_uncertainty: frames.PlanarUncertainty | None = None
         self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
         # map mode: motion model and TRACKING / LOST / SEARCHING; touched by the inference
         # thread only (the service only raises relocalize_requested)
@@ -302,7 +324,7 @@ class RegisterNode(Node):
             self.create_subscription(PoseStamped, p["prior_pose_topic"],
                                      g("prior", self._on_prior), 10)
             self.create_subscription(PoseWithCovarianceStamped, p["initialpose_topic"],
-                                     g("prior", self._on_prior), 10)
+                                     g("prior", self._on_initialpose), 10)
         else:
             self._sized_subscription("cloud", PointCloud2, p["cloud_topic"], self._on_cloud,
                                      qos_profile_sensor_data, "max_cloud_points")
@@ -712,9 +734,29 @@ class RegisterNode(Node):
         self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'"
                                f"{dropped}; {indexed}")
 
-    def _on_prior(self, msg) -> None:
+    def _on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:
+        """RViz's "2D Pose Estimate": with ``initialpose_frame: base_link`` a pose of the base,
+        turned into the camera prior through the extrinsic (a2si_core.frames)."""
+        if self.p["initialpose_frame"] == "camera":
+            self._on_prior(msg)
+            return
         try:
-            T_map_from_pose = pose_msg_to_matrix(msg)
+            T_map_from_base = pose_msg_to_matrix(msg)
+            uncertainty = frames.planar_uncertainty(msg.pose.covariance)
+        except (ConversionError, ValueError) as exc:
+            self._bad_input("prior", DiagnosticStatus.ERROR, f"initialpose: {exc}")
+            return
+        T_base_from_camera = frames.base_from_camera(self.p["base_from_camera_xyz_rpy"],
+                                                     self.p["camera_height"])
+        T_cam_from_map = frames.camera_prior_from_base_pose(T_map_from_base, T_base_from_camera)
+        self._on_prior(msg, invert_transform(T_cam_from_map), uncertainty)
+
+    def _on_prior(self, msg, T_map_from_cam: np.ndarray | None = None,
+                  uncertainty: frames.PlanarUncertainty | None = None) -> None:
+        """A prior camera pose; ``T_map_from_cam`` given = already in the optical convention
+        (from a base pose), else read from ``msg`` in ``pose_convention``."""
+        try:
+            T_map_from_pose = pose_msg_to_matrix(msg) if T_map_from_cam is None else T_map_from_cam
         except ConversionError as exc:
             self._bad_input("prior", DiagnosticStatus.ERROR, str(exc))
             return
@@ -728,10 +770,11 @@ class RegisterNode(Node):
         expected = self.p["frame_id"] or self.map_frame
         if not self._frame_ok("prior", msg.header.frame_id, expected):
             return
-        if self.p["pose_convention"] == "body":
+        if self.p["pose_convention"] == "body" and T_map_from_cam is None:
             T_map_from_pose = T_map_from_pose @ invert_transform(T_OPTICAL_FROM_BODY)
         with self._lock:
             self.prior = invert_transform(T_map_from_pose)   # seeds the tracker at the next image
+            self.prior_uncertainty = uncertainty
             self.accepted = None  # an external prior is a re-initialisation, not a jump
         self.get_logger().info("prior pose received")
 
@@ -748,6 +791,7 @@ class RegisterNode(Node):
             with self._lock:
                 self.relocalize_requested = True
                 self.prior = None       # the request overrides a prior not yet applied
+                self.prior_uncertainty = None
             response.success = True
             response.message = "global search from the next image"
             self.get_logger().info("relocalization requested")
@@ -866,6 +910,7 @@ class RegisterNode(Node):
             self.accepted = (frame.stamp_ns, res.T_cam_from_cloud, cloud_frame)
         if self.map_mode:
             self.tracker.on_accepted(frame.stamp_ns * 1e-9, res.T_cam_from_cloud)
+            self.seed_uncertainty = None    # the accepted pose, not the seed, is the prior now
         self.counts["registered"] += 1
         self.rates["pose"].tick()
         self._outcome(frame, DiagnosticStatus.OK,
@@ -880,24 +925,36 @@ class RegisterNode(Node):
             if pts is None:
                 return None, "", f"no map received on '{self.p['map_topic']}' yet"
             external, self.prior = self.prior, None
+            uncertainty, self.prior_uncertainty = self.prior_uncertainty, None
             relocalize, self.relocalize_requested = self.relocalize_requested, False
         p, tracker, stamp_s = self.p, self.tracker, frame.stamp_ns * 1e-9
         if relocalize:
             tracker.relocalize()
         if external is not None:
             tracker.seed(stamp_s, external)
+            self.seed_uncertainty = uncertainty
         prior = tracker.prior(stamp_s)
+        if prior is None:
+            self.seed_uncertainty = None    # LOST or searching: the seed no longer applies
         if prior is not None:
             source = "topic" if external is not None else "motion model"
+            margin = p["crop_margin"]
+            if self.seed_uncertainty is not None:
+                margin = frames.prior_crop_margin(
+                    self.seed_uncertainty,
+                    frames.base_from_camera(p["base_from_camera_xyz_rpy"], p["camera_height"]),
+                    float(frame.K[0, 0]), image.shape[1],
+                    0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
             idx = index.crop(prior, frame.K, image.shape[:2], p["crop_depth_min"],
-                             p["crop_depth_max"], p["crop_margin"])
+                             p["crop_depth_max"], margin)
             n = len(idx)
             if n >= p["min_cloud_points"]:
                 seed = prior if p["pnp_seeded_iterations"] > 0 else None
                 res = self.registrar.register(image, frame.K, pts[idx],
                                               None if colors is None else colors[idx],
                                               prior=seed)
-                return res, map_frame, (f" (prior from {source}, crop of {n} points; PnP "
+                widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
+                return res, map_frame, (f" (prior from {source}, crop of {n} points{widened}; PnP "
                                         f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
             if not p["global_search"]:
                 return None, "", (f"prior frustum crop has {n} points < min_cloud_points "

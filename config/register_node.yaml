@@ -52,6 +52,19 @@ register_node:
     # optical: pose of the camera optical frame (z forward, x right, y down); body: of a REP-103
     # body frame at the same origin (x forward, y left, z up). Priors are read the same way.
     pose_convention: optical
+    # What initialpose (RViz "2D Pose Estimate": planar, z = 0, yaw only) is the pose of:
+    # base_link = the robot base; the camera prior is that pose composed with
+    # base_from_camera_xyz_rpy lifted by camera_height, and the message's x, y, yaw variances
+    # widen crop_margin (2 sigma) until a pose is accepted. camera = read like prior_pose.
+    initialpose_frame: base_link
+    # Metres the camera is lifted above base_link, added to base_from_camera_xyz_rpy's z: the
+    # height is what a user without a URDF knows; with a measured extrinsic put its z there
+    # and set this to 0.
+    camera_height: 1.0
+    # Camera optical frame in base_link: x, y, z (m), roll, pitch, yaw (rad, URDF /
+    # static_transform_publisher order). Default: at base_link's origin (plus camera_height),
+    # looking along base +x, upright (the standard optical rotation -pi/2, 0, -pi/2).
+    base_from_camera_xyz_rpy: [0.0, 0.0, 0.0, -1.5707963267948966, 0.0, -1.5707963267948966]
     # ---------------------------------------------------------------- synchronisation
     # Max stamp spread (s) inside one image/camera_info/cloud set, [0, 10].
     sync_slop: 0.05
