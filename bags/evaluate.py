@@ -277,14 +277,15 @@ def node_command(info: BagInfo, checkpoint: str | None, pose_topic: str,
                  extra_args: list[str] | None = None) -> list[str]:
     """``register_node`` as its own process, wired to the bag's topics.
 
-    The bag's messages keep their recorded stamps, so the node's stale-image check
-    (``max_image_age``, against the wall clock) is switched off; ``extra_args`` (ROS
-    arguments such as ``-p min_inliers:=0``) come last and win.
+    The bag's messages keep their recorded stamps, so the node runs with ``use_sim_time``
+    on the /clock the replayer publishes: its stale-image check (``max_image_age``) judges
+    them against the bag time and stays on. ``extra_args`` (ROS arguments such as
+    ``-p min_inliers:=0``) come last and win.
     """
     exe = shutil.which("register_node", path=str(Path(sys.executable).parent))
     cmd = [exe] if exe else [sys.executable, "-m", "a2si_ros.register_node"]
     params = {"image_topic": TOPIC_IMAGE, "camera_info_topic": TOPIC_CAMERA_INFO,
-              "pose_topic": pose_topic, "max_image_age": "0.0"}
+              "pose_topic": pose_topic, "use_sim_time": "true"}
     if info.clouds == "map":
         params.update(mode="map", map_topic=info.cloud_topic)
     else:
@@ -391,7 +392,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
 
     context = rclpy.Context()
     rclpy.init(context=context)
-    proc = None
+    proc = replayer = None
     executor = spin = None
     try:
         node = rclpy.create_node("a2si_bag_eval", context=context)
@@ -404,11 +405,16 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
         executor.add_node(node)
         spin = threading.Thread(target=executor.spin, daemon=True)
         spin.start()
+        # The node runs on sim time: /clock flows (at the bag's first stamp) before it starts,
+        # and on through the drain until it is stopped.
+        replayer.start_clock()
 
         with open(log_path, "wb") as log:
             proc = subprocess.Popen(node_command(info, checkpoint, pose_topic, node_args),
                                     env=env, stdout=log,
                                     stderr=subprocess.STDOUT, start_new_session=True)
+        # Not waited for on /clock: the node's clock subscription is made before its inputs'
+        # and /clock flows all along (and `-p use_sim_time:=false` has none).
         _wait_for_node(proc, replayer, [TOPIC_IMAGE, TOPIC_CAMERA_INFO, info.cloud_topic],
                        log_path)
         t_start = time.time()
@@ -440,6 +446,8 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
                                f"replay; its log: {log_path}\n{_tail(log_path)}")
     finally:
         node_rc = _stop(proc)
+        if replayer is not None:
+            replayer.stop_clock()
         if executor is not None:
             executor.shutdown(timeout_sec=2.0)
         rclpy.try_shutdown(context=context)

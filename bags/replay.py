@@ -3,8 +3,9 @@
 ``inspect_bag`` validates a bag and says what is in it; ``read_frames`` yields one
 synchronised ``BagFrame`` per image (image, intrinsics, its cloud, ground truth);
 ``Replayer`` publishes the bag's serialized messages as-is with rclpy, on the bag's clock
-scaled by a rate factor. The topic layout is the one ``bags.convert`` writes; bags recorded
-elsewhere work when they carry the same topics and types.
+scaled by a rate factor, and that clock on /clock for nodes run with ``use_sim_time``. The
+topic layout is the one ``bags.convert`` writes; bags recorded elsewhere work when they carry
+the same topics and types.
 """
 from __future__ import annotations
 
@@ -301,6 +302,10 @@ def _rclpy_qos(profiles: list):
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
 
+CLOCK_TOPIC = "/clock"
+CLOCK_HZ = 100.0                  # /clock messages per wall second (`ros2 bag play --clock`: 40)
+
+
 class Replayer:
     """Publishes a bag's serialized messages as-is on an rclpy node, on the bag clock / rate.
 
@@ -308,13 +313,25 @@ class Replayer:
     the bag log time, so callers can measure latency from publication. Topics whose message
     package is not installed for rclpy (e.g. tf2_msgs here) are not replayed; ``skipped``
     lists them.
+
+    With ``clock`` (default), /clock (rosgraph_msgs/Clock) carries the bag time, so a node run
+    with ``use_sim_time`` judges the recorded stamps against it: ``clock_hz`` times per wall
+    second, and at each message's log time just before the message itself (never going back).
+    ``start_clock`` starts it at the bag's first log time (held there until ``run``); during
+    ``run`` it follows the replay, and afterwards it runs on at the rate factor until
+    ``stop_clock``, so the node's timers and stale checks keep working while the last images
+    are answered. ``run`` starts and stops it itself when ``start_clock`` was not called.
+    A /clock recorded in the bag is not replayed then.
     """
 
     def __init__(self, node, path: str | Path, rate: float = 1.0,
                  topics: list[str] | None = None,
-                 on_publish: Callable[[str, int, float], None] | None = None):
+                 on_publish: Callable[[str, int, float], None] | None = None,
+                 clock: bool = True, clock_hz: float = CLOCK_HZ):
         if not rate > 0:
             raise ValueError(f"replay rate must be positive, got {rate}")
+        if clock and not clock_hz > 0:
+            raise ValueError(f"clock rate must be positive, got {clock_hz}")
         self.info = inspect_bag(path)
         self.rate = rate
         self.on_publish = on_publish
@@ -323,6 +340,8 @@ class Replayer:
         for topic, msgtype in self.info.topics.items():
             if topics is not None and topic not in topics:
                 continue
+            if clock and topic == CLOCK_TOPIC:
+                continue
             cls = _rclpy_type(msgtype)
             if cls is None:
                 self.skipped.append(topic)
@@ -330,30 +349,101 @@ class Replayer:
             self.publishers[topic] = node.create_publisher(cls, topic,
                                                            _rclpy_qos(self.info.qos.get(topic)))
         self.stop_event = threading.Event()
+        self.clock_pub = None
+        self.clock_period = 1.0 / clock_hz if clock else None
+        if clock:
+            from rclpy.qos import QoSProfile
+            from rosgraph_msgs.msg import Clock
+            self._clock_cls = Clock
+            # reliable: matches rclpy's best-effort /clock subscription as well
+            self.clock_pub = node.create_publisher(Clock, CLOCK_TOPIC, QoSProfile(depth=10))
+        self._clock_lock = threading.Lock()
+        self._clock_ns = -1                       # last published bag time
+        self._origin: tuple[int, float] | None = None   # (bag ns, monotonic) of the replay
+        self._clock_stop = threading.Event()
+        self._clock_thread: threading.Thread | None = None
+        self.clock_count = 0                      # /clock messages published
+
+    def _publisher(self, topic: str):
+        return self.clock_pub if topic == CLOCK_TOPIC else self.publishers[topic]
 
     def wait_for_subscribers(self, topics: list[str], timeout_s: float) -> bool:
-        """True once every topic in ``topics`` has a matched subscription."""
+        """True once every topic in ``topics`` (may include /clock) has a matched subscription."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if all(self.publishers[t].get_subscription_count() > 0 for t in topics):
+            if all(self._publisher(t).get_subscription_count() > 0 for t in topics):
                 return True
             time.sleep(0.05)
         return False
 
+    # ------------------------------------------------------------------ /clock
+    def bag_time_ns(self) -> int:
+        """The bag time now: the first log time before ``run``, then the replay's schedule."""
+        if self._origin is None:
+            return self.info.start_ns
+        ns0, wall0 = self._origin
+        return ns0 + int((time.monotonic() - wall0) * self.rate * 1e9)
+
+    def publish_clock(self, ns: int | None = None) -> None:
+        """One /clock message at bag time ``ns`` (default: now), never behind the last one."""
+        if self.clock_pub is None:
+            return
+        with self._clock_lock:
+            ns = max(self._clock_ns, self.bag_time_ns() if ns is None else int(ns))
+            msg = self._clock_cls()
+            msg.clock.sec, msg.clock.nanosec = divmod(ns, 10**9)
+            self.clock_pub.publish(msg)
+            self._clock_ns = ns
+            self.clock_count += 1
+
+    def start_clock(self) -> None:
+        """Publish /clock from a thread, ``clock_hz`` times a second, until ``stop_clock``."""
+        if self.clock_pub is None or self._clock_thread is not None:
+            return
+        self._clock_stop.clear()
+
+        def loop():
+            while not self._clock_stop.is_set():
+                try:
+                    self.publish_clock()
+                except Exception:             # the context was shut down under us
+                    return
+                self._clock_stop.wait(self.clock_period)
+        self._clock_thread = threading.Thread(target=loop, name="a2si-clock", daemon=True)
+        self._clock_thread.start()
+
+    def stop_clock(self) -> None:
+        if self._clock_thread is not None:
+            self._clock_stop.set()
+            self._clock_thread.join(timeout=2.0)
+            self._clock_thread = None
+
+    # ------------------------------------------------------------------ replay
     def run(self) -> int:
-        """Replay the whole bag (blocking); returns the number of messages published."""
+        """Replay the whole bag (blocking); returns the number of bag messages published
+        (/clock not counted)."""
+        own_clock = self.clock_pub is not None and self._clock_thread is None
+        if own_clock:
+            self.start_clock()
         sent = 0
         t0_bag = t0_wall = None
-        for topic, ns, raw in _messages(self.info.path, list(self.publishers)):
-            if self.stop_event.is_set():
-                break
-            if t0_bag is None:
-                t0_bag, t0_wall = ns, time.monotonic()
-            delay = t0_wall + (ns - t0_bag) / 1e9 / self.rate - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            self.publishers[topic].publish(bytes(raw))
-            sent += 1
-            if self.on_publish is not None:
-                self.on_publish(topic, ns, time.time())
+        try:
+            for topic, ns, raw in _messages(self.info.path, list(self.publishers)):
+                if self.stop_event.is_set():
+                    break
+                if t0_bag is None:
+                    t0_bag, t0_wall = ns, time.monotonic()
+                    with self._clock_lock:
+                        self._origin = (t0_bag, t0_wall)
+                delay = t0_wall + (ns - t0_bag) / 1e9 / self.rate - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                self.publish_clock(ns)
+                self.publishers[topic].publish(bytes(raw))
+                sent += 1
+                if self.on_publish is not None:
+                    self.on_publish(topic, ns, time.time())
+        finally:
+            if own_clock:
+                self.stop_clock()
         return sent

@@ -195,7 +195,7 @@ def test_stale_cloud_is_refused(make_node):
 
 
 def test_stream_clock_jumping_back_restarts_the_order(make_node):
-    """A bag replayed again (max_image_age 0, as a2si-bag-eval runs the node): the second pass
+    """A bag replayed again (max_image_age 0, as a player without /clock needs): the second pass
     is served, with the jump check reset, instead of being 'out-of-order' for ever."""
     n = make_node(max_image_age=0.0)
     first = 1_700_000_100 * SECOND
