@@ -1,7 +1,7 @@
 """``a2si-train``: train A2SI (any preset / variant M1-M8) on real and synthetic pairs.
 
     a2si-train --run-dir runs/live-m8 --preset live --variant M8 \\
-        --data 7scenes:/work/shared/data/7scenes/redkitchen --frames 0:450 --image-stride 5 \\
+        --data 7scenes:../shared/data/7scenes/redkitchen --frames 0:450 --image-stride 5 \\
         [--data synthetic:DIR ...] [--val-data 7scenes:ROOT --val-frames 450:600] \\
         [--epochs 40 --iters-per-epoch 100 --checkpoint-every 50 --set point.max_points=4000]
 
