@@ -281,3 +281,17 @@ def format_table1(results: dict, model: str = "A2SI") -> str:
 def print_table1(results: dict, model: str = "A2SI") -> None:
     """Print ``format_table1(results, model)``."""
     print(format_table1(results, model))
+
+
+def json_safe(value):
+    """Metrics for strict JSON: NaN / inf (no value) -> null, numpy scalars -> Python,
+    tuples -> lists, recursively through dicts and lists."""
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value

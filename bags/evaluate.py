@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import frustum_mask, global_search, grid_crops, pose_jump
-from a2si_core.metrics import RR_THRESHOLD, evaluate_pair
+from a2si_core.metrics import RR_THRESHOLD, evaluate_pair, json_safe
 from bags.convert import (MAP_FRAME, TOPIC_CAMERA_INFO, TOPIC_IMAGE)
 from bags.replay import (BagFrame, BagInfo, Replayer, inspect_bag, read_frames,
                          read_static_transforms)
@@ -694,19 +694,6 @@ def print_summary(s: dict) -> None:
           f"{s['dropped']}")
 
 
-def _json_safe(value):
-    """NaN / inf (no value) -> null, numpy scalars -> Python: strict JSON for any reader."""
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
-
-
 def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    rate: float = 1.0, checkpoint: str | None = None,
                    out_dir: str | Path | None = None, node_args: list[str] | None = None,
@@ -737,7 +724,7 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                       else "none: random weights (no shipped checkpoint)")
     summary.update(bag=str(bag), checkpoint=str(checkpoint), csv=str(csv_path),
                    trajectory_plot=str(traj), error_plot=str(errors))
-    json_path.write_text(json.dumps(_json_safe(summary), indent=2) + "\n")
+    json_path.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
     print_summary(summary)
     print(f"  per-frame CSV {csv_path}\n  plots {traj} {errors}\n  summary {json_path}")
     return summary

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from bags import convert, evaluate
-from bags.replay import CLOCK_TOPIC, Replayer, _messages
+from bags.replay import CLOCK_HZ, CLOCK_TOPIC, Replayer, _messages
 from bags.convert import TYPESTORE
 from _bags import write_tiny_7scenes
 from _ros import next_domain
@@ -83,7 +83,12 @@ def test_clock_follows_the_replayed_stamps(ros_env, tiny_bag):
     info = rep.info
     assert held > 10 and set(clock[:held]) == {info.start_ns}
     assert clock == sorted(clock)                        # never goes back
-    assert set(stamps) <= set(clock)                     # each message's stamp, just before it
+    # Each message's stamp is on /clock just before it, unless the 100 Hz ticker got there
+    # first (the clock never goes back, so a late stamp is not re-sent): either way the clock
+    # reaches every stamp within a few ticks of bag time.
+    tick_ns = rate * 1e9 / CLOCK_HZ
+    for s in stamps:
+        assert min(c - s for c in clock if c >= s) <= 5 * tick_ns, s
     for a, b in zip(stamps, stamps[1:]):                 # and ticks in between: in step
         between = [c for c in clock if a < c < b]
         assert len(between) >= 3, (a, b, between)

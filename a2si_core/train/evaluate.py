@@ -44,7 +44,7 @@ from a2si_core.config import PRESETS, ModelConfig, apply_inference_overrides, ma
 from a2si_core.data.sources import open_pairs, parse_frames, raw_source
 from a2si_core.geometry import project, transform_points
 from a2si_core.metrics import (IR_THRESHOLD, RR_THRESHOLD, aggregate, correspondence_errors,
-                               evaluate_pair, format_table1)
+                               evaluate_pair, format_table1, json_safe)
 from a2si_core.model.matching import coarse_matching
 from a2si_core.registrar import DEFAULT_CHECKPOINT, Registrar
 from a2si_core.train.targets import network_depth, patch_overlap_matrix
@@ -74,18 +74,6 @@ class _Capture:
     def close(self) -> None:
         for h in self._handles:
             h.remove()
-
-
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, (np.floating, np.integer)):
-        return _json_safe(value.item())
-    return value
 
 
 def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device="cpu",
@@ -422,7 +410,7 @@ def main(argv=None) -> int:
                "overrides": args.overrides, "config": reg.cfg.to_dict()}
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(_json_safe(payload), indent=1))
+    out.write_text(json.dumps(json_safe(payload), indent=1))
     print(f"wrote {out}" + (f" and pictures in {args.out_dir}" if args.out_dir else ""))
     return 0
 
