@@ -1060,6 +1060,11 @@ def main(args=None) -> int:
             executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except Exception:
+            # A shutdown request racing the executor's wait surfaces as an RCLError ("the
+            # given context is not valid") instead of ExternalShutdownException: still a stop.
+            if rclpy.ok():
+                raise
         finally:
             executor.shutdown()
         return 0
