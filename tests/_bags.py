@@ -6,8 +6,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from a2si_core.geometry import make_transform
+from _ros import next_domain
 
 TINY_K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
 TINY_SIZE = (120, 160)        # H, W
@@ -60,3 +62,28 @@ def write_tiny_7scenes(root: Path, num_frames: int = 50, scene: str = "tinyroom"
         cv2.imwrite(f"{stem}.depth.png", depth)
         np.savetxt(f"{stem}.pose.txt", T)
     return root / scene
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def ros_env(monkeypatch, tmp_path):
+    """Loopback-only discovery, a fresh domain id per test (tests/_ros.py), logs in tmp."""
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(next_domain()))
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "roslog"))
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory) -> Path:
+    """5 images (every 10th of 50 frames, 1/3 s of bag time apart), each with its 25-frame
+    fragment (~9k points)."""
+    from bags import convert
+
+    root = tmp_path_factory.mktemp("tiny")
+    write_tiny_7scenes(root, num_frames=50)
+    out = tmp_path_factory.mktemp("bag") / "tiny"
+    convert.convert("7scenes", root, out, clouds="fragments", stride=10, progress=False)
+    return out

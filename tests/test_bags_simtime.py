@@ -6,34 +6,13 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
-from bags import convert, evaluate
+from bags import evaluate
 from bags.replay import CLOCK_HZ, CLOCK_TOPIC, Replayer, _messages
 from bags.convert import TYPESTORE
-from _bags import write_tiny_7scenes
-from _ros import next_domain
+from _bags import ros_env, tiny_bag  # noqa: F401 (fixtures)
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def ros_env(monkeypatch, tmp_path):
-    """Loopback-only discovery, a fresh domain id per test (tests/_ros.py), logs in tmp."""
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(next_domain()))
-    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "roslog"))
-    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
-
-
-@pytest.fixture(scope="module")
-def tiny_bag(tmp_path_factory) -> Path:
-    """5 images (every 10th of 50 frames, 1/3 s of bag time apart), with their fragments."""
-    root = tmp_path_factory.mktemp("tiny")
-    write_tiny_7scenes(root, num_frames=50)
-    out = tmp_path_factory.mktemp("bag") / "tiny"
-    convert.convert("7scenes", root, out, clouds="fragments", stride=10, progress=False)
-    return out
 
 
 def _image_stamps(bag: Path) -> list[int]:
