@@ -21,6 +21,10 @@ Everything that reads a message validates it first and raises ``ConversionError`
   pinhole image; any other distortion model with a non-zero D is rejected. ROI and binning
   are folded into K.
 - Poses: 4x4 ``T`` <-> geometry_msgs Pose / PoseStamped / PoseWithCovarianceStamped.
+
+Longer than 400 lines on purpose: one concept (message <-> numpy, validated), each message
+type a short section with its reader and writer side by side; split, every section would
+still share the same buffer and error helpers.
 """
 from __future__ import annotations
 

@@ -69,11 +69,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def ros_env(monkeypatch, tmp_path):
-    """Loopback-only discovery, a fresh domain id per test (tests/_ros.py), logs in tmp."""
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(next_domain()))
-    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "roslog"))
-    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(REPO / "config" / "fastdds.xml"))
+    """Loopback-only discovery, a fresh domain id per test (tests/_ros.py), logs in tmp, the
+    project's DDS profile: a2si_ros.environment, the one helper."""
+    from a2si_ros.environment import ros_environment
+    for key, value in ros_environment({}, domain_id=next_domain(),
+                                      log_dir=tmp_path / "roslog").items():
+        monkeypatch.setenv(key, value)
 
 
 @pytest.fixture(scope="module")

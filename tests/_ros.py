@@ -43,8 +43,10 @@ MODEL_PARAMS = ({"checkpoint": str(SHIPPED_MODEL)} if SHIPPED_MODEL.is_file()
 
 
 def ros_env(domain: int, log_dir: Path) -> dict[str, str]:
-    return {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-            "ROS_LOG_DIR": str(log_dir), "FASTRTPS_DEFAULT_PROFILES_FILE": str(FASTDDS_PROFILE),
+    """The project's ROS settings (a2si_ros.environment, the one helper) for one test, plus
+    plain, unbuffered output for reading node logs."""
+    from a2si_ros.environment import ros_environment
+    return {**ros_environment({}, domain_id=domain, log_dir=log_dir),
             "RCUTILS_COLORIZED_OUTPUT": "0", "PYTHONUNBUFFERED": "1"}
 
 

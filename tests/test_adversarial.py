@@ -41,7 +41,7 @@ from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField  # noqa: E402
 
 import a2si_core.registrar as registrar_mod  # noqa: E402
-import a2si_ros.register_node as node_mod  # noqa: E402
+import a2si_ros.inputs as node_mod  # noqa: E402  (the input callbacks' module)
 from a2si_core import metrics  # noqa: E402
 from a2si_core.checkpoint import load_checkpoint, load_model, save_checkpoint  # noqa: E402
 from a2si_core.config import make_config  # noqa: E402
@@ -200,12 +200,12 @@ def test_stream_clock_jumping_back_restarts_the_order(make_node):
     n = make_node(max_image_age=0.0)
     first = 1_700_000_100 * SECOND
     assert n.good_set(first) is not None
-    n.node.accepted = (first, np.eye(4), WORLD)
+    n.node.localizer.accepted = (first, np.eye(4), WORLD)
     again = first - 100 * SECOND
     frame = n.good_set(again)
     assert frame is not None and frame.stamp_ns == again, n.reasons()[-3:]
     assert any("jumped back 100.00 s" in r for r in n.reasons())
-    assert n.node.accepted is None and n.node.counts["stream_restarts"] == 1
+    assert n.node.localizer.accepted is None and n.node.counts["stream_restarts"] == 1
     # a small reordering is still out-of-order, not a restart
     n.node._on_info(_info(ns_to_stamp(again - SECOND // 2)))
     assert "out-of-order" in n.reasons()[-1]
@@ -241,7 +241,7 @@ def test_oversized_map_is_refused_by_its_header_before_decoding(make_node, monke
     assert new_sub is not old_sub and qos.durability == DurabilityPolicy.VOLATILE
     monkeypatch.undo()
     n.raw("map", numpy_to_cloud(CLOUD, WORLD, ns_to_stamp(n.now())))
-    assert n.node.map_points is not None and len(n.node.map_points) == len(CLOUD)
+    assert n.node.localizer.map_points is not None and len(n.node.localizer.map_points) == len(CLOUD)
 
 
 def test_oversized_cloud_and_image_are_refused_by_their_header(make_node, monkeypatch):
@@ -261,19 +261,19 @@ def test_prior_far_from_any_place_is_refused(make_node):
     prior = make_pose_stamped(make_transform(np.eye(3), [1e300, 0.0, 0.0]), WORLD,
                               ns_to_stamp(n.now()))
     n.node._on_prior(prior)
-    assert n.node.prior is None and any("prior position 1e+300 m" in r for r in n.reasons())
+    assert n.node.localizer.prior is None and any("prior position 1e+300 m" in r for r in n.reasons())
     n.node._on_prior(make_pose_stamped(np.eye(4), WORLD, ns_to_stamp(n.now())))
-    assert n.node.prior is not None
+    assert n.node.localizer.prior is not None
 
 
 def test_map_far_outlier_is_dropped_and_a_far_map_refused(make_node):
     n = make_node(mode="map")
     stray = np.concatenate([CLOUD, np.float32([[1e6, 0.0, 0.0]])])
     n.raw("map", numpy_to_cloud(stray, WORLD, ns_to_stamp(n.now())))
-    assert len(n.node.map_points) == len(CLOUD) and np.abs(n.node.map_points).max() < 10
+    assert len(n.node.localizer.map_points) == len(CLOUD) and np.abs(n.node.localizer.map_points).max() < 10
     n.raw("map", numpy_to_cloud(CLOUD + np.float32([2e5, 0, 0]), WORLD, ns_to_stamp(n.now())))
     assert any("map coordinates reach" in r and "local frame" in r for r in n.reasons())
-    assert len(n.node.map_points) == len(CLOUD)                 # the good map is kept
+    assert len(n.node.localizer.map_points) == len(CLOUD)                 # the good map is kept
 
 
 def test_map_too_spread_for_a_dense_grid_is_searched_over_its_occupied_cells(make_node):
@@ -283,7 +283,7 @@ def test_map_too_spread_for_a_dense_grid_is_searched_over_its_occupied_cells(mak
     n = make_node(mode="map", global_max_crops=2)
     spread = np.concatenate([CLOUD, CLOUD + np.float32([9e4, 9e4, 9e4])])
     n.raw("map", numpy_to_cloud(spread, WORLD, ns_to_stamp(n.now())))
-    assert len(n.node.map_points) == len(spread)
+    assert len(n.node.localizer.map_points) == len(spread)
     mark = len(n.statuses)
     n.node.slot.put(_frame(n, None))
     n.node._infer()

@@ -58,7 +58,9 @@ def test_clock_follows_the_replayed_stamps(ros_env, tiny_bag):
         ex.shutdown(timeout_sec=1.0)
     finally:
         rclpy.try_shutdown(context=ctx)
-    assert sent == 5 * 4                                 # bag messages; /clock not counted
+    # bag messages (/clock not counted): 5 x 4 streams and the one /tf_static, replayed
+    # now that ./run setup builds tf2_msgs
+    assert rep.skipped == [] and sent == 5 * 4 + 1
     info = rep.info
     assert held > 10 and set(clock[:held]) == {info.start_ns}
     assert clock == sorted(clock)                        # never goes back

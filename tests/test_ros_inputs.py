@@ -155,8 +155,8 @@ def test_map_colour_follows_the_crop_and_the_global_search(make_node):
     far = np.array([[500.0, 0.0, 3.0]], np.float32)     # a far outlier, dropped with its colour
     pts = np.concatenate([CLOUD, far])
     n.raw("map", numpy_to_cloud(pts, WORLD, ns_to_stamp(n.now()), colors=colour_of(pts)))
-    assert len(n.node.map_points) == len(CLOUD)
-    assert np.array_equal(n.node.map_colors, colour_of(n.node.map_points))
+    assert len(n.node.localizer.map_points) == len(CLOUD)
+    assert np.array_equal(n.node.localizer.map_colors, colour_of(n.node.localizer.map_points))
     n.node._process(n.frame(n.now()))              # no prior: global search over crops
     assert len(n.calls) == 4
     for points, colors in n.calls:

@@ -108,14 +108,14 @@ def test_body_convention_rotates_axes(node_and_client):
 def test_rejections_only_diagnose(node_and_client):
     node, got, spin_until = node_and_client
     T0 = make_transform(np.eye(3), [0, 0, 2.0])
-    node.accepted = (1_000_000_000, T0, "world")
+    node.localizer.accepted = (1_000_000_000, T0, "world")
     far = make_transform(np.eye(3), [5.0, 0, 2.0])
-    reason = node._rejection(_frame(1_500_000_000), _result(far), "world")
+    reason = node.localizer.rejection(1_500_000_000, _result(far), "world")
     assert "implausible jump" in reason
     # once the reference is older than jump_timeout the same pose is accepted
-    assert node._rejection(_frame(9_000_000_000), _result(far), "world") == ""
+    assert node.localizer.rejection(9_000_000_000, _result(far), "world") == ""
     few = _result(T0, n=22)   # 17 inliers < min_inliers 20
-    assert "inliers < min_inliers" in node._rejection(_frame(1_100_000_000), few, "world")
+    assert "inliers < min_inliers" in node.localizer.rejection(1_100_000_000, few, "world")
     node._outcome(_frame(2), 1, f"rejected: {reason}", few, 0.1)
     assert spin_until(lambda: any("implausible" in d.status[0].message for d in got["diag"]))
     assert not got["pose"]

@@ -1,0 +1,259 @@
+"""a2si_core.localizer: what register_node does with one camera image, without ROS.
+
+``Localizer.localize`` takes one undistorted image (with its intrinsics, stamp and, in
+fragment mode, its local cloud) and returns an ``Outcome``: registered and accepted, not
+registered, or rejected by the acceptance gate, with the reason. In map mode it holds the
+map (its points, colours, cell index and global-search crops), the pending external prior,
+the tracker (TRACKING / LOST / SEARCHING, the motion model) and the last accepted pose the
+jump check compares with. The node (a2si_ros.register_node) only converts messages into
+these calls and publishes what comes back; an offline evaluator can drive the same object.
+
+Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_relocalize``
+and ``restart`` while the inference thread calls ``localize``; the state they share is under
+``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from a2si_core import frames, localization
+from a2si_core.node_params import tracking_config
+from a2si_core.tracking import Tracker, TrackingState
+
+REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
+
+
+@dataclass
+class Outcome:
+    """The answer for one image. ``status`` is REGISTERED (``res`` accepted, in
+    ``cloud_frame``), NOT_REGISTERED (``res`` may be None: nothing was registered) or
+    REJECTED (registered, but refused by the gate); ``message`` says why, as the node's
+    diagnostic does; ``seconds`` is the registration time."""
+    status: str
+    message: str
+    res: object = None
+    cloud_frame: str = ""
+    seconds: float = 0.0
+
+
+class Localizer:
+    """The node's per-image policy over a ``Registrar`` and the parameter dict ``p`` (the
+    names of a2si_core.node_params)."""
+
+    def __init__(self, registrar, params: dict, map_mode: bool,
+                 log: Callable[[str], None] | None = None):
+        self.registrar = registrar
+        self.p = dict(params)
+        self.map_mode = map_mode
+        self.log = log or (lambda _msg: None)
+        self.lock = threading.Lock()
+        self.map_points: np.ndarray | None = None
+        self.map_colors: np.ndarray | None = None   # (N,3) uint8 rows of map_points
+        self.map_frame = ""
+        self.map_crops: list[np.ndarray] | None = None
+        # per-map cell index for the frustum crop, built when the map arrives (content-keyed)
+        self.map_index: localization.MapIndex | None = None
+        # an external prior (topic) not yet applied: it seeds the tracker at the next image
+        self.prior: np.ndarray | None = None   # T_cam_from_map
+        # an /initialpose base pose's uncertainty, pending with ``prior`` (under the lock), then,
+        # once it seeded the tracker, ``seed_uncertainty`` (inference thread only): it widens the
+        # crops around that seed until a pose is accepted (None: crop_margin alone)
+        self.prior_uncertainty: frames.PlanarUncertainty | None = None
+        self.seed_uncertainty: frames.PlanarUncertainty | None = None
+        self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
+        self.tracker = Tracker(tracking_config(self.p))
+        self.registrar.tracking = self.tracker.cfg
+        self.relocalize_requested = False
+
+    # ------------------------------------------------------------------ inputs
+    def set_params(self, new: dict) -> None:
+        """New parameter values (already validated); the search crops follow their settings."""
+        if any(new[k] != self.p[k] for k in ("global_crop_size", "global_stride",
+                                              "global_max_crops", "min_cloud_points")):
+            self.map_crops = None
+        self.p = dict(new)
+        self.tracker.cfg = self.registrar.tracking = tracking_config(new)
+
+    def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
+        """Take a map (already filtered); returns how it was indexed. The same content again
+        (a latched map re-sent, a renewed subscription) keeps its index and search crops; a new
+        one is indexed once, here, not per image. ValueError when it cannot be indexed."""
+        t0 = time.monotonic()
+        key = localization.map_content_hash(points)
+        index = self.map_index
+        same = index is not None and index.key == key
+        if not same:
+            index = localization.MapIndex(points, key=key)
+        with self.lock:
+            self.map_points, self.map_frame, self.map_colors = points, frame, colors
+            self.map_index = index
+            if not same:
+                self.map_crops = None
+            self.accepted = None
+        return ("same content as the current map, index kept" if same else
+                f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s")
+
+    def set_prior(self, T_cam_from_map: np.ndarray,
+                  uncertainty: frames.PlanarUncertainty | None = None) -> None:
+        """An external prior: it seeds the tracker at the next image."""
+        with self.lock:
+            self.prior = T_cam_from_map
+            self.prior_uncertainty = uncertainty
+            self.accepted = None  # an external prior is a re-initialisation, not a jump
+
+    def request_relocalize(self) -> None:
+        """Forget the pose; search the map globally from the next image."""
+        with self.lock:
+            self.relocalize_requested = True
+            self.prior = None       # the request overrides a prior not yet applied
+            self.prior_uncertainty = None
+
+    def restart(self) -> None:
+        """The input streams' clock jumped back: poses before it say nothing about the next,
+        nor does the motion model built from them (an external prior still pending seeds the
+        tracker instead)."""
+        with self.lock:
+            self.accepted = None
+            self.relocalize_requested = self.map_mode
+
+    def has_prior(self) -> bool:
+        """A prior is pending or the tracker follows a pose (reported in the diagnostics)."""
+        return self.prior is not None or self.tracker.state is TrackingState.TRACKING
+
+    # ------------------------------------------------------------------ per image
+    def on_failure(self) -> None:
+        """This image got no accepted pose; in map mode ``max_rejections`` in a row -> LOST.
+        Called by ``localize`` itself, and by its caller when ``localize`` raised."""
+        if self.map_mode:
+            self.tracker.on_rejected()
+
+    def localize(self, image: np.ndarray, K: np.ndarray, stamp_ns: int,
+                 cloud: np.ndarray | None = None, cloud_frame: str = "",
+                 cloud_colors: np.ndarray | None = None) -> Outcome:
+        """Register ``image`` (undistorted, the model's input) and judge the result. Fragment
+        mode registers against ``cloud``; map mode against the map around the prior, or by a
+        global search. Input the Registrar refuses raises its InputError."""
+        t0 = time.monotonic()
+        if self.map_mode:
+            res, cloud_frame, note = self._register_map(image, K, stamp_ns)
+            if res is None:
+                self.on_failure()
+                return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
+        else:
+            res = self.registrar.register(image, K, cloud, cloud_colors)
+            note = ""
+        seconds = time.monotonic() - t0
+        if not res.registered:
+            self.on_failure()
+            return Outcome(NOT_REGISTERED, f"not registered: {res.reason}{note}", res,
+                           cloud_frame, seconds)
+        reject = self.rejection(stamp_ns, res, cloud_frame)
+        if reject:
+            self.on_failure()
+            return Outcome(REJECTED, f"rejected: {reject}{note}", res, cloud_frame, seconds)
+        with self.lock:
+            self.accepted = (stamp_ns, res.T_cam_from_cloud, cloud_frame)
+        if self.map_mode:
+            self.tracker.on_accepted(stamp_ns * 1e-9, res.T_cam_from_cloud)
+            self.seed_uncertainty = None    # the accepted pose, not the seed, is the prior now
+        return Outcome(REGISTERED, f"registered with {res.num_inliers} inliers{note}", res,
+                       cloud_frame, seconds)
+
+    def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
+        """The acceptance gate: '' when ``res`` is acceptable, else why not (too few inliers,
+        too low a ratio, an implausible jump from the last accepted pose in the same frame
+        within ``jump_timeout``)."""
+        p = self.p
+        if res.num_inliers < p["min_inliers"]:
+            return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
+        if res.inlier_ratio < p["min_inlier_ratio"]:
+            return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
+        with self.lock:
+            ref = self.accepted
+        if ref is None or ref[2] != cloud_frame:
+            return ""
+        if (stamp_ns - ref[0]) * 1e-9 > p["jump_timeout"]:
+            return ""
+        dt, dr = localization.pose_jump(ref[1], res.T_cam_from_cloud)
+        if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
+            return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
+        if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
+            return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
+        return ""
+
+    def _register_map(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
+        """Register against the crop at the tracker's prediction, or search the map globally
+        (no trusted pose: the first image, LOST after ``max_rejections``, a relocalization
+        request). Returns (result or None, map frame, note)."""
+        with self.lock:
+            pts, map_frame, index = self.map_points, self.map_frame, self.map_index
+            colors = self.map_colors
+            if pts is None:
+                return None, "", f"no map received on '{self.p['map_topic']}' yet"
+            external, self.prior = self.prior, None
+            uncertainty, self.prior_uncertainty = self.prior_uncertainty, None
+            relocalize, self.relocalize_requested = self.relocalize_requested, False
+        p, tracker, stamp_s = self.p, self.tracker, stamp_ns * 1e-9
+        if relocalize:
+            tracker.relocalize()
+        if external is not None:
+            tracker.seed(stamp_s, external)
+            self.seed_uncertainty = uncertainty
+        prior = tracker.prior(stamp_s)
+        if prior is None:
+            self.seed_uncertainty = None    # LOST or searching: the seed no longer applies
+        if prior is not None:
+            source = "topic" if external is not None else "motion model"
+            margin = p["crop_margin"]
+            if self.seed_uncertainty is not None:
+                margin = frames.prior_crop_margin(
+                    self.seed_uncertainty,
+                    frames.base_from_camera(p["base_from_camera_xyz_rpy"], p["camera_height"]),
+                    float(K[0, 0]), image.shape[1],
+                    0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
+            idx = index.crop(prior, K, image.shape[:2], p["crop_depth_min"],
+                             p["crop_depth_max"], margin)
+            n = len(idx)
+            if n >= p["min_cloud_points"]:
+                seed = prior if p["pnp_seeded_iterations"] > 0 else None
+                res = self.registrar.register(image, K, pts[idx],
+                                              None if colors is None else colors[idx],
+                                              prior=seed)
+                widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
+                return res, map_frame, (f" (prior from {source}, crop of {n} points{widened}; PnP "
+                                        f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
+            if not p["global_search"]:
+                return None, "", (f"prior frustum crop has {n} points < min_cloud_points "
+                                  f"{p['min_cloud_points']}")
+            # the prediction sees (almost) none of the map: search now, not after N frames
+            tracker.relocalize()
+        elif not p["global_search"]:
+            return None, "", "no prior pose and global_search is off"
+        if tracker.state is TrackingState.LOST:
+            tracker.begin_search()
+        with self.lock:
+            self.accepted = None   # a relocalization is a re-initialisation, not a jump
+        if self.map_crops is None:
+            try:
+                self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
+                                                         p["global_stride"],
+                                                         p["min_cloud_points"],
+                                                         p["global_max_crops"])
+            except ValueError as exc:   # a map too large for the grid the parameters ask
+                return None, "", f"global search impossible: {exc}"
+        # global_search hands the callback points[crop]; given the identity index array as
+        # the points, it hands over the crop's indices, which select the colours as well.
+        out = localization.global_search(
+            lambda idx: self.registrar.register(image, K, pts[idx],
+                                                None if colors is None else colors[idx]),
+            self.map_crops, np.arange(len(pts)), time.monotonic)
+        self.log(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
+        if out.result is None:
+            return None, "", f"global search: none of {out.num_tried} map crops registered"
+        return out.result, map_frame, (f" (global search, best of {out.num_tried} crops, "
+                                       f"{out.seconds:.1f} s)")

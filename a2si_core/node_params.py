@@ -1,0 +1,161 @@
+"""a2si_core.node_params: register_node's parameter table and its checks, without ROS.
+
+One table serves the node (a2si_ros.register_node declares every entry with a
+ParameterDescriptor built from it) and the offline evaluator (bags/evaluate.py reads the
+defaults and ranges to accept ``-p name:=value`` the way the node would), so offline
+evaluation needs no rclpy. Every entry is documented again, with its default, in
+config/register_node.yaml (a test holds the two equal).
+"""
+from __future__ import annotations
+
+import re
+
+from a2si_core import frames
+from a2si_core.frames import OPTICAL_RPY
+from a2si_core.tracking import TrackingConfig
+
+# name -> (default, description, range (lo, hi) or choices tuple or None, read_only)
+PARAMETERS: dict[str, tuple] = {
+    "mode": ("fragment", "fragment (image+camera_info+local cloud) or map (latched map + prior)",
+             ("fragment", "map"), True),
+    "checkpoint": ("", "model checkpoint path; empty = the shipped default "
+                   "(a2si_core/weights), random weights with a warning if none is shipped",
+                   None, True),
+    "preset": ("", "empty = use the checkpoint; live/paper = build that preset with RANDOM "
+               "weights (tests and benchmarks only)", ("", "live", "paper"), True),
+    "variant": ("M8", "paper variant used with preset", ("M1", "M2", "M3", "M4", "M5", "M6",
+                                                          "M7", "M8"), True),
+    "device": ("cpu", "torch device: cpu, cuda or cuda:N", None, True),
+    "image_topic": ("image", "sensor_msgs/Image input", None, True),
+    "image_transport": ("raw", "raw: sensor_msgs/Image on image_topic; compressed: "
+                        "sensor_msgs/CompressedImage (jpeg/png) on <image_topic>/compressed",
+                        ("raw", "compressed"), True),
+    "image_rect": (False, "the image is already rectified (image_proc's image_rect): "
+                   "intrinsics from CameraInfo P, no undistortion", None, True),
+    "camera_info_topic": ("camera_info", "sensor_msgs/CameraInfo input", None, True),
+    "cloud_topic": ("cloud", "fragment mode: local sensor_msgs/PointCloud2", None, True),
+    "map_topic": ("map_cloud", "map mode: latched (transient-local) map PointCloud2", None, True),
+    "prior_pose_topic": ("prior_pose", "map mode: geometry_msgs/PoseStamped prior camera pose",
+                         None, True),
+    "initialpose_topic": ("initialpose", "map mode: PoseWithCovarianceStamped prior (RViz)",
+                          None, True),
+    "pose_topic": ("pose", "geometry_msgs/PoseStamped output", None, True),
+    "pose_cov_topic": ("pose_with_covariance", "PoseWithCovarianceStamped output", None, True),
+    "match_image_topic": ("match_image", "match visualisation output", None, True),
+    "frame_id": ("", "frame of the published poses; empty = the cloud's/map's header frame; "
+                 "non-empty = clouds/maps/priors in another (non-empty) frame are rejected",
+                 None, True),
+    "camera_frame_id": ("", "expected image/camera_info frame; empty = accept any", None, True),
+    "pose_convention": ("optical", "pose of the optical frame (z forward, x right, y down) "
+                        "or of the REP-103 body frame (x forward, y left, z up) at the same "
+                        "origin; priors are read in the same convention", ("optical", "body"),
+                        False),
+    "initialpose_frame": ("base_link", "initialpose is the pose of: base_link (RViz's 2D Pose "
+                          "Estimate; the camera prior goes through base_from_camera_xyz_rpy "
+                          "and camera_height) or camera (read like prior_pose)",
+                          ("base_link", "camera"), False),
+    "camera_height": (1.0, "m the camera is lifted above base_link, on top of the extrinsic's "
+                      "z (for users without a measured extrinsic)", (-100.0, 100.0), False),
+    "base_from_camera_xyz_rpy": ([0.0, 0.0, 0.0, *OPTICAL_RPY], "camera optical frame in "
+                                 "base_link: x, y, z (m), roll, pitch, yaw (rad, URDF order); "
+                                 "default: looking along base +x", None, False),
+    "sync_slop": (0.05, "max stamp spread (s) within one synchronised set", (0.0, 10.0), False),
+    "sync_queue_size": (10, "messages kept per input stream while waiting for a match",
+                        (1, 100), True),
+    "sync_camera_info": (True, "true: CameraInfo is part of the synchronised set; false: the "
+                         "latest CameraInfo is used with every image", None, True),
+    "max_image_age": (1.0, "images, clouds and synchronised CameraInfo older than this many "
+                      "seconds against the node clock are rejected; 0 disables", (0.0, 3600.0),
+                      False),
+    "max_future_stamp": (0.1, "messages stamped more than this many seconds ahead of the node "
+                         "clock are rejected (a clock fault; as the order reference they would "
+                         "hold back every later message); 0 disables", (0.0, 3600.0), False),
+    "max_image_pixels": (4096 * 4096, "larger images are rejected", (1, 1 << 28), False),
+    "max_cloud_points": (2_000_000, "larger clouds (height*width) are rejected", (1, 1 << 28),
+                         False),
+    "min_cloud_points": (50, "clouds/crops with fewer finite points are rejected",
+                         (1, 1 << 28), False),
+    "min_inliers": (15, "fewer PnP inliers: rejected (diagnostic only)", (0, 1_000_000), False),
+    "min_inlier_ratio": (0.0, "lower inlier ratio: rejected", (0.0, 1.0), False),
+    "max_translation_jump": (1.0, "metres the camera may move between accepted poses within "
+                             "jump_timeout; 0 disables", (0.0, 1000.0), False),
+    "max_rotation_jump": (45.0, "degrees the camera may turn between accepted poses within "
+                          "jump_timeout; 0 disables", (0.0, 180.0), False),
+    "jump_timeout": (2.0, "an accepted pose older than this (s, by image stamp) no longer "
+                     "constrains jumps", (0.0, 3600.0), False),
+    "crop_depth_min": (0.1, "map mode: nearest kept depth (m) of the prior frustum",
+                       (0.0, 1000.0), False),
+    "crop_depth_max": (6.0, "map mode: farthest kept depth (m)", (0.01, 1000.0), False),
+    "crop_margin": (0.25, "map mode: frustum margin as a fraction of the image size per side",
+                    (0.0, 5.0), False),
+    "global_search": (True, "map mode without prior (or an empty prior crop): search map crops",
+                      None, False),
+    "global_crop_size": (4.0, "global search cube side (m)", (0.1, 1000.0), False),
+    "global_stride": (2.0, "global search crop-centre pitch (m)", (0.05, 1000.0), False),
+    "global_max_crops": (50, "global search: at most this many crops (most populated)",
+                         (1, 100_000), False),
+    "max_rejections": (5, "map mode: consecutive frames without an accepted pose while "
+                       "TRACKING before the node is LOST and searches the map globally",
+                       (1, 1_000_000), False),
+    "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
+                              "predicted pose (it then seeds PnP); 0 = always full RANSAC",
+                              (0, 1_000_000), False),
+    "pnp_reprojection_error": (0.0, "PnP RANSAC threshold in network-input pixels; 0 = the "
+                               "model config's", (0.0, 100.0), True),
+    "pnp_iterations": (0, "PnP RANSAC iterations; 0 = the model config's", (0, 1_000_000), True),
+    "pnp_confidence": (0.0, "PnP RANSAC confidence; 0 = the model config's", (0.0, 1.0), True),
+    "pnp_guided": ("model", "guided re-matching after PnP (more accurate on scenes unlike the "
+                   "training data, costs CPU time): on, off, or model = the model config's",
+                   ("model", "on", "off"), True),
+    "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
+                        "(colour models use it, others ignore it)", None, True),
+    "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
+                                   (0.01, 100.0), False),
+    "publish_match_image": (False, "publish the match visualisation", None, False),
+    "diagnostics_period": (1.0, "seconds between periodic /diagnostics", (0.05, 60.0), True),
+    "log_throttle": (5.0, "seconds between terminal WARN lines of one rejection reason or "
+                     "bad-input kind (the rest are counted in the next line); 0 = every one",
+                     (0.0, 3600.0), False),
+    "status_log_period": (5.0, "seconds between one-line INFO status reports (rates, "
+                          "counts, drops); 0 = none", (0.0, 3600.0), True),
+}
+
+_DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
+
+
+def defaults() -> dict:
+    """{name: default} of every parameter."""
+    return {name: entry[0] for name, entry in PARAMETERS.items()}
+
+
+def check_value(name: str, value) -> str:
+    """'' when ``value`` is acceptable for ``name`` beyond what a ROS descriptor enforces
+    (types, numeric ranges): string choices, the device pattern, the extrinsic's form."""
+    default, _, spec, _ = PARAMETERS[name]
+    if isinstance(default, str) and isinstance(spec, tuple) and value not in spec:
+        return f"{name}={value!r} is not one of {list(spec)}"
+    if name == "device" and not _DEVICE.match(value):
+        return f"device={value!r} is not cpu, cuda or cuda:N"
+    if name == "base_from_camera_xyz_rpy":
+        try:
+            frames.xyz_rpy_to_matrix(value)
+        except ValueError as exc:
+            return f"{name}: {exc}"
+    return ""
+
+
+def cross_check(values: dict) -> tuple[str, str]:
+    """(parameter, problem) of the first rule between parameters that ``values`` breaks, or
+    ("", "")."""
+    if values["crop_depth_min"] >= values["crop_depth_max"]:
+        return "crop_depth_min", (f"crop_depth_min {values['crop_depth_min']} must be < "
+                                  f"crop_depth_max {values['crop_depth_max']}")
+    return "", ""
+
+
+def tracking_config(values: dict) -> TrackingConfig:
+    """The map-mode tracker's configuration from the parameters."""
+    # seeded_iterations 0 (no seeding) is honoured by not passing the prior; the config
+    # itself needs >= 1
+    return TrackingConfig(max_rejections=values["max_rejections"],
+                          seeded_iterations=max(values["pnp_seeded_iterations"], 1))
