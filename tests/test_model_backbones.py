@@ -9,9 +9,11 @@ import torch
 from a2si_core.config import make_config
 from a2si_core.model.image_backbone import ImageBackbone
 from a2si_core.model.phase import PhaseMapExtractor, phase_map, phase_spectrum_inverse
-from a2si_core.model.point_backbone import (KPFCNN, KPConv, PointPyramid, build_point_pyramid,
-                                            grid_subsample, kernel_disposition, kp_influence,
-                                            radius_neighbors, superpoint_patches)
+from a2si_core.model.kpconv import KPConv, kernel_disposition, kp_influence
+from a2si_core.model.point_backbone import KPFCNN
+from a2si_core.model.point_pyramid import (PointPyramid, build_point_pyramid, grid_subsample,
+                                           radius_neighbors)
+from a2si_core.model.superpoints import superpoint_patches
 from a2si_core.model.positional import (FourierPositionalEncoding, center_points,
                                         normalize_pixel_coords)
 
@@ -351,7 +353,7 @@ def test_outputs_follow_input_device(device):
 
 def test_superpoint_tree_and_dense_paths_agree():
     """CPU uses a KD-tree, accelerators the dense distance matrix: same owners and distances."""
-    from a2si_core.model.point_backbone import _nearest_superpoint
+    from a2si_core.model.superpoints import _nearest_superpoint
     torch.manual_seed(5)
     points_f, points_c = torch.rand(2000, 3), torch.rand(70, 3)
     d_tree, i_tree = _nearest_superpoint(points_f, points_c, use_tree=True)
@@ -365,7 +367,7 @@ def test_superpoint_tree_and_dense_paths_agree():
 
 
 def test_gather_rows_matches_advanced_indexing_with_gradients():
-    from a2si_core.model.point_backbone import gather_rows
+    from a2si_core.model.kpconv import gather_rows
     torch.manual_seed(6)
     base = torch.randn(8, 50)
     index = torch.randint(0, 50, (30, 7))
