@@ -228,10 +228,12 @@ def frame_selector(frames):
     return lambda i: i in keep
 
 
-def parse_frame_range(text: str) -> slice:
-    """'START:END' (either side may be empty, END exclusive) -> slice, for command lines."""
+def parse_frame_range(text: str, open_ends: bool = True) -> slice:
+    """'START:END' (END exclusive) -> slice, for command lines; with ``open_ends`` either side
+    may be empty ('450:' = from 450 on). The one parser of frame ranges: ``sources.parse_frames``
+    reads its comma-separated lists with it."""
     m = re.fullmatch(r"\s*(\d*)\s*:\s*(\d*)\s*", text)
-    if m is None:
+    if m is None or not (open_ends or (m.group(1) and m.group(2))):
         raise ValueError(f"frame range '{text}' is not START:END (e.g. 0:450)")
     start = int(m.group(1)) if m.group(1) else None
     stop = int(m.group(2)) if m.group(2) else None

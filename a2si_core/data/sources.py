@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from a2si_core.data.prepare import PairDataset, load_manifest
-from a2si_core.data.readers import open_reader
+from a2si_core.data.readers import open_reader, parse_frame_range
 
 RAW_KINDS = ("7scenes", "rgbdv2", "synthetic")
 
@@ -26,16 +26,11 @@ def parse_frames(text: str | None) -> list[range] | None:
     """
     if text is None:
         return None
-    ranges = []
-    for part in text.split(","):
-        try:
-            start, end = (int(x) for x in part.split(":"))
-        except ValueError:
-            raise ValueError(f"frames '{text}' is not START:END[,START:END...]") from None
-        if end <= start or start < 0:
-            raise ValueError(f"frames '{text}': '{part}' is an empty or negative range")
-        ranges.append(range(start, end))
-    ranges.sort(key=lambda r: r.start)
+    try:
+        parts = [parse_frame_range(part, open_ends=False) for part in text.split(",")]
+    except ValueError as exc:
+        raise ValueError(f"frames '{text}' (START:END[,START:END...]): {exc}") from None
+    ranges = sorted((range(s.start, s.stop) for s in parts), key=lambda r: r.start)
     for a, b in zip(ranges, ranges[1:]):
         if b.start < a.stop:
             raise ValueError(f"frames '{text}': ranges {a.start}:{a.stop} and "
