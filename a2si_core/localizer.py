@@ -65,6 +65,10 @@ class Localizer:
         # crops around that seed until a pose is accepted (None: crop_margin alone)
         self.prior_uncertainty: frames.PlanarUncertainty | None = None
         self.seed_uncertainty: frames.PlanarUncertainty | None = None
+        # the T_base_from_camera that turned that base pose into the camera prior (its
+        # horizontal offset widens the margin); None = the extrinsic parameters
+        self.prior_extrinsic: np.ndarray | None = None
+        self.seed_extrinsic: np.ndarray | None = None
         self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
         self.tracker = Tracker(tracking_config(self.p))
         self.registrar.tracking = self.tracker.cfg
@@ -99,11 +103,15 @@ class Localizer:
                 f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s")
 
     def set_prior(self, T_cam_from_map: np.ndarray,
-                  uncertainty: frames.PlanarUncertainty | None = None) -> None:
-        """An external prior: it seeds the tracker at the next image."""
+                  uncertainty: frames.PlanarUncertainty | None = None,
+                  T_base_from_camera: np.ndarray | None = None) -> None:
+        """An external prior: it seeds the tracker at the next image. ``uncertainty`` (of a
+        base pose, with the ``T_base_from_camera`` that made it a camera prior) widens the
+        crops around it until a pose is accepted."""
         with self.lock:
             self.prior = T_cam_from_map
             self.prior_uncertainty = uncertainty
+            self.prior_extrinsic = T_base_from_camera
             self.accepted = None  # an external prior is a re-initialisation, not a jump
 
     def request_relocalize(self) -> None:
@@ -197,13 +205,14 @@ class Localizer:
                 return None, "", f"no map received on '{self.p['map_topic']}' yet"
             external, self.prior = self.prior, None
             uncertainty, self.prior_uncertainty = self.prior_uncertainty, None
+            extrinsic, self.prior_extrinsic = self.prior_extrinsic, None
             relocalize, self.relocalize_requested = self.relocalize_requested, False
         p, tracker, stamp_s = self.p, self.tracker, stamp_ns * 1e-9
         if relocalize:
             tracker.relocalize()
         if external is not None:
             tracker.seed(stamp_s, external)
-            self.seed_uncertainty = uncertainty
+            self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
         prior = tracker.prior(stamp_s)
         if prior is None:
             self.seed_uncertainty = None    # LOST or searching: the seed no longer applies
@@ -211,10 +220,12 @@ class Localizer:
             source = "topic" if external is not None else "motion model"
             margin = p["crop_margin"]
             if self.seed_uncertainty is not None:
+                extrinsic = self.seed_extrinsic
+                if extrinsic is None:
+                    extrinsic = frames.base_from_camera(p["base_from_camera_xyz_rpy"],
+                                                        p["camera_height"])
                 margin = frames.prior_crop_margin(
-                    self.seed_uncertainty,
-                    frames.base_from_camera(p["base_from_camera_xyz_rpy"], p["camera_height"]),
-                    float(K[0, 0]), image.shape[1],
+                    self.seed_uncertainty, extrinsic, float(K[0, 0]), image.shape[1],
                     0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
             idx = index.crop(prior, K, image.shape[:2], p["crop_depth_min"],
                              p["crop_depth_max"], margin)

@@ -59,6 +59,28 @@ PARAMETERS: dict[str, tuple] = {
     "base_from_camera_xyz_rpy": ([0.0, 0.0, 0.0, *OPTICAL_RPY], "camera optical frame in "
                                  "base_link: x, y, z (m), roll, pitch, yaw (rad, URDF order); "
                                  "default: looking along base +x", None, False),
+    "publish_tf": (False, "broadcast the localization on /tf (REP-105): map_frame -> odom_frame "
+                   "(through the odom_frame -> base_frame transform on /tf) or, with odom_frame "
+                   "empty, map_frame -> base_frame", None, True),
+    "map_frame": ("map", "parent frame of the broadcast transform; a pose computed in another "
+                  "frame (a fragment's) goes through /tf_static to it", None, True),
+    "odom_frame": ("odom", "odometry frame (REP-105); empty = broadcast map_frame -> "
+                   "base_frame directly", None, True),
+    "base_frame": ("base_link", "the robot base frame (REP-105)", None, True),
+    "camera_extrinsic": ("auto", "where T_base_from_camera comes from: tf (base_frame -> the "
+                         "image's frame_id on /tf_static or /tf), parameter "
+                         "(base_from_camera_xyz_rpy + camera_height), auto (tf when known, "
+                         "else parameter)", ("auto", "tf", "parameter"), True),
+    "pose_of": ("camera", "what pose / pose_with_covariance are the pose of: camera (its "
+                "optical frame, or body with pose_convention) or base (base_frame, composed "
+                "with the camera extrinsic, covariance carried over)", ("camera", "base"),
+                False),
+    "transform_tolerance": (0.0, "s added to the broadcast transform's stamp (nav2 amcl's "
+                            "convention: the correction stays valid until the next one)",
+                            (0.0, 10.0), False),
+    "max_tf_age": (1.0, "s: a dynamic transform (odom -> base_link) older than this against "
+                   "the image stamp is not used (the broadcast is skipped with a diagnostic)",
+                   (0.0, 3600.0), False),
     "sync_slop": (0.05, "max stamp spread (s) within one synchronised set", (0.0, 10.0), False),
     "sync_queue_size": (10, "messages kept per input stream while waiting for a match",
                         (1, 100), True),

@@ -25,6 +25,7 @@ class DiagnosticsMixin:
         values.update({f"dropped.{k}": str(v) for k, v in self.sync.drop_counts().items()})
         values["dropped.busy"] = str(self.slot.busy_drops)
         values["sync_pending"] = str(self.sync.pending())
+        values["tf"] = self.tf_problem or "ok"
         if self.map_mode:
             tracker = self.localizer.tracker
             values["tracking_state"] = tracker.state.value

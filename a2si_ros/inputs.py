@@ -207,6 +207,7 @@ class InputsMixin:
             return
         ns = self._check_stamp("image", msg.header)
         if ns is not None:
+            self.camera_frame = msg.header.frame_id   # the extrinsic's child for /initialpose
             self._offer("image", ns, (img, msg.header, msg.header.frame_id))
 
     def _on_info(self, msg: CameraInfo) -> None:
@@ -296,13 +297,20 @@ class InputsMixin:
         except (ConversionError, ValueError) as exc:
             self._bad_input("prior", DiagnosticStatus.ERROR, f"initialpose: {exc}")
             return
-        T_base_from_camera = frames.base_from_camera(self.p["base_from_camera_xyz_rpy"],
-                                                     self.p["camera_height"])
+        # the camera's extrinsic from TF when known (camera_extrinsic), else the parameters
+        camera_frame = self.p["camera_frame_id"] or self.camera_frame
+        T_base_from_camera, source = self._extrinsic(camera_frame)
+        if T_base_from_camera is None:
+            self._bad_input("prior", DiagnosticStatus.WARN,
+                            f"initialpose: no camera extrinsic {self.p['base_frame']} -> "
+                            f"'{camera_frame}' ({source})")
+            return
         T_cam_from_map = frames.camera_prior_from_base_pose(T_map_from_base, T_base_from_camera)
-        self._on_prior(msg, invert_transform(T_cam_from_map), uncertainty)
+        self._on_prior(msg, invert_transform(T_cam_from_map), uncertainty, T_base_from_camera)
 
     def _on_prior(self, msg, T_map_from_cam: np.ndarray | None = None,
-                  uncertainty: frames.PlanarUncertainty | None = None) -> None:
+                  uncertainty: frames.PlanarUncertainty | None = None,
+                  T_base_from_camera: np.ndarray | None = None) -> None:
         """A prior camera pose; ``T_map_from_cam`` given = already in the optical convention
         (from a base pose), else read from ``msg`` in ``pose_convention``."""
         try:
@@ -322,7 +330,8 @@ class InputsMixin:
             return
         if self.p["pose_convention"] == "body" and T_map_from_cam is None:
             T_map_from_pose = T_map_from_pose @ invert_transform(T_OPTICAL_FROM_BODY)
-        self.localizer.set_prior(invert_transform(T_map_from_pose), uncertainty)
+        self.localizer.set_prior(invert_transform(T_map_from_pose), uncertainty,
+                                 T_base_from_camera)
         self.get_logger().info("prior pose received")
 
     def _on_relocalize(self, request: Trigger.Request, response: Trigger.Response

@@ -62,6 +62,7 @@ from a2si_ros.conversions import (ConversionError, Undistorter, make_pose_stampe
 from a2si_ros.diagnostics import DiagnosticsMixin
 from a2si_ros.inputs import T_OPTICAL_FROM_BODY, Frame, InputsMixin
 from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
+from a2si_ros.tf import TfMixin
 
 __all__ = ["PARAMETERS", "T_OPTICAL_FROM_BODY", "Frame", "RegisterNode", "main"]
 
@@ -98,7 +99,7 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
     return d
 
 
-class RegisterNode(InputsMixin, DiagnosticsMixin, Node):
+class RegisterNode(InputsMixin, DiagnosticsMixin, TfMixin, Node):
     """The ``register_node`` node; docs/ros.md has its topics, parameters and frames."""
 
     def __init__(self, **kwargs):
@@ -134,6 +135,7 @@ class RegisterNode(InputsMixin, DiagnosticsMixin, Node):
         # newest accepted stamp per synchronised stream: the out-of-order reference
         self.last_received = {stream: -1 for stream in streams}
         self.latest_info: tuple | None = None
+        self.camera_frame = ""     # the latest image's frame_id
         # map, prior, tracker and acceptance gate: the ROS-free per-image policy
         self.localizer = Localizer(self.registrar, self.p, self.map_mode,
                                    log=self.get_logger().info)
@@ -172,6 +174,7 @@ class RegisterNode(InputsMixin, DiagnosticsMixin, Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.pub_match = self.create_publisher(Image, p["match_image_topic"], 1)
         self.create_service(Trigger, "~/relocalize", self._on_relocalize)
+        self._setup_tf()
         self.create_timer(p["diagnostics_period"], g("diagnostics", self._periodic_diagnostics))
         # log key -> (monotonic time of its last line, lines suppressed since): see _log_event
         self._log_last: dict[str, tuple[float, int]] = {}
@@ -314,21 +317,33 @@ class RegisterNode(InputsMixin, DiagnosticsMixin, Node):
 
     # ------------------------------------------------------------------ publishing
     def _publish_pose(self, frame: Frame, image: np.ndarray, res, cloud_frame: str) -> None:
-        """The accepted pose: the camera in the cloud's frame, with its covariance."""
-        frame_id = self.p["frame_id"] or cloud_frame
+        """The accepted pose, with its covariance: the camera's (or with ``pose_of: base``
+        the base's) in the cloud's frame; with ``publish_tf`` the transform on /tf."""
+        p = self.p
+        frame_id = p["frame_id"] or cloud_frame
         T_cloud_from_cam = invert_transform(res.T_cam_from_cloud)
-        if self.p["pose_convention"] == "body":
-            T_cloud_from_cam = T_cloud_from_cam @ T_OPTICAL_FROM_BODY
         inl = np.asarray(res.inliers, bool)
         try:
             cov = localization.pnp_pose_covariance(res.T_cam_from_cloud, frame.K,
                                                    res.pixels[inl], res.points[inl],
-                                                   self.p["covariance_min_pixel_sigma"])
+                                                   p["covariance_min_pixel_sigma"])
         except ValueError:
             cov = np.eye(6) * 1e6  # too few inliers to say anything: "unknown"
-        self.pub_pose.publish(make_pose_stamped(T_cloud_from_cam, frame_id, frame.header_stamp))
-        self.pub_cov.publish(make_pose_with_covariance(T_cloud_from_cam, cov, frame_id,
-                                                       frame.header_stamp))
+        base = None
+        if p["pose_of"] == "base" or self.pub_tf is not None:
+            base = self._base_pose(T_cloud_from_cam, cov, frame.image_frame)
+        if p["pose_of"] == "base":
+            pose = base            # None: no extrinsic, reported; no pose of a guessed base
+        elif p["pose_convention"] == "body":
+            pose = T_cloud_from_cam @ T_OPTICAL_FROM_BODY, cov
+        else:
+            pose = T_cloud_from_cam, cov
+        if pose is not None:
+            self.pub_pose.publish(make_pose_stamped(pose[0], frame_id, frame.header_stamp))
+            self.pub_cov.publish(make_pose_with_covariance(pose[0], pose[1], frame_id,
+                                                           frame.header_stamp))
+        if self.pub_tf is not None and base is not None:
+            self._broadcast(base[0], frame_id, frame.stamp_ns)
         if self.p["publish_match_image"]:
             self.pub_match.publish(self._match_image(frame, image, res))
 

@@ -65,6 +65,30 @@ register_node:
     # static_transform_publisher order). Default: at base_link's origin (plus camera_height),
     # looking along base +x, upright (the standard optical rotation -pi/2, 0, -pi/2).
     base_from_camera_xyz_rpy: [0.0, 0.0, 0.0, -1.5707963267948966, 0.0, -1.5707963267948966]
+    # ---------------------------------------------------------------- TF (REP-105)
+    # Broadcast the localization on /tf (read-only): map_frame -> odom_frame, computed through
+    # the odom_frame -> base_frame transform the odometry publishes on /tf, or, with odom_frame
+    # "", map_frame -> base_frame. Off by default: another localizer may own map -> odom.
+    publish_tf: false
+    # Parent of the broadcast transform; a pose computed in another frame (a fragment's cloud
+    # frame) is carried to it through /tf_static (read-only).
+    map_frame: map
+    # Odometry frame; "" = broadcast map_frame -> base_frame directly (read-only).
+    odom_frame: odom
+    # The robot base (read-only).
+    base_frame: base_link
+    # Camera extrinsic T_base_from_camera (read-only): tf = base_frame -> the image's frame_id
+    # from /tf_static or /tf (a URDF through robot_state_publisher); parameter =
+    # base_from_camera_xyz_rpy + camera_height; auto = tf when it is known, else parameter.
+    camera_extrinsic: auto
+    # pose / pose_with_covariance are the pose of: camera (pose_convention applies) or base
+    # (base_frame: the camera pose composed with the extrinsic, covariance carried over).
+    pose_of: camera
+    # Seconds added to the broadcast transform's stamp (nav2 amcl's transform_tolerance).
+    transform_tolerance: 0.0
+    # Seconds: a dynamic transform (odom -> base_link) older than this against the image stamp
+    # is not used; the broadcast is then skipped with a diagnostic.
+    max_tf_age: 1.0
     # ---------------------------------------------------------------- synchronisation
     # Max stamp spread (s) inside one image/camera_info/cloud set, [0, 10].
     sync_slop: 0.05

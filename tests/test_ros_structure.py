@@ -12,7 +12,8 @@ MAX_LINES = 420
 
 
 def test_parameter_table_and_policy_import_without_rclpy():
-    code = ("import sys; import a2si_core.node_params, a2si_core.localizer, a2si_ros.environment; "
+    code = ("import sys; import a2si_core.node_params, a2si_core.localizer, a2si_ros.environment, "
+            "a2si_core.tf_tree, a2si_core.base_pose; "
             "bad = sorted(m for m in sys.modules if m.split('.')[0] in "
             "('rclpy', 'sensor_msgs', 'geometry_msgs')); print(bad); sys.exit(bool(bad))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,
