@@ -300,6 +300,15 @@ def parse_value(text: str, current: Any):
     return text
 
 
+def split_key_value(item: str, what: str = "override") -> tuple[str, str]:
+    """``'KEY=VALUE'`` -> (KEY, VALUE), both stripped, for every ``KEY=VALUE`` command-line
+    option (``--set``, ``--loss``); no ``=`` is a ValueError "``what`` 'item' is not key=value"."""
+    key, sep, text = item.partition("=")
+    if not sep:
+        raise ValueError(f"{what} '{item}' is not key=value")
+    return key.strip(), text.strip()
+
+
 def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
     """A copy of ``cfg`` with ``--set KEY=VALUE`` overrides applied, e.g. ``image_size=96,128``,
     ``point.max_points=2000``, ``interaction.image_levels=12x16,6x8``.
@@ -308,10 +317,8 @@ def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
     """
     data = cfg.to_dict()
     for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override '{item}' is not key=value")
-        key, text = item.split("=", 1)
-        parts = key.strip().split(".")
+        key, text = split_key_value(item, "override")
+        parts = key.split(".")
         node = data
         for p in parts[:-1]:
             if not isinstance(node.get(p), dict):
@@ -324,7 +331,7 @@ def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
         if isinstance(current, list):
             current = tuple(tuple(c) if isinstance(c, list) else c for c in current)
         try:
-            node[leaf] = parse_value(text.strip(), current)
+            node[leaf] = parse_value(text, current)
         except ValueError as exc:
             raise ValueError(f"override '{item}': {exc}") from exc
     return ModelConfig.from_dict(data)

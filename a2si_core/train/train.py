@@ -38,6 +38,7 @@ import os
 import random
 import sys
 import time
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,7 +50,7 @@ from tqdm import tqdm
 
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
 from a2si_core.config import (PRESETS, ModelConfig, apply_inference_overrides, apply_overrides,
-                              make_config, parse_value)
+                              make_config, parse_value, split_key_value)
 from a2si_core.data.sources import ConcatPairs, open_frames, open_pairs
 from a2si_core.geometry import invert_transform, make_transform, transform_points
 from a2si_core.model.a2si import A2SI, prepare_inputs
@@ -597,62 +598,100 @@ def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
 # CLI
 # --------------------------------------------------------------------------------------------
 
+# a2si-train's flags for the TrainConfig fields, in --help order. Each flag takes its type and
+# default from the field and its name from the field's (dashes for underscores) unless "flag"
+# says otherwise; the rest are argparse's keywords. A bool field defaulting to True is a --no-...
+# flag; a list field is repeatable; "augment.max_points" is a field of TrainConfig.augment;
+# "loss" collects LossConfig KEY=VALUE settings (``loss_config``). Fields with no entry here
+# (augment's rotation, translation and jitter) have no flag.
+_SPLITS = ["train", "val", "test", "all"]
+_FIELD_FLAGS: dict[str, dict] = {
+    "preset": dict(choices=sorted(PRESETS)),
+    "variant": dict(choices=[f"M{i}" for i in range(1, 9)]),
+    "overrides": dict(flag="--set", metavar="KEY=VALUE",
+                      help="model config override, e.g. point.max_points=4000 (repeatable); with "
+                           "--export: matching.* and pnp.* only, the deployed defaults"),
+    "loss": dict(metavar="KEY=VALUE", help="loss setting (a LossConfig field), e.g. "
+                 "fine_neg_radius_3d=0.05 (repeatable)"),
+    "data": dict(metavar="SPEC",
+                 help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)"),
+    "split": dict(choices=_SPLITS),
+    "frames": dict(metavar="START:END[,...]",
+                   help="frame range(s) of the data, END exclusive (e.g. 0:450; 0:275,475:600 "
+                        "for the far-view split)"),
+    "image_stride": {},
+    "val_data": dict(metavar="SPEC"),
+    "val_split": dict(choices=_SPLITS),
+    "val_frames": dict(metavar="START:END"),
+    "val_image_stride": {},
+    "val_every": dict(help="epochs (0 = never)"),
+    "val_max_pairs": {},
+    "epochs": {},
+    "iters_per_epoch": dict(help="iterations per epoch and process (0 = one pass over the pairs)"),
+    "lr": {},
+    "weight_decay": {},
+    "lr_decay": dict(help="per epoch"),
+    "grad_clip": {},
+    "seed": {},
+    "checkpoint_every": dict(help="also save last.pt every N iterations"),
+    "keep_epoch_checkpoints": dict(flag="--no-epoch-checkpoints"),
+    "augment.enabled": dict(flag="--no-augment"),
+    "augment.max_points": dict(flag="--max-points", help="random thinning of the training clouds"),
+    "novel_views": dict(metavar="FRACTION",
+                        help="share of training samples whose image is rendered from the fused "
+                             "training map at a pose near the recorded one (0 = off)"),
+    "map_crops": dict(metavar="FRACTION",
+                      help="share of training samples whose cloud is a frustum crop of the fused "
+                           "training map, the node's map-mode input (0 = off)"),
+    "photometric": dict(help="photometric augmentation of the training images (brightness, "
+                             "contrast, gamma, colour, blur, noise)"),
+    "supervision_pixel_stride": dict(flag="--supervision-stride",
+                                     help="pixel stride of the GT patch overlaps (network input "
+                                          "pixels)"),
+    "init": dict(metavar="CKPT",
+                 help="start from CKPT's weights (same preset/variant architecture), e.g. to "
+                      "fine-tune on corrected data; optimiser and schedule start afresh"),
+}
+
+
+def _field_type_and_default(path: str):
+    """The type hint and default value of the TrainConfig field ``path`` ("a" or "a.b")."""
+    owner = TrainConfig()
+    *sections, name = path.split(".")
+    for section in sections:
+        owner = getattr(owner, section)
+    return typing.get_type_hints(type(owner))[name], getattr(owner, name)
+
+
+def _add_field_flag(ap: argparse.ArgumentParser, path: str, options: dict) -> None:
+    """One flag of ``_FIELD_FLAGS``; its value lands in ``args.<path with _ for .>``."""
+    kw = dict(options)
+    flag = kw.pop("flag", "--" + path.rsplit(".", 1)[-1].replace("_", "-"))
+    kw["dest"] = path.replace(".", "_")
+    hint, default = _field_type_and_default(path)
+    if hint is bool:
+        kw["action"] = "store_false" if default else "store_true"
+    else:
+        if "choices" not in kw:   # the metavar argparse derives from the flag, not ``dest``
+            kw.setdefault("metavar", flag.lstrip("-").replace("-", "_").upper())
+        if path == "loss" or typing.get_origin(hint) is list:
+            kw.update(action="append", default=[])
+        else:
+            scalar = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
+            kw.update(type=scalar, default=default)
+    ap.add_argument(flag, **kw)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    d = TrainConfig()
+    """``a2si-train``'s parser: ``--run-dir``, one flag per ``_FIELD_FLAGS`` entry, then the
+    flags of the invocation (device, threads, export...) that are not training settings."""
     ap = argparse.ArgumentParser(prog="a2si-train", description=(
         "Train A2SI (presets paper/live, variants M1-M8). Re-run the same command to resume "
         "from RUN_DIR/last.pt. Multi-process: torchrun --nproc_per_node N -m "
         "a2si_core.train.train ..."))
     ap.add_argument("--run-dir", help="output folder (checkpoints, metrics.jsonl, tb/)")
-    ap.add_argument("--preset", default=d.preset, choices=sorted(PRESETS))
-    ap.add_argument("--variant", default=d.variant, choices=[f"M{i}" for i in range(1, 9)])
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                    help="model config override, e.g. point.max_points=4000 (repeatable); with "
-                         "--export: matching.* and pnp.* only, the deployed defaults")
-    ap.add_argument("--loss", dest="loss_overrides", action="append", default=[],
-                    metavar="KEY=VALUE", help="loss setting (a LossConfig field), e.g. "
-                    "fine_neg_radius_3d=0.05 (repeatable)")
-    ap.add_argument("--data", action="append", default=[], metavar="SPEC",
-                    help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)")
-    ap.add_argument("--split", default=d.split, choices=["train", "val", "test", "all"])
-    ap.add_argument("--frames", default=None, metavar="START:END[,...]",
-                    help="frame range(s) of the data, END exclusive (e.g. 0:450; 0:275,475:600 "
-                         "for the far-view split)")
-    ap.add_argument("--image-stride", type=int, default=d.image_stride)
-    ap.add_argument("--val-data", action="append", default=[], metavar="SPEC")
-    ap.add_argument("--val-split", default=d.val_split, choices=["train", "val", "test", "all"])
-    ap.add_argument("--val-frames", default=None, metavar="START:END")
-    ap.add_argument("--val-image-stride", type=int, default=d.val_image_stride)
-    ap.add_argument("--val-every", type=int, default=d.val_every, help="epochs (0 = never)")
-    ap.add_argument("--val-max-pairs", type=int, default=d.val_max_pairs)
-    ap.add_argument("--epochs", type=int, default=d.epochs)
-    ap.add_argument("--iters-per-epoch", type=int, default=d.iters_per_epoch,
-                    help="iterations per epoch and process (0 = one pass over the pairs)")
-    ap.add_argument("--lr", type=float, default=d.lr)
-    ap.add_argument("--weight-decay", type=float, default=d.weight_decay)
-    ap.add_argument("--lr-decay", type=float, default=d.lr_decay, help="per epoch")
-    ap.add_argument("--grad-clip", type=float, default=d.grad_clip)
-    ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every,
-                    help="also save last.pt every N iterations")
-    ap.add_argument("--no-epoch-checkpoints", action="store_true")
-    ap.add_argument("--no-augment", action="store_true")
-    ap.add_argument("--max-points", type=int, default=d.augment.max_points,
-                    help="random thinning of the training clouds")
-    ap.add_argument("--novel-views", type=float, default=d.novel_views, metavar="FRACTION",
-                    help="share of training samples whose image is rendered from the fused "
-                         "training map at a pose near the recorded one (0 = off)")
-    ap.add_argument("--map-crops", type=float, default=d.map_crops, metavar="FRACTION",
-                    help="share of training samples whose cloud is a frustum crop of the fused "
-                         "training map, the node's map-mode input (0 = off)")
-    ap.add_argument("--photometric", action="store_true",
-                    help="photometric augmentation of the training images (brightness, "
-                         "contrast, gamma, colour, blur, noise)")
-    ap.add_argument("--supervision-stride", type=int, default=d.supervision_pixel_stride,
-                    help="pixel stride of the GT patch overlaps (network input pixels)")
-    ap.add_argument("--init", default=None, metavar="CKPT",
-                    help="start from CKPT's weights (same preset/variant architecture), e.g. to "
-                         "fine-tune on corrected data; optimiser and schedule start afresh")
+    for path, options in _FIELD_FLAGS.items():
+        _add_field_flag(ap, path, options)
     ap.add_argument("--stop-after", type=int, default=None,
                     help="stop after N iterations of this invocation (saving last.pt)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -671,15 +710,12 @@ def loss_config(overrides: list[str]) -> LossConfig:
     parse as the field's type are a ValueError naming them."""
     values = dataclasses.asdict(LossConfig())
     for item in overrides:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep:
-            raise ValueError(f"--loss '{item}' is not key=value")
+        key, text = split_key_value(item, "--loss")
         if key not in values:
             raise ValueError(f"--loss '{item}': unknown loss setting '{key}', expected one of "
                              f"{', '.join(sorted(values))}")
         try:
-            values[key] = parse_value(text.strip(), values[key])
+            values[key] = parse_value(text, values[key])
         except ValueError:
             raise ValueError(f"--loss '{item}': expected {type(values[key]).__name__}, "
                              f"got '{text}'") from None
@@ -687,20 +723,13 @@ def loss_config(overrides: list[str]) -> LossConfig:
 
 
 def config_from_args(args) -> TrainConfig:
-    return TrainConfig(
-        preset=args.preset, variant=args.variant, overrides=list(args.overrides),
-        epochs=args.epochs, iters_per_epoch=args.iters_per_epoch, lr=args.lr,
-        weight_decay=args.weight_decay, lr_decay=args.lr_decay, grad_clip=args.grad_clip,
-        seed=args.seed, checkpoint_every=args.checkpoint_every,
-        keep_epoch_checkpoints=not args.no_epoch_checkpoints,
-        supervision_pixel_stride=args.supervision_stride,
-        augment=AugmentConfig(enabled=not args.no_augment, max_points=args.max_points),
-        loss=loss_config(args.loss_overrides), data=list(args.data), split=args.split,
-        frames=args.frames, image_stride=args.image_stride, val_data=list(args.val_data),
-        val_split=args.val_split, val_frames=args.val_frames,
-        val_image_stride=args.val_image_stride,
-        val_every=args.val_every, val_max_pairs=args.val_max_pairs, init=args.init,
-        novel_views=args.novel_views, map_crops=args.map_crops, photometric=args.photometric)
+    """The TrainConfig of ``build_parser`` arguments: each ``_FIELD_FLAGS`` flag into its field
+    (``augment.*`` into an AugmentConfig, ``loss`` through ``loss_config``)."""
+    values = {path: getattr(args, path.replace(".", "_")) for path in _FIELD_FLAGS}
+    values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
+    augment = {k.split(".", 1)[1]: values.pop(k) for k in list(values) if k.startswith("augment.")}
+    values["loss"] = loss_config(values["loss"])
+    return TrainConfig(augment=AugmentConfig(**augment), **values)
 
 
 def main(argv=None) -> int:
