@@ -286,10 +286,14 @@ def _rclpy_type(msgtype: str):
         return None
 
 
-def _rclpy_qos(profiles: list):
-    """The bag's offered QoS (first profile) as an rclpy QoSProfile; reliable depth 10 if none."""
+def _rclpy_qos(profiles: list, topic: str = ""):
+    """The bag's offered QoS (first profile) as an rclpy QoSProfile; if none, reliable depth
+    10, latched for /tf_static (tf2's static QoS: a listener started later still gets it)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     if not profiles:
+        if topic == TOPIC_TF_STATIC:
+            return QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         return QoSProfile(depth=10)
     p = profiles[0]
     latched = p.durability == QosDurability.TRANSIENT_LOCAL
@@ -310,9 +314,10 @@ class Replayer:
     """Publishes a bag's serialized messages as-is on an rclpy node, on the bag clock / rate.
 
     ``on_publish(topic, stamp_ns, wall_time)`` is called after each message is published, with
-    the bag log time, so callers can measure latency from publication. Topics whose message
-    package is not installed for rclpy (e.g. tf2_msgs here) are not replayed; ``skipped``
-    lists them.
+    the bag log time, so callers can measure latency from publication. /tf_static and /tf are
+    replayed like any topic (/tf_static latched) where tf2_msgs imports: ./run setup builds it,
+    a full ROS install has it. Topics whose message package is not installed for rclpy are not
+    replayed; ``skipped`` lists them.
 
     With ``clock`` (default), /clock (rosgraph_msgs/Clock) carries the bag time, so a node run
     with ``use_sim_time`` judges the recorded stamps against it: ``clock_hz`` times per wall
@@ -346,8 +351,8 @@ class Replayer:
             if cls is None:
                 self.skipped.append(topic)
                 continue
-            self.publishers[topic] = node.create_publisher(cls, topic,
-                                                           _rclpy_qos(self.info.qos.get(topic)))
+            self.publishers[topic] = node.create_publisher(
+                cls, topic, _rclpy_qos(self.info.qos.get(topic), topic))
         self.stop_event = threading.Event()
         self.clock_pub = None
         self.clock_period = 1.0 / clock_hz if clock else None

@@ -268,3 +268,45 @@ def test_initialpose_goes_through_the_tf_extrinsic(make_node):
 
 
 from test_ros_inputs import make_node  # noqa: E402, F401  (fixture)
+
+
+# ----------------------------------------------------------------------------- bag replay
+
+from _bags import ros_env, tiny_bag  # noqa: E402, F401  (fixtures)
+
+
+def test_replay_publishes_the_bags_tf_static_latched(ros_env, tiny_bag):  # noqa: F811
+    """issue 20, item 6: the converted bag's /tf_static (map -> each fragment, camera_link ->
+    optical) is replayed, latched: a listener that starts after the replay still gets it, and
+    its transforms are the bag's."""
+    import threading
+
+    from rclpy.executors import SingleThreadedExecutor
+
+    from bags.replay import Replayer, read_static_transforms
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = rclpy.create_node("replay_tf_test", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        spin = threading.Thread(target=ex.spin, daemon=True)
+        spin.start()
+        rep = Replayer(node, tiny_bag, rate=20.0, clock=False)
+        assert "/tf_static" in rep.publishers and not rep.skipped
+        rep.run()
+        got: list = []
+        late = rclpy.create_node("late_listener", context=ctx)   # after the replay ended
+        late.create_subscription(TFMessage, "/tf_static", got.append, TF_STATIC_QOS)
+        ex.add_node(late)
+        assert wait_for(lambda: got, 10.0), "the replayed /tf_static was not latched"
+        ex.shutdown(timeout_sec=1.0)
+    finally:
+        rclpy.try_shutdown(context=ctx)
+    received = {(tr.header.frame_id, tr.child_frame_id): transform_to_matrix(tr)
+                for m in got for tr in m.transforms}
+    expected = read_static_transforms(tiny_bag)
+    assert set(received) == set(expected) and len(expected) >= 3    # fragments + camera
+    assert any(parent == "camera_link" for parent, _ in expected)
+    for key, T in expected.items():
+        assert np.allclose(received[key], T, atol=1e-9), key
