@@ -63,13 +63,7 @@ WORLD, CAM = "world", "cam"
 SECOND = 1_000_000_000
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on the shared 2-core machine, two threads per process oversubscribe."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")   # tests/conftest.py
 
 
 def _scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
