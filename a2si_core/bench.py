@@ -139,6 +139,35 @@ def _config(preset: str, variant: str, image: tuple[int, int] | None):
     return cfg
 
 
+def _timed_calls(call, count: int, warmup: int, repeats: int, sync=None
+                 ) -> tuple[list, list[float], list[float]]:
+    """The benchmarks' one timing loop: ``call(0)`` ``warmup`` times, then ``repeats`` passes
+    of ``call(i)`` for i in 0..count-1. Returns what the timed calls returned, their wall and
+    their CPU (process) milliseconds, call by call, pass by pass. ``sync`` (e.g.
+    ``torch.cuda.synchronize``) runs before and after each timed call, so queued device work
+    is not counted to the wrong call."""
+    for _ in range(warmup):
+        call(0)
+    results, wall, cpu = [], [], []
+    for _ in range(repeats):
+        for i in range(count):
+            if sync is not None:
+                sync()
+            t0, c0 = time.perf_counter(), time.process_time()
+            results.append(call(i))
+            if sync is not None:
+                sync()
+            wall.append(1000.0 * (time.perf_counter() - t0))
+            cpu.append(1000.0 * (time.process_time() - c0))
+    return results, wall, cpu
+
+
+def _stage_medians(timings: list[dict]) -> dict[str, float]:
+    """Per stage, the median over runs of its ``timings_ms`` (0 for a run without it)."""
+    keys = sorted({k for st in timings for k in st})
+    return {k: statistics.median(st.get(k, 0.0) for st in timings) for k in keys}
+
+
 def run_case(case: dict) -> dict:
     """One end-to-end case in this process (called in a fresh subprocess by ``main``)."""
     from a2si_core.registrar import Registrar
@@ -146,15 +175,9 @@ def run_case(case: dict) -> dict:
     cfg = _config(case["preset"], case["variant"], case.get("image"))
     reg = Registrar.from_config(cfg, device=case["device"])
     image, K, cloud = synthetic_scene(case["points"])
-    for _ in range(case["warmup"]):
-        reg.register(image, K, cloud)
-    runs, cpu = [], []
-    for _ in range(case["repeats"]):
-        c0 = time.process_time()
-        runs.append(reg.register(image, K, cloud))
-        cpu.append(1000.0 * (time.process_time() - c0))
-    stages = sorted({k for r in runs for k in r.timings_ms})
-    median = {k: statistics.median(r.timings_ms.get(k, 0.0) for r in runs) for k in stages}
+    runs, _, cpu = _timed_calls(lambda _: reg.register(image, K, cloud), 1, case["warmup"],
+                                case["repeats"])
+    median = _stage_medians([r.timings_ms for r in runs])
     from a2si_core.model.a2si import prepare_inputs
     inputs = prepare_inputs(image, K, cloud, cfg)
     patches_image = sum(gh * gw for gh, gw in cfg.interaction.image_levels)
@@ -196,18 +219,10 @@ def interaction_scaling(preset: str, device: str, tokens: tuple[int, ...], repea
                     return model.interaction(img, pcd, agents, bias)
                 return model.interaction(img, pcd)
 
-            times, cpu = [], []
             with torch.no_grad():
-                step()
-                for _ in range(repeats):
-                    if device.startswith("cuda"):
-                        torch.cuda.synchronize()
-                    t0, c0 = time.perf_counter(), time.process_time()
-                    step()
-                    if device.startswith("cuda"):
-                        torch.cuda.synchronize()
-                    times.append(1000.0 * (time.perf_counter() - t0))
-                    cpu.append(1000.0 * (time.process_time() - c0))
+                _, times, cpu = _timed_calls(
+                    lambda _: step(), 1, 1, repeats,
+                    sync=torch.cuda.synchronize if device.startswith("cuda") else None)
             rows.append({"variant": variant, "device": device, "preset": preset, "d_model": d,
                          "tokens": n, "ms": statistics.median(times),
                          "cpu_ms": statistics.median(cpu)})
@@ -416,30 +431,30 @@ def run_real_case(case: dict) -> dict:
         cloud = world_map[mask]
         return cloud, T, 1000.0 * (time.perf_counter() - t0)
 
-    for _ in range(case["warmup"]):
-        reg.register(data["images"][0], data["K"][0], cloud_of(0)[0])
-    totals, cpu, stages, sizes, records = [], [], [], [], []
-    for rep in range(case["repeats"]):
-        for i, name in enumerate(names):
-            c0 = time.process_time()
-            cloud, T_gt, crop_ms = cloud_of(i)
-            res = reg.register(data["images"][i], data["K"][i], cloud)
-            cpu.append(1000.0 * (time.process_time() - c0))
-            timings = dict(res.timings_ms)
-            if world_map is not None:
-                timings["crop"] = crop_ms
-            totals.append(timings.pop("total") + crop_ms)
-            stages.append(timings)
-            sizes.append(len(cloud))
-            if rep == 0:
-                T_est = res.T_cam_from_cloud if res.registered else None
-                records.append(evaluate_pair(name.split("/")[0], name, T_gt, cloud, T_est=T_est))
-    keys = sorted({k for st in stages for k in st})
+    def crop_and_register(i: int):
+        """Frame i's cloud (cropped from the map in map mode) registered: the crop is timed too,
+        as the node does it per frame."""
+        cloud, T_gt, crop_ms = cloud_of(i)
+        return reg.register(data["images"][i], data["K"][i], cloud), cloud, T_gt, crop_ms
+
+    runs, _, cpu = _timed_calls(crop_and_register, len(names), case["warmup"], case["repeats"])
+    totals, stages, sizes, records = [], [], [], []
+    for k, (res, cloud, T_gt, crop_ms) in enumerate(runs):
+        timings = dict(res.timings_ms)
+        if world_map is not None:
+            timings["crop"] = crop_ms
+        totals.append(timings.pop("total") + crop_ms)
+        stages.append(timings)
+        sizes.append(len(cloud))
+        if k < len(names):                  # the first pass is scored
+            name = names[k]
+            T_est = res.T_cam_from_cloud if res.registered else None
+            records.append(evaluate_pair(name.split("/")[0], name, T_gt, cloud, T_est=T_est))
     cfg = reg.cfg
     row.update(
         frames=len(names), repeats=case["repeats"], total_ms=statistics.median(totals),
         total_p90_ms=float(np.percentile(totals, 90)), cpu_ms=statistics.median(cpu),
-        stages_ms={k: statistics.median(st.get(k, 0.0) for st in stages) for k in keys},
+        stages_ms=_stage_medians(stages),
         cloud_points=int(statistics.median(sizes)),
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         threads=torch.get_num_threads(), device=case["device"],
