@@ -209,7 +209,7 @@ def test_stream_clock_jumping_back_restarts_the_order(make_node):
 
 def _header_only_cloud(points: int, stamp) -> PointCloud2:
     """A PointCloud2 whose header claims ``points`` points but carries no data: the size check
-    must act on the header alone (a real 20 M-point map is 240 MB; tests/measure_map_rss.py
+    must act on the header alone (a real 20 M-point map is 240 MB; benchmarks/measure_map_rss.py
     measures the node's memory with one)."""
     return PointCloud2(height=1, width=points, point_step=12, row_step=12 * points,
                        fields=[PointField(name=c, offset=4 * i, datatype=PointField.FLOAT32,

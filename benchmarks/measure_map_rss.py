@@ -1,6 +1,6 @@
 """Measure register_node's resident memory around oversized map clouds (issue 21, item 6).
 
-Not a test (pytest collects only test_*.py): a timing-free script that prints the node's RSS
+Not a test (a measurement, kept out of tests/): a timing-free script that prints the node's RSS
     1. once it is ready, 2. after a good map, 3. after one answered image (the warm node: the
     first inference allocates the model's working memory), 4. after each of ``--huge`` maps
     of ``--points`` points (over ``max_cloud_points``, so each must be rejected), 5. after a
@@ -10,7 +10,7 @@ before decoding) and whether the node still takes maps and answers images. Run i
 under ``nice`` (the ROS domain id comes from A2SI_TEST_DOMAINS as in the tests, discovery
 is limited to localhost and the log folder is a temporary one):
 
-    nice -n 19 .venv/bin/python tests/measure_map_rss.py --points 20000000 --huge 3
+    nice -n 19 .venv/bin/python benchmarks/measure_map_rss.py --points 20000000 --huge 3
 
 The huge map is built as raw bytes (zeros: 12-byte float32 x, y, z points at the origin), so
 the publisher holds one copy of it and the node sees exactly the header it would get from a
@@ -25,7 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# the tests' ROS helpers (tests/_ros.py): the node process, the client, the domain ids
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from _ros import (MODEL_PARAMS, NodeProcess, RosClient, diag_values, make_scene,  # noqa: E402
                   next_domain, ros_env, rss_mb, wait_for)

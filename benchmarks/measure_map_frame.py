@@ -1,6 +1,6 @@
 """Measure map mode's per-frame cost before and after the tracking wiring of issue 19.
 
-Not a test (pytest collects only test_*.py). On real 7-Scenes frames with the shipped model
+Not a test (a measurement, kept out of tests/). On real 7-Scenes frames with the shipped model
 and one torch thread, each image is registered twice against the same map around the same
 prior (the ground-truth pose moved by ``--prior-cm`` / ``--prior-deg``, about a motion model's
 prediction error), alternating so that the machine's load hits both alike:
@@ -12,7 +12,7 @@ prediction error), alternating so that the machine's load hits both alike:
 Both crops are checked to be identical. ``--sizes`` enlarges the real map with tiled copies
 (``bench.tile_map``: the crop stays the real map's). Run it alone, under ``nice``:
 
-    nice -n 19 .venv/bin/python tests/measure_map_frame.py --sizes 0 5000000 --json out.json
+    nice -n 19 .venv/bin/python benchmarks/measure_map_frame.py --sizes 0 5000000 --json out.json
 """
 from __future__ import annotations
 
