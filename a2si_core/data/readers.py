@@ -141,6 +141,7 @@ class DepthCamera:
         return flat.reshape(h, w)
 
     def is_identity(self, K_color: np.ndarray) -> bool:
+        """Whether depth is already on the colour camera (same K, identity extrinsics)."""
         return bool(np.allclose(self.K, K_color)
                     and np.allclose(self.T_color_from_depth, np.eye(4)))
 
@@ -290,6 +291,7 @@ class SevenScenesReader(Reader):
     dataset = "7scenes"
 
     def scene_dirs(self) -> list[Path]:
+        """The scene folders under the root (the root itself when it holds seq-KK folders)."""
         if any(_SEQ_DIR.match(p.name) for p in self.root.iterdir() if p.is_dir()):
             return [self.root]
         return sorted(p for p in self.root.iterdir()
@@ -307,6 +309,8 @@ class SevenScenesReader(Reader):
         return names
 
     def sequence_splits(self, scene_dir: Path) -> dict[str, str]:
+        """{sequence name: "train" | "val" | "test"} from TrainSplit.txt / TestSplit.txt; the
+        last training sequence is "val" when there are at least two."""
         train_file, test_file = scene_dir / "TrainSplit.txt", scene_dir / "TestSplit.txt"
         splits: dict[str, str] = {}
         if train_file.is_file():
@@ -323,6 +327,8 @@ class SevenScenesReader(Reader):
     @staticmethod
     def intrinsics(scene_dir: Path, name: str = "camera-intrinsics.txt",
                    default: np.ndarray = SEVEN_SCENES_K) -> np.ndarray:
+        """The 3x3 K in ``scene_dir/name`` (``default`` when there is no such file); a K that
+        is not a pinhole with positive focal lengths is a ValueError naming the file."""
         path = scene_dir / name
         if not path.is_file():
             return default.copy()
@@ -337,6 +343,8 @@ class SevenScenesReader(Reader):
 
     @staticmethod
     def read_pose(path: Path) -> np.ndarray:
+        """A 4x4 rigid transform file, its rotation re-orthonormalised; a last row other than
+        0 0 0 1 or a block far from a rotation is a ValueError naming the file."""
         T = read_matrix(path, 4, 4)
         if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
             raise ValueError(f"{path}: the last row of a rigid transform must be 0 0 0 1, got "
@@ -360,6 +368,7 @@ class SevenScenesReader(Reader):
         return color_K, (None if camera.is_identity(color_K) else camera)
 
     def sequences(self) -> Iterator[Sequence]:
+        """Every selected sequence (scenes, split, frames), scene by scene, in name order."""
         for scene_dir in self.scene_dirs():
             scene = scene_dir.name
             if self.scenes is not None and scene not in self.scenes:
@@ -435,9 +444,11 @@ class RGBDScenesV2Reader(Reader):
 
     @staticmethod
     def scene_split(number: int) -> str | None:
+        """The split of scene number ``number`` (``RGBDV2_SPLITS``), None outside them."""
         return next((name for name, r in RGBDV2_SPLITS.items() if number in r), None)
 
     def sequences(self) -> Iterator[Sequence]:
+        """Every selected scene under imgs/ as one sequence, in folder-name order."""
         imgs = self.root / "imgs"
         if not imgs.is_dir():
             raise ValueError(f"'{self.root}' has no imgs/ folder (RGB-D Scenes v2 layout)")
