@@ -70,6 +70,8 @@ TRAIN_STATE_FORMAT = "a2si-train-state/1"
 
 @dataclass
 class AugmentConfig:
+    """Geometric augmentation of a training pair (``augment_pair``): the cloud is moved and
+    thinned, the ground truth follows."""
     enabled: bool = True
     max_rotation_deg: float = 10.4            # about a random axis through the cloud centre
     translation_std: float = 0.1 / math.sqrt(3.0)  # metres per axis
@@ -79,6 +81,8 @@ class AugmentConfig:
 
 @dataclass
 class TrainConfig:
+    """Everything a training run depends on (stored in its checkpoints; a resume must match it
+    except for ``_RESUMABLE_CHANGES``); ``a2si-train``'s flags are generated from its fields."""
     preset: str = "live"
     variant: str = "M8"
     overrides: list[str] = field(default_factory=list)   # "section.key=value" on the preset
@@ -110,10 +114,12 @@ class TrainConfig:
     photometric: bool = False                 # photometric augmentation of the training images
 
     def to_dict(self) -> dict:
+        """Plain nested dict (the checkpoint's ``train_config``)."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """The inverse of ``to_dict``; unknown keys are a ValueError naming them."""
         d = dict(d)
         aug = AugmentConfig(**d.pop("augment", {}))
         loss = LossConfig(**d.pop("loss", {}))
@@ -124,6 +130,7 @@ class TrainConfig:
         return cls(augment=aug, loss=loss, **d)
 
     def model_config(self) -> ModelConfig:
+        """The model config: the preset and variant with ``overrides`` applied."""
         return apply_overrides(make_config(self.preset, self.variant), self.overrides)
 
 
@@ -186,16 +193,19 @@ def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.rando
 
 @dataclass
 class DistInfo:
+    """This process's place in a (torchrun) process group; the defaults are a single process."""
     rank: int = 0
     world_size: int = 1
     local_rank: int = 0
 
     @property
     def enabled(self) -> bool:
+        """Whether there are several processes."""
         return self.world_size > 1
 
     @property
     def main(self) -> bool:
+        """Whether this is rank 0, the process that logs, validates and writes."""
         return self.rank == 0
 
 
@@ -220,6 +230,7 @@ def _all_true(flag: bool, info: DistInfo, device: torch.device) -> bool:
 
 
 def parameter_checksum(model: torch.nn.Module) -> float:
+    """Sum of every parameter (float64): equal on every rank when the replicas agree."""
     return float(sum(p.detach().double().sum().item() for p in model.parameters()))
 
 
@@ -228,6 +239,8 @@ def parameter_checksum(model: torch.nn.Module) -> float:
 # --------------------------------------------------------------------------------------------
 
 def step_seed(seed: int, epoch: int, iteration: int, rank: int) -> int:
+    """The seed of one training step's generators, from (seed, epoch, iteration, rank) alone,
+    so a resumed run draws what the uninterrupted one would."""
     return int(np.random.SeedSequence([seed, epoch, iteration, rank]).generate_state(1)[0])
 
 
@@ -244,6 +257,7 @@ def capture_rng() -> dict:
 
 
 def restore_rng(state: dict) -> None:
+    """Set the global RNGs back to a ``capture_rng`` state."""
     torch.set_rng_state(state["torch"])
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
@@ -306,6 +320,8 @@ class Trainer:
     # -- data ---------------------------------------------------------------------------------
 
     def open_data(self) -> None:
+        """Open the training pairs (with the training mix when configured) and the validation
+        pairs, unless given to the constructor; no training pair is a ValueError."""
         cache = self.run_dir.parent / "prepared"
         if self.train_data is None:
             if not self.tcfg.data:
@@ -332,6 +348,7 @@ class Trainer:
                                          for s in self.tcfg.val_data])
 
     def iters_in_epoch(self) -> int:
+        """Iterations per epoch of this process (``iters_per_epoch``, 0 = one pass)."""
         per_rank = math.ceil(len(self.train_data) / self.dist.world_size)
         return self.tcfg.iters_per_epoch or per_rank
 
@@ -350,6 +367,7 @@ class Trainer:
     # -- state --------------------------------------------------------------------------------
 
     def state(self) -> dict:
+        """The training state a resume needs (optimiser, schedule, counters, RNGs, best)."""
         return {"format": TRAIN_STATE_FORMAT, "train_config": self.tcfg.to_dict(),
                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                 "epoch": self.epoch, "iteration": self.iteration, "global_step": self.global_step,
@@ -357,6 +375,7 @@ class Trainer:
                 "world_size": self.dist.world_size}
 
     def save(self, name: str) -> Path:
+        """Write ``run_dir/name``: weights, config, data description and training state."""
         meta = {"epoch": self.epoch, "iteration": self.iteration, "global_step": self.global_step,
                 "variant": self.cfg.variant, "preset": self.cfg.preset,
                 "data": {"train": self.tcfg.data, "frames": self.tcfg.frames,
@@ -365,6 +384,8 @@ class Trainer:
         return save_checkpoint(self.run_dir / name, self.model, self.cfg, meta)
 
     def try_resume(self) -> bool:
+        """Resume from ``run_dir/last.pt`` if there is one (False otherwise); a run started
+        with other settings is a ValueError naming them."""
         path = self.run_dir / "last.pt"
         if not path.is_file():
             return False
@@ -396,6 +417,8 @@ class Trainer:
     # -- one step -----------------------------------------------------------------------------
 
     def train_step(self, sample, epoch: int, iteration: int) -> dict:
+        """One optimiser step on one pair (skipped on every rank when a loss is not finite):
+        the loss terms and step statistics, as logged."""
         info = self.schedule(epoch)
         seed = step_seed(self.tcfg.seed, epoch, iteration, self.dist.rank)
         rng = np.random.default_rng(seed)
@@ -733,6 +756,7 @@ def config_from_args(args) -> TrainConfig:
 
 
 def main(argv=None) -> int:
+    """``a2si-train``: train (or resume) a run, or ``--export`` a checkpoint; 2 on bad input."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
