@@ -633,6 +633,7 @@ def main_synthetic(args, parser: argparse.ArgumentParser) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``a2si-bench``: the product benchmark (``--input real``) or the synthetic one."""
     parser = argparse.ArgumentParser(prog="a2si-bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", nargs="+", choices=("random", "shipped"), default=["random"],
                         help="shipped: the trained checkpoint (real input only); random: "

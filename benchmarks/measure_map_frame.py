@@ -36,6 +36,7 @@ from a2si_core.registrar import Registrar
 
 
 def main() -> None:
+    """Measure and print (and with ``--json`` write) the before/after per-frame costs."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=SHARED_DATA / "7scenes")
     ap.add_argument("--scene", default="redkitchen")

@@ -58,6 +58,7 @@ def _settled_rss(pid: int, seconds: float = 4.0) -> float:
 
 
 def main(argv=None) -> int:
+    """Start the node, send it the maps and images above, print its RSS after each step."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--points", type=int, default=20_000_000)
     ap.add_argument("--huge", type=int, default=3, help="oversized maps to send")

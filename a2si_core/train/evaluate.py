@@ -72,6 +72,7 @@ class _Capture:
         self.outputs = output
 
     def close(self) -> None:
+        """Remove the hooks."""
         for h in self._handles:
             h.remove()
 
@@ -256,6 +257,8 @@ def save_generalisation_plot(path: Path, report: dict) -> None:
 def open_eval_dataset(dataset: str, root: str, split: str, frames: str | None,
                       image_stride: int, cache_dir: str | None, progress: bool,
                       fragment_frames: int | None = None):
+    """``a2si-eval``'s pairs: ``--dataset`` and ``--root`` as a data spec, through
+    ``sources.open_pairs`` (the same selection as ``a2si-train``'s)."""
     return open_pairs(eval_spec(dataset, root), split, frames, image_stride,
                       Path(cache_dir) if cache_dir else None, progress, fragment_frames)
 
@@ -301,6 +304,7 @@ def generalisation_report(records: list[dict], train: Cameras | None = None,
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """``a2si-eval``'s command line."""
     ap = argparse.ArgumentParser(prog="a2si-eval", description=(
         "Evaluate a checkpoint (default: the shipped one) on a dataset: IR, FMR, RR, PIR, RRE, "
         "RTE per scene and their mean, in the layout of the paper's Table 1."))
@@ -348,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """``a2si-eval``: evaluate a checkpoint, print the table, write the JSON; 2 on bad input."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s",
                         datefmt="%H:%M:%S")
