@@ -26,6 +26,8 @@ PARAMETERS: dict[str, tuple] = {
     "variant": ("M8", "paper variant used with preset", ("M1", "M2", "M3", "M4", "M5", "M6",
                                                           "M7", "M8"), True),
     "device": ("cpu", "torch device: cpu, cuda or cuda:N", None, True),
+    "autostart": (True, "configure and activate at start-up (plain use); false = stay "
+                  "unconfigured for a lifecycle manager (nav2's lifecycle_manager)", None, True),
     "image_topic": ("image", "sensor_msgs/Image input", None, True),
     "image_transport": ("raw", "raw: sensor_msgs/Image on image_topic; compressed: "
                         "sensor_msgs/CompressedImage (jpeg/png) on <image_topic>/compressed",

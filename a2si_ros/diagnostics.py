@@ -26,6 +26,7 @@ class DiagnosticsMixin:
         values["dropped.busy"] = str(self.slot.busy_drops)
         values["sync_pending"] = str(self.sync.pending())
         values["tf"] = self.tf_problem or "ok"
+        values["lifecycle_state"] = self.lifecycle_state
         if self.map_mode:
             tracker = self.localizer.tracker
             values["tracking_state"] = tracker.state.value
@@ -33,7 +34,10 @@ class DiagnosticsMixin:
         with self._lock:
             values.update({f"bad_input.{k}": str(v) for k, v in sorted(self.bad_inputs.items())})
             values.update({k: str(v) for k, v in self.counts.items()})
-        return DiagnosticStatus(level=level, name="a2si: register_node", message=message,
+        # diagnostic_updater's "<node>: <task>" naming, with the namespace, so two nodes
+        # (cam0/register_node, cam1/register_node) never share a status name
+        name = f"{self.get_fully_qualified_name().lstrip('/')}: localization"
+        return DiagnosticStatus(level=level, name=name, message=message,
                                 hardware_id=self.get_fully_qualified_name(),
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 

@@ -40,28 +40,23 @@ import a2si_core  # noqa: F401  isort: skip
 import cv2
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.node import Node
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                       qos_profile_sensor_data)
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
-from std_srvs.srv import Trigger
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from sensor_msgs.msg import Image
 
 from a2si_core import localization
 from a2si_core.geometry import invert_transform
-from a2si_core.localizer import REGISTERED, REJECTED, Localizer
+from a2si_core.localizer import REGISTERED, REJECTED
 from a2si_core.node_params import PARAMETERS, check_value, cross_check
-from a2si_ros.conversions import (ConversionError, Undistorter, make_pose_stamped,
+from a2si_ros.conversions import (ConversionError, make_pose_stamped,
                                   make_pose_with_covariance, numpy_to_image, to_model_image)
 from a2si_ros.diagnostics import DiagnosticsMixin
 from a2si_ros.inputs import T_OPTICAL_FROM_BODY, Frame, InputsMixin
-from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
+from a2si_ros.lifecycle import LifecycleMixin
 from a2si_ros.tf import TfMixin
 
 __all__ = ["PARAMETERS", "T_OPTICAL_FROM_BODY", "Frame", "RegisterNode", "main"]
@@ -99,8 +94,16 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
     return d
 
 
-class RegisterNode(InputsMixin, DiagnosticsMixin, TfMixin, Node):
-    """The ``register_node`` node; docs/ros.md has its topics, parameters and frames."""
+class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, LifecycleNode):
+    """The ``register_node`` node; docs/ros.md has its topics, parameters and frames.
+
+    A managed (lifecycle) node, nav2's way: ``configure`` loads the model, creates the
+    publishers and subscribes to the latched map (so the map's index is built before
+    activation); ``activate`` subscribes to the camera, clouds and priors; ``deactivate``
+    unsubscribes; ``cleanup`` drops the model and the map. With ``autostart`` (default) the
+    node configures and activates itself at start-up; ``autostart: false`` leaves it
+    unconfigured for a lifecycle manager.
+    """
 
     def __init__(self, **kwargs):
         super().__init__("register_node", **kwargs)
@@ -116,71 +119,18 @@ class RegisterNode(InputsMixin, DiagnosticsMixin, TfMixin, Node):
         if problem:
             raise InvalidParameterValueException(name, self.p[name], problem)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-
-        self.get_logger().info("loading the model")
-        self.registrar = self._build_registrar()
         self.map_mode = self.p["mode"] == "map"
-        streams = ["image"] + (["camera_info"] if self.p["sync_camera_info"] else [])
-        if not self.map_mode:
-            streams.append("cloud")
-        self.sync = ApproximateSync(streams, self.p["sync_slop"], self.p["sync_queue_size"])
-        self.slot = LatestSlot()
-        self.undistort = Undistorter()
-        self.rates = {k: RateMeter() for k in ("image", "camera_info", "cloud", "pose")}
-        self.bad_inputs: dict[str, int] = {}
-        self.counts = {"registered": 0, "rejected": 0, "not_registered": 0, "errors": 0,
-                       "stream_restarts": 0}
-        self.last = {"level": DiagnosticStatus.OK, "message": "waiting for input",
-                     "inliers": 0, "inlier_ratio": 0.0, "inference_ms": 0.0, "latency_ms": 0.0}
-        # newest accepted stamp per synchronised stream: the out-of-order reference
-        self.last_received = {stream: -1 for stream in streams}
-        self.latest_info: tuple | None = None
-        self.camera_frame = ""     # the latest image's frame_id
-        # map, prior, tracker and acceptance gate: the ROS-free per-image policy
-        self.localizer = Localizer(self.registrar, self.p, self.map_mode,
-                                   log=self.get_logger().info)
         self._lock = threading.Lock()
-
-        self.infer_group = MutuallyExclusiveCallbackGroup()
-        self.wake = self.create_guard_condition(self._infer, callback_group=self.infer_group)
-        p, g = self.p, self._guarded
-        # kind -> (subscription, how to create it again); see _sized_subscription
-        self._sized: dict[str, tuple[object, tuple]] = {}
-        if p["image_transport"] == "compressed":
-            # image_transport's naming; its size limit is read from the jpeg/png header
-            self.create_subscription(CompressedImage, p["image_topic"] + "/compressed",
-                                     g("image", self._on_compressed_image),
-                                     qos_profile_sensor_data)
-        else:
-            self._sized_subscription("image", Image, p["image_topic"], self._on_image,
-                                     qos_profile_sensor_data, "max_image_pixels")
-        self.create_subscription(CameraInfo, p["camera_info_topic"],
-                                 g("camera_info", self._on_info), qos_profile_sensor_data)
-        if self.map_mode:
-            latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                                 reliability=ReliabilityPolicy.RELIABLE,
-                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self._sized_subscription("map", PointCloud2, p["map_topic"], self._on_map, latched,
-                                     "max_cloud_points")
-            self.create_subscription(PoseStamped, p["prior_pose_topic"],
-                                     g("prior", self._on_prior), 10)
-            self.create_subscription(PoseWithCovarianceStamped, p["initialpose_topic"],
-                                     g("prior", self._on_initialpose), 10)
-        else:
-            self._sized_subscription("cloud", PointCloud2, p["cloud_topic"], self._on_cloud,
-                                     qos_profile_sensor_data, "max_cloud_points")
-        self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], 10)
-        self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
-        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.pub_match = self.create_publisher(Image, p["match_image_topic"], 1)
-        self.create_service(Trigger, "~/relocalize", self._on_relocalize)
-        self._setup_tf()
-        self.create_timer(p["diagnostics_period"], g("diagnostics", self._periodic_diagnostics))
-        # log key -> (monotonic time of its last line, lines suppressed since): see _log_event
-        self._log_last: dict[str, tuple[float, int]] = {}
-        if p["status_log_period"] > 0:
-            self.create_timer(p["status_log_period"], g("status_log", self._status_log))
-        self.get_logger().info(f"register_node ready in {p['mode']} mode on {p['device']}")
+        self.registrar = self.localizer = None
+        self.lifecycle_state = "unconfigured"
+        self._configure_error: BaseException | None = None
+        if not self.p["autostart"]:
+            self.get_logger().info("unconfigured (autostart: false): waiting for a lifecycle "
+                                   "manager to configure and activate")
+            return
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise self._configure_error or RuntimeError("configure failed")
+        self.trigger_activate()
 
     # ------------------------------------------------------------------ parameters
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -196,8 +146,9 @@ class RegisterNode(InputsMixin, DiagnosticsMixin, TfMixin, Node):
         if problem:
             return SetParametersResult(successful=False, reason=problem)
         self.p = new
-        self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
-        self.localizer.set_params(new)
+        if self.localizer is not None:        # configured
+            self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
+            self.localizer.set_params(new)
         return SetParametersResult(successful=True)
 
     def _build_registrar(self):

@@ -17,6 +17,10 @@ register_node:
     variant: M8
     # Torch device: cpu, cuda or cuda:N (refused at start-up when CUDA is unavailable).
     device: cpu
+    # Lifecycle (read-only): true = the node configures (loads the model, subscribes to the map)
+    # and activates (subscribes to the camera) by itself; false = it stays unconfigured until a
+    # lifecycle manager (nav2's lifecycle_manager, bond_timeout 0) drives it.
+    autostart: true
     # ---------------------------------------------------------------- topics (read-only)
     # sensor_msgs/Image input (rgb8, bgr8, rgba8, bgra8, mono8, mono16 and the OpenCV names
     # 8UC1, 8UC3 / 8UC4 = bgr8 / bgra8, 16UC1 = mono16), sensor-data QoS.

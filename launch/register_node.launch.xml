@@ -13,6 +13,10 @@
   </arg>
   <arg name="use_sim_time" default="false"
        description="take the node clock from /clock (bag replay, simulation)"/>
+  <arg name="autostart" default="true"
+       description="configure and activate at start-up; false: wait for a lifecycle manager"/>
+  <arg name="publish_tf" default="false"
+       description="broadcast map -> odom (or map -> base_link) on /tf"/>
   <arg name="image" default="image" description="sensor_msgs/Image input"/>
   <arg name="camera_info" default="camera_info" description="sensor_msgs/CameraInfo input"/>
   <arg name="cloud" default="cloud" description="fragment mode: local sensor_msgs/PointCloud2"/>
@@ -24,6 +28,8 @@
     <param from="$(var params_file)"/>
     <param name="mode" value="$(var mode)"/>
     <param name="use_sim_time" value="$(var use_sim_time)"/>
+    <param name="autostart" value="$(var autostart)"/>
+    <param name="publish_tf" value="$(var publish_tf)"/>
     <remap from="image" to="$(var image)"/>
     <remap from="camera_info" to="$(var camera_info)"/>
     <remap from="cloud" to="$(var cloud)"/>

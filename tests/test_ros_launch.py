@@ -86,8 +86,8 @@ def test_launch_file_uses_only_the_xml_launch_format(launch):
 
 def test_launch_arguments_are_declared_and_substitutions_known(launch):
     declared = {arg.get("name") for arg in launch.findall("arg")}
-    assert {"params_file", "use_sim_time", "image", "camera_info", "cloud",
-            "map_cloud"} <= declared
+    assert {"params_file", "use_sim_time", "autostart", "publish_tf", "image", "camera_info",
+            "cloud", "map_cloud"} <= declared
     used = set()
     for element in launch.iter():
         for value in element.attrib.values():
@@ -124,6 +124,11 @@ def test_launch_node_is_the_packaged_executable_with_the_params_file(launch, mon
         "$(var use_sim_time)"
     mode = next(a for a in launch.findall("arg") if a.get("name") == "mode")
     assert mode.get("default") == _config_defaults()["mode"]
+    # arguments that override the params file default to what the file says
+    args = {a.get("name"): a.get("default") for a in launch.findall("arg")}
+    for name in ("autostart", "publish_tf"):
+        assert {p.get("name"): p.get("value") for p in params[1:]}[name] == f"$(var {name})"
+        assert args[name] == str(_config_defaults()[name]).lower(), name
 
 
 def test_launch_remaps_default_to_the_configured_topic_names(launch):

@@ -163,7 +163,11 @@ def _publish_tf(client, spin_until, node, static: list, dynamic: list) -> None:
     assert spin_until(lambda: want <= node.tf_tree.frames()), node.tf_tree.frames()
 
 
-def _accept(node, frame_id="cam"):
+def _accept(node, spin_until, frame_id="cam"):
+    """Publish the registration of T_CAM_FROM_WORLD once the client matched the outputs (a
+    message sent before discovery completes is lost)."""
+    pubs = [node.pub_pose, node.pub_cov] + ([node.pub_tf] if node.pub_tf is not None else [])
+    assert spin_until(lambda: all(pub.get_subscription_count() for pub in pubs))
     frame = _frame(STAMP_NS)
     frame.image_frame = frame.info_frame = frame_id
     node._publish_pose(frame, np.zeros((120, 160, 3), np.uint8), _result(T_CAM_FROM_WORLD),
@@ -179,7 +183,7 @@ def test_map_to_odom_given_odom_to_base_link(tf_node):
                                             camera_extrinsic="tf", pose_of="base")
     _publish_tf(client, spin_until, node, [("base_link", "cam", T_BASE_FROM_CAM, 0)],
                 [("odom", "base_link", T_ODOM_FROM_BASE, STAMP_NS - 10**8)])
-    _accept(node)
+    _accept(node, spin_until)
     assert spin_until(lambda: _broadcast(got, "odom") and got["pose"] and got["cov"])
     (tr,) = _broadcast(got, "odom")
     assert tr.header.frame_id == "world" and stamp_to_ns(tr.header.stamp) == STAMP_NS
@@ -205,7 +209,7 @@ def test_map_to_base_link_without_odom_and_through_a_static_map_frame(tf_node):
                                             camera_extrinsic="tf")
     _publish_tf(client, spin_until, node, [("base_link", "cam", T_BASE_FROM_CAM, 0),
                                            ("map", "world", T_map_from_world, 0)], [])
-    _accept(node)
+    _accept(node, spin_until)
     assert spin_until(lambda: _broadcast(got, "base_link") and got["pose"])
     (tr,) = _broadcast(got, "base_link")
     assert tr.header.frame_id == "map"
@@ -221,7 +225,7 @@ def test_missing_odom_is_a_diagnostic_and_nothing_is_broadcast(tf_node):
     node, got, spin_until, client = tf_node(publish_tf=True, map_frame="world",
                                             camera_extrinsic="tf")
     _publish_tf(client, spin_until, node, [("base_link", "cam", T_BASE_FROM_CAM, 0)], [])
-    _accept(node)
+    _accept(node, spin_until)
     assert spin_until(lambda: got["pose"])               # the pose is still published
     node._periodic_diagnostics()
     assert spin_until(lambda: any("odom" in kv.value for d in got["diag"]
@@ -229,7 +233,7 @@ def test_missing_odom_is_a_diagnostic_and_nothing_is_broadcast(tf_node):
     assert not got["tf"] and node.counts["tf_missing"] == 1
     # the image's frame has no extrinsic on TF: no base pose, a diagnostic, no crash
     got["pose"].clear()
-    _accept(node, frame_id="other_cam")
+    _accept(node, spin_until, frame_id="other_cam")
     assert node.counts["tf_missing"] == 2 and "other_cam" in node.tf_problem
     assert not got["tf"]
 
@@ -238,7 +242,7 @@ def test_base_pose_from_the_extrinsic_parameters(tf_node):
     xyz_rpy = [0.4, 0.0, 0.2, -math.pi / 2, 0.0, -math.pi / 2]
     node, got, spin_until, _ = tf_node(camera_extrinsic="parameter", pose_of="base",
                                        base_from_camera_xyz_rpy=xyz_rpy, camera_height=0.8)
-    _accept(node)
+    _accept(node, spin_until)
     assert spin_until(lambda: got["pose"])
     expected = invert_transform(T_CAM_FROM_WORLD) @ invert_transform(
         frames.base_from_camera(xyz_rpy, 0.8))
