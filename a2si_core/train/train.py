@@ -25,252 +25,51 @@ augmentation, Bernoulli actions, fine-pair sampling) is drawn from generators se
 
 ``a2si-train --export CKPT --out FILE [--half]`` writes a deployable checkpoint (weights +
 config + data/metrics metadata, training state stripped).
+
+Modules: ``config`` (TrainConfig, the flags generated from it), ``augment``, ``distributed``,
+``rng``, ``export``, ``targets`` and ``losses``; this one holds the ``Trainer`` and the command
+line, and re-exports the names the tests and scripts import from here. Over 400 lines because
+``Trainer`` (about 320: data, state and resume, the step, validation, the epoch loop) is one
+object whose parts share its state; it is kept whole.
 """
 from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import json
 import logging
 import math
-import os
-import random
 import sys
 import time
-import typing
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
 from a2si_core.checkpoint import load_checkpoint, save_checkpoint
-from a2si_core.config import (PRESETS, ModelConfig, apply_inference_overrides, apply_overrides,
-                              make_config, parse_value, split_key_value)
 from a2si_core.data.sources import ConcatPairs, open_frames, open_pairs
-from a2si_core.geometry import invert_transform, make_transform, transform_points
 from a2si_core.model.a2si import A2SI, prepare_inputs
 from a2si_core.model.agents import STAGE_REINFORCE, TriStageSchedule, reinforce_loss
+from a2si_core.train.augment import augment_pair
+from a2si_core.train.config import (RESUMABLE_CHANGES, AugmentConfig, TrainConfig,
+                                    add_config_flags, config_from_args, loss_config, mix_config)
+from a2si_core.train.distributed import DistInfo, all_true, init_distributed, parameter_checksum
 from a2si_core.train.evaluate import evaluate_pairs
-from a2si_core.train.losses import LossConfig, total_loss
+from a2si_core.train.export import export_checkpoint
+from a2si_core.train.losses import total_loss
+from a2si_core.train.rng import capture_rng, restore_rng, step_seed
 from a2si_core.train.targets import build_targets, matching_losses
+
+__all__ = ["TRAIN_STATE_FORMAT", "AugmentConfig", "DistInfo", "TrainConfig", "Trainer",
+           "augment_pair", "build_parser", "config_from_args", "export_checkpoint",
+           "init_distributed", "loss_config", "main", "mix_config", "parameter_checksum"]
 
 log = logging.getLogger("a2si.train")
 
 TRAIN_STATE_FORMAT = "a2si-train-state/1"
 
-
-# --------------------------------------------------------------------------------------------
-# Configuration
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class AugmentConfig:
-    """Geometric augmentation of a training pair (``augment_pair``): the cloud is moved and
-    thinned, the ground truth follows."""
-    enabled: bool = True
-    max_rotation_deg: float = 10.4            # about a random axis through the cloud centre
-    translation_std: float = 0.1 / math.sqrt(3.0)  # metres per axis
-    jitter: float = 0.0025                    # metres, uniform +-
-    max_points: int = 30000                   # random thinning of the input cloud
-
-
-@dataclass
-class TrainConfig:
-    """Everything a training run depends on (stored in its checkpoints; a resume must match it
-    except for ``_RESUMABLE_CHANGES``); ``a2si-train``'s flags are generated from its fields."""
-    preset: str = "live"
-    variant: str = "M8"
-    overrides: list[str] = field(default_factory=list)   # "section.key=value" on the preset
-    epochs: int = 20
-    iters_per_epoch: int = 0                  # 0 = one pass over the training pairs
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    lr_decay: float = 0.95                    # multiplied into lr after every epoch
-    grad_clip: float = 0.0                    # max grad norm, 0 = off (the baseline: off)
-    seed: int = 0
-    checkpoint_every: int = 0                 # also save last.pt every N iterations (0 = epochs only)
-    keep_epoch_checkpoints: bool = True       # epoch_NNN.pt next to last.pt
-    supervision_pixel_stride: int = 2         # pixels (network input) used for patch overlaps
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    data: list[str] = field(default_factory=list)         # "dataset:root" or manifest paths
-    split: str = "all"
-    frames: str | None = None                 # "START:END" for the real data (END exclusive)
-    image_stride: int = 25
-    val_data: list[str] = field(default_factory=list)
-    val_split: str = "all"
-    val_frames: str | None = None
-    val_image_stride: int = 25
-    val_every: int = 0                        # epochs between validations (0 = never)
-    val_max_pairs: int = 0                    # 0 = all validation pairs
-    init: str | None = None                   # checkpoint whose weights start the run (fine-tune)
-    novel_views: float = 0.0                  # share of samples whose image is a novel view
-    map_crops: float = 0.0                    # share of samples whose cloud is a training-map crop
-    photometric: bool = False                 # photometric augmentation of the training images
-
-    def to_dict(self) -> dict:
-        """Plain nested dict (the checkpoint's ``train_config``)."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        """The inverse of ``to_dict``; unknown keys are a ValueError naming them."""
-        d = dict(d)
-        aug = AugmentConfig(**d.pop("augment", {}))
-        loss = LossConfig(**d.pop("loss", {}))
-        known = {f.name for f in dataclasses.fields(cls)}
-        extra = set(d) - known
-        if extra:
-            raise ValueError(f"unknown training config key(s): {sorted(extra)}")
-        return cls(augment=aug, loss=loss, **d)
-
-    def model_config(self) -> ModelConfig:
-        """The model config: the preset and variant with ``overrides`` applied."""
-        return apply_overrides(make_config(self.preset, self.variant), self.overrides)
-
-
-# Fields that may change between the runs of one run folder without breaking its resume.
-_RESUMABLE_CHANGES = {"epochs", "checkpoint_every", "val_every", "val_max_pairs",
-                      "keep_epoch_checkpoints"}
-
-
-# --------------------------------------------------------------------------------------------
-# Data
-# --------------------------------------------------------------------------------------------
-
-def mix_config(tcfg: TrainConfig):
-    """The MixConfig of --novel-views / --map-crops / --photometric, or None when all are off
-    (the pairs are then used as they are)."""
-    from a2si_core.data.photometric import PhotometricConfig
-    from a2si_core.data.training_mix import MixConfig
-
-    if not (tcfg.novel_views or tcfg.map_crops or tcfg.photometric):
-        return None
-    return MixConfig(novel_views=tcfg.novel_views, map_crops=tcfg.map_crops,
-                     photometric=PhotometricConfig() if tcfg.photometric else None)
-
-
-def augment_pair(points: np.ndarray, T_cam_from_cloud: np.ndarray, rng: np.random.Generator,
-                 cfg: AugmentConfig, colors: np.ndarray | None = None
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """The baseline's cloud augmentation; returns (points', T_cam_from_cloud', colors')
-    consistent.
-
-    points' = R (p - c) + c + t (+ jitter), c the cloud centre, R a rotation by at most
-    ``max_rotation_deg`` about a random axis, t ~ N(0, translation_std^2) per axis; the GT
-    becomes ``T_cam_from_cloud @ inv(A)`` with A that rigid motion. At most ``max_points``
-    points are kept at random, first; ``colors`` ((N,3) per point, or None) keep the same
-    rows. The random draws do not depend on ``colors``.
-    """
-    points = np.asarray(points, dtype=np.float32)
-    if len(points) > cfg.max_points:
-        keep = np.sort(rng.choice(len(points), cfg.max_points, replace=False))
-        points = points[keep]
-        if colors is not None:
-            colors = colors[keep]
-    if not cfg.enabled:
-        return points, T_cam_from_cloud, colors
-    axis = rng.normal(size=3)
-    axis /= max(np.linalg.norm(axis), 1e-12)
-    angle = np.radians(rng.uniform(0.0, cfg.max_rotation_deg))
-    R, _ = cv2.Rodrigues(axis * angle)
-    c = points.astype(np.float64).mean(axis=0)
-    t = rng.normal(0.0, cfg.translation_std, size=3)
-    A = make_transform(R, c - R @ c + t)
-    out = transform_points(A, points.astype(np.float64))
-    out += rng.uniform(-cfg.jitter, cfg.jitter, size=out.shape)
-    return out.astype(np.float32), T_cam_from_cloud @ invert_transform(A), colors
-
-
-# --------------------------------------------------------------------------------------------
-# Distributed helpers
-# --------------------------------------------------------------------------------------------
-
-@dataclass
-class DistInfo:
-    """This process's place in a (torchrun) process group; the defaults are a single process."""
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        """Whether there are several processes."""
-        return self.world_size > 1
-
-    @property
-    def main(self) -> bool:
-        """Whether this is rank 0, the process that logs, validates and writes."""
-        return self.rank == 0
-
-
-def init_distributed(device: str) -> DistInfo:
-    """torchrun's environment -> process group (NCCL for CUDA, gloo for CPU); single process
-    otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    if not dist.is_initialized():
-        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    return DistInfo(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def _all_true(flag: bool, info: DistInfo, device: torch.device) -> bool:
-    """True when ``flag`` holds on every process (NCCL needs the tensor on the GPU)."""
-    if not info.enabled:
-        return flag
-    t = torch.tensor([1.0 if flag else 0.0], device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MIN)
-    return bool(t.item() > 0.5)
-
-
-def parameter_checksum(model: torch.nn.Module) -> float:
-    """Sum of every parameter (float64): equal on every rank when the replicas agree."""
-    return float(sum(p.detach().double().sum().item() for p in model.parameters()))
-
-
-# --------------------------------------------------------------------------------------------
-# RNG
-# --------------------------------------------------------------------------------------------
-
-def step_seed(seed: int, epoch: int, iteration: int, rank: int) -> int:
-    """The seed of one training step's generators, from (seed, epoch, iteration, rank) alone,
-    so a resumed run draws what the uninterrupted one would."""
-    return int(np.random.SeedSequence([seed, epoch, iteration, rank]).generate_state(1)[0])
-
-
-def capture_rng() -> dict:
-    """Global RNG states as plain containers (weights_only-loadable)."""
-    np_state = np.random.get_state()
-    state = {"torch": torch.get_rng_state(), "python": random.getstate(),
-             "numpy": {"name": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
-                       "pos": int(np_state[2]), "has_gauss": int(np_state[3]),
-                       "cached": float(np_state[4])}}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def restore_rng(state: dict) -> None:
-    """Set the global RNGs back to a ``capture_rng`` state."""
-    torch.set_rng_state(state["torch"])
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), py[2]))
-    n = state["numpy"]
-    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"],
-                         n["has_gauss"], n["cached"]))
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-# --------------------------------------------------------------------------------------------
-# The trainer
-# --------------------------------------------------------------------------------------------
 
 class Trainer:
     """One run folder: config, checkpoints (last.pt, epoch_NNN.pt, best.pt), metrics.jsonl,
@@ -395,7 +194,7 @@ class Trainer:
             raise ValueError(f"{path} holds no training state; start a new --run-dir")
         old = TrainConfig.from_dict(st["train_config"])
         changed = [k for k, v in old.to_dict().items()
-                   if v != self.tcfg.to_dict()[k] and k not in _RESUMABLE_CHANGES]
+                   if v != self.tcfg.to_dict()[k] and k not in RESUMABLE_CHANGES]
         if changed:
             raise ValueError(f"{self.run_dir} was started with other settings ({', '.join(changed)}"
                              f"); resume it with the same arguments or use a new --run-dir")
@@ -438,7 +237,7 @@ class Trainer:
             full = reinforce_loss(outputs.agents, task, info.alpha, self.cfg.agents)
         terms = total_loss(coarse, fine, full, self.tcfg.loss)
         loss = terms["loss"]
-        ok = _all_true(bool(torch.isfinite(loss)), self.dist, self.device)
+        ok = all_true(bool(torch.isfinite(loss)), self.dist, self.device)
         self.optimizer.zero_grad(set_to_none=True)
         if ok:
             loss.backward()
@@ -591,130 +390,15 @@ class Trainer:
                 "last_loss": last}
 
 
-# --------------------------------------------------------------------------------------------
-# Export
-# --------------------------------------------------------------------------------------------
-
-def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True,
-                      metadata: dict | None = None, overrides: list[str] = ()) -> Path:
-    """A training checkpoint -> a deployable one (weights + config + data/metrics metadata);
-    ``overrides`` may change its matching and PnP settings (the deployed defaults)."""
-    ckpt = load_checkpoint(src)
-    cfg = apply_inference_overrides(ckpt.config, list(overrides))
-    model = A2SI(ckpt.config)
-    model.load_state_dict(ckpt.state_dict)
-    meta = {k: v for k, v in ckpt.metadata.items()
-            if k not in ("train_state", "version", "created", "dtype")}
-    st = ckpt.metadata.get("train_state") or {}
-    if st:
-        meta["training"] = {"train_config": st.get("train_config"), "best": st.get("best"),
-                            "train_seconds": st.get("train_seconds"),
-                            "world_size": st.get("world_size")}
-    meta["source"] = str(src)
-    if overrides:
-        meta["inference_overrides"] = list(overrides)
-    meta.update(metadata or {})
-    return save_checkpoint(dst, model, cfg, meta, half=half)
-
-
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
-
-# a2si-train's flags for the TrainConfig fields, in --help order. Each flag takes its type and
-# default from the field and its name from the field's (dashes for underscores) unless "flag"
-# says otherwise; the rest are argparse's keywords. A bool field defaulting to True is a --no-...
-# flag; a list field is repeatable; "augment.max_points" is a field of TrainConfig.augment;
-# "loss" collects LossConfig KEY=VALUE settings (``loss_config``). Fields with no entry here
-# (augment's rotation, translation and jitter) have no flag.
-_SPLITS = ["train", "val", "test", "all"]
-_FIELD_FLAGS: dict[str, dict] = {
-    "preset": dict(choices=sorted(PRESETS)),
-    "variant": dict(choices=[f"M{i}" for i in range(1, 9)]),
-    "overrides": dict(flag="--set", metavar="KEY=VALUE",
-                      help="model config override, e.g. point.max_points=4000 (repeatable); with "
-                           "--export: matching.* and pnp.* only, the deployed defaults"),
-    "loss": dict(metavar="KEY=VALUE", help="loss setting (a LossConfig field), e.g. "
-                 "fine_neg_radius_3d=0.05 (repeatable)"),
-    "data": dict(metavar="SPEC",
-                 help="7scenes:ROOT, rgbdv2:ROOT, synthetic:DIR or a manifest (repeatable)"),
-    "split": dict(choices=_SPLITS),
-    "frames": dict(metavar="START:END[,...]",
-                   help="frame range(s) of the data, END exclusive (e.g. 0:450; 0:275,475:600 "
-                        "for the far-view split)"),
-    "image_stride": {},
-    "val_data": dict(metavar="SPEC"),
-    "val_split": dict(choices=_SPLITS),
-    "val_frames": dict(metavar="START:END"),
-    "val_image_stride": {},
-    "val_every": dict(help="epochs (0 = never)"),
-    "val_max_pairs": {},
-    "epochs": {},
-    "iters_per_epoch": dict(help="iterations per epoch and process (0 = one pass over the pairs)"),
-    "lr": {},
-    "weight_decay": {},
-    "lr_decay": dict(help="per epoch"),
-    "grad_clip": {},
-    "seed": {},
-    "checkpoint_every": dict(help="also save last.pt every N iterations"),
-    "keep_epoch_checkpoints": dict(flag="--no-epoch-checkpoints"),
-    "augment.enabled": dict(flag="--no-augment"),
-    "augment.max_points": dict(flag="--max-points", help="random thinning of the training clouds"),
-    "novel_views": dict(metavar="FRACTION",
-                        help="share of training samples whose image is rendered from the fused "
-                             "training map at a pose near the recorded one (0 = off)"),
-    "map_crops": dict(metavar="FRACTION",
-                      help="share of training samples whose cloud is a frustum crop of the fused "
-                           "training map, the node's map-mode input (0 = off)"),
-    "photometric": dict(help="photometric augmentation of the training images (brightness, "
-                             "contrast, gamma, colour, blur, noise)"),
-    "supervision_pixel_stride": dict(flag="--supervision-stride",
-                                     help="pixel stride of the GT patch overlaps (network input "
-                                          "pixels)"),
-    "init": dict(metavar="CKPT",
-                 help="start from CKPT's weights (same preset/variant architecture), e.g. to "
-                      "fine-tune on corrected data; optimiser and schedule start afresh"),
-}
-
-
-def _field_type_and_default(path: str):
-    """The type hint and default value of the TrainConfig field ``path`` ("a" or "a.b")."""
-    owner = TrainConfig()
-    *sections, name = path.split(".")
-    for section in sections:
-        owner = getattr(owner, section)
-    return typing.get_type_hints(type(owner))[name], getattr(owner, name)
-
-
-def _add_field_flag(ap: argparse.ArgumentParser, path: str, options: dict) -> None:
-    """One flag of ``_FIELD_FLAGS``; its value lands in ``args.<path with _ for .>``."""
-    kw = dict(options)
-    flag = kw.pop("flag", "--" + path.rsplit(".", 1)[-1].replace("_", "-"))
-    kw["dest"] = path.replace(".", "_")
-    hint, default = _field_type_and_default(path)
-    if hint is bool:
-        kw["action"] = "store_false" if default else "store_true"
-    else:
-        if "choices" not in kw:   # the metavar argparse derives from the flag, not ``dest``
-            kw.setdefault("metavar", flag.lstrip("-").replace("-", "_").upper())
-        if path == "loss" or typing.get_origin(hint) is list:
-            kw.update(action="append", default=[])
-        else:
-            scalar = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
-            kw.update(type=scalar, default=default)
-    ap.add_argument(flag, **kw)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    """``a2si-train``'s parser: ``--run-dir``, one flag per ``_FIELD_FLAGS`` entry, then the
-    flags of the invocation (device, threads, export...) that are not training settings."""
+    """``a2si-train``'s parser: ``--run-dir``, the TrainConfig flags (``add_config_flags``),
+    then the flags of the invocation (device, threads, export...) that are not settings."""
     ap = argparse.ArgumentParser(prog="a2si-train", description=(
         "Train A2SI (presets paper/live, variants M1-M8). Re-run the same command to resume "
         "from RUN_DIR/last.pt. Multi-process: torchrun --nproc_per_node N -m "
         "a2si_core.train.train ..."))
     ap.add_argument("--run-dir", help="output folder (checkpoints, metrics.jsonl, tb/)")
-    for path, options in _FIELD_FLAGS.items():
-        _add_field_flag(ap, path, options)
+    add_config_flags(ap)
     ap.add_argument("--stop-after", type=int, default=None,
                     help="stop after N iterations of this invocation (saving last.pt)")
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -726,33 +410,6 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with --export: keep float32 (default float16 storage)")
     ap.add_argument("--metrics-json", help="with --export: a2si-eval JSON whose 'mean' is stored")
     return ap
-
-
-def loss_config(overrides: list[str]) -> LossConfig:
-    """The default LossConfig with ``KEY=VALUE`` overrides; unknown keys and values that do not
-    parse as the field's type are a ValueError naming them."""
-    values = dataclasses.asdict(LossConfig())
-    for item in overrides:
-        key, text = split_key_value(item, "--loss")
-        if key not in values:
-            raise ValueError(f"--loss '{item}': unknown loss setting '{key}', expected one of "
-                             f"{', '.join(sorted(values))}")
-        try:
-            values[key] = parse_value(text, values[key])
-        except ValueError:
-            raise ValueError(f"--loss '{item}': expected {type(values[key]).__name__}, "
-                             f"got '{text}'") from None
-    return LossConfig(**values)
-
-
-def config_from_args(args) -> TrainConfig:
-    """The TrainConfig of ``build_parser`` arguments: each ``_FIELD_FLAGS`` flag into its field
-    (``augment.*`` into an AugmentConfig, ``loss`` through ``loss_config``)."""
-    values = {path: getattr(args, path.replace(".", "_")) for path in _FIELD_FLAGS}
-    values = {k: list(v) if isinstance(v, list) else v for k, v in values.items()}
-    augment = {k.split(".", 1)[1]: values.pop(k) for k in list(values) if k.startswith("augment.")}
-    values["loss"] = loss_config(values["loss"])
-    return TrainConfig(augment=AugmentConfig(**augment), **values)
 
 
 def main(argv=None) -> int:
