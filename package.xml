@@ -15,6 +15,12 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
+  <!-- /tf and /tf_static (tf2 itself is not used: the node keeps its own transform tree) -->
+  <exec_depend>tf2_msgs</exec_depend>
+  <!-- rclpy.lifecycle: the node is a managed node -->
+  <exec_depend>lifecycle_msgs</exec_depend>
+  <!-- /clock on bag replay (bags/replay.py) -->
+  <exec_depend>rosgraph_msgs</exec_depend>
   <!-- `ros2 launch a2si_ros register_node.launch.xml` (XML launch: launch_xml, no Python
        launch file); rviz2 is left out on purpose: headless robots need not pull Qt for it. -->
   <exec_depend>ros2launch</exec_depend>

@@ -167,3 +167,23 @@ def test_setup_installs_the_launch_and_rviz_files(monkeypatch):
                  for f in files}
     assert (f"share/{PACKAGE}/launch", "launch/register_node.launch.xml") in installed
     assert (f"share/{PACKAGE}/rviz", "rviz/a2si.rviz") in installed
+
+
+def test_package_xml_lists_every_ros_package_the_code_imports():
+    """rosdep installs what package.xml names: every ROS package imported by a2si_ros and
+    bags (rclpy, *_msgs, *_srvs, rcl_interfaces) must be an exec_depend."""
+    import ast
+    depends = {e.text for e in ET.parse(REPO / "package.xml").getroot().iter("exec_depend")}
+    imported = set()
+    for path in list((REPO / "a2si_ros").glob("*.py")) + list((REPO / "bags").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.module else [])
+            for name in names:
+                top = name.split(".")[0]
+                if top in ("rclpy", "rcl_interfaces", "builtin_interfaces") or \
+                        top.endswith(("_msgs", "_srvs")):
+                    imported.add(top)
+    assert {"rclpy", "tf2_msgs"} <= imported
+    assert imported <= depends, f"imported but not in package.xml: {imported - depends}"
+    assert "lifecycle_msgs" in depends            # what rclpy.lifecycle imports
