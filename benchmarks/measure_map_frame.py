@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from a2si_core.bench import NODE_MAP, SHARED_DATA, prepare_real_input, tile_map
+from a2si_core.bench.real import NODE_MAP, SHARED_DATA, prepare_real_input, tile_map
 from a2si_core.geometry import make_transform
 from a2si_core.localization import MapIndex, frustum_mask
 from a2si_core.metrics import evaluate_pair
