@@ -37,6 +37,10 @@ wrong (count of values, a non-number, NaN/Inf, a block that is no rotation).
 
 Frame selection. ``frames`` keeps the frames whose index (the number in the file name) is in
 it: a ``range``, any iterable of ints, a ``slice`` or a ``(start, end)`` pair (end exclusive).
+
+One module of about 500 lines for both layouts: the two readers (a class each) share the
+``Frame`` / ``Sequence`` / ``Reader`` types, the frame selection, the image loaders and the
+strict file parsers, which are most of it; ``open_reader`` is the one entry point.
 """
 from __future__ import annotations
 
