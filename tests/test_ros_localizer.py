@@ -1,0 +1,73 @@
+"""The node's per-image policy without ROS (a2si_core.localizer, issue 20 item 9 / issue 22):
+what an offline evaluator drives. A stand-in registrar returns chosen results, so each test
+checks the gate, the outcome kinds and the map-mode state the node relies on."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from a2si_core.geometry import make_transform
+from a2si_core.localizer import NOT_REGISTERED, REGISTERED, REJECTED, Localizer
+from a2si_core.node_params import defaults
+
+K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+IMAGE = np.zeros((120, 160, 3), np.uint8)
+SECOND = 10**9
+
+
+class Registrar:
+    """Hands out the queued results; records the points each call was given."""
+
+    def __init__(self, *results):
+        self.results, self.calls, self.tracking = list(results), [], None
+
+    def register(self, image, K_, points, colors=None, prior=None):
+        self.calls.append((np.asarray(points), prior))
+        return self.results.pop(0)
+
+
+def result(x: float, inliers: int = 50, registered: bool = True):
+    return SimpleNamespace(registered=registered, reason="" if registered else "too few matches",
+                           T_cam_from_cloud=make_transform(np.eye(3), [x, 0.0, 0.0]),
+                           num_inliers=inliers, inlier_ratio=0.5, pnp_iterations=10,
+                           pnp_seeding="no prior")
+
+
+def test_fragment_outcomes_and_the_jump_gate():
+    reg = Registrar(result(0.0), result(5.0), result(0.2, inliers=3),
+                    result(0.0, registered=False), result(5.0))
+    loc = Localizer(reg, defaults(), map_mode=False)
+    cloud = np.zeros((100, 3), np.float32)
+    first = loc.localize(IMAGE, K, 1 * SECOND, cloud, "world")
+    assert first.status == REGISTERED and first.message == "registered with 50 inliers"
+    assert loc.accepted[0] == SECOND and first.cloud_frame == "world"
+    jump = loc.localize(IMAGE, K, 1 * SECOND + SECOND // 2, cloud, "world")
+    assert jump.status == REJECTED and "implausible jump of 5.00 m" in jump.message
+    few = loc.localize(IMAGE, K, 2 * SECOND, cloud, "world")
+    assert few.status == REJECTED and "3 inliers < min_inliers 15" in few.message
+    miss = loc.localize(IMAGE, K, 3 * SECOND, cloud, "world")
+    assert miss.status == NOT_REGISTERED and miss.message == "not registered: too few matches"
+    # past jump_timeout (2 s) the old pose no longer constrains: accepted
+    assert loc.localize(IMAGE, K, 4 * SECOND, cloud, "world").status == REGISTERED
+
+
+def test_map_mode_needs_a_map_then_follows_the_prior_and_goes_lost():
+    p = {**defaults(), "mode": "map", "global_search": False, "max_rejections": 2}
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    reg = Registrar(*[result(0.0, inliers=1)] * 3)
+    loc = Localizer(reg, p, map_mode=True)
+    out = loc.localize(IMAGE, K, SECOND)
+    assert out.status == NOT_REGISTERED and "no map received" in out.message
+    assert "indexed in" in loc.set_map(wall, None, "map")
+    assert "index kept" in loc.set_map(wall.copy(), None, "map")       # same content
+    assert loc.localize(IMAGE, K, SECOND).message == "no prior pose and global_search is off"
+    loc.set_prior(np.eye(4))                                           # looking at the wall
+    out = loc.localize(IMAGE, K, 2 * SECOND)
+    assert out.status == REJECTED and "prior from topic, crop of" in out.message
+    points, prior = reg.calls[0]
+    assert np.allclose(points[:, 2], 3.0) and np.allclose(prior, np.eye(4))
+    assert loc.tracker.state.value == "TRACKING"
+    loc.localize(IMAGE, K, 3 * SECOND)                                 # second rejection
+    assert loc.tracker.state.value == "LOST" and not loc.has_prior()
