@@ -42,7 +42,10 @@ class DiagnosticsMixin:
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 
     def _publish_status(self, status: DiagnosticStatus) -> None:
-        """Publish one status on /diagnostics, stamped with the node clock."""
+        """Publish one status on /diagnostics, stamped with the node clock (nothing once a
+        lifecycle cleanup released the publisher)."""
+        if self.pub_diag is None:
+            return
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)

@@ -191,17 +191,20 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         """The inference callback: the newest set in the slot, never an escaping exception."""
         # imported with the model in _build_registrar, not with this module (torch is heavy)
         from a2si_core.registrar import InputError
-        frame = self.slot.take()
+        # a cleanup (lifecycle) may release the localizer and publishers meanwhile: this
+        # inference finishes on what it started with, and publishes nothing after it
+        localizer = self.localizer
+        frame = self.slot.take() if localizer is not None else None
         if frame is None:
             return
         try:
             self._process(frame)
         except InputError as exc:     # the pair's data, named by the Registrar: not a fault here
-            self.localizer.on_failure()   # a prior that keeps failing must still end in LOST
+            localizer.on_failure()    # a prior that keeps failing must still end in LOST
             self._bad_input("pair", DiagnosticStatus.ERROR, f"refused by the registrar: {exc}",
                             frame.stamp_ns)
         except Exception as exc:  # the node must outlive any single bad frame
-            self.localizer.on_failure()
+            localizer.on_failure()
             self.counts["errors"] += 1
             self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")
             self._outcome(frame, DiagnosticStatus.ERROR, f"internal error: {exc}")
@@ -271,6 +274,8 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         """The accepted pose, with its covariance: the camera's (or with ``pose_of: base``
         the base's) in the cloud's frame; with ``publish_tf`` the transform on /tf."""
         p = self.p
+        if self.pub_pose is None:          # released by a lifecycle cleanup meanwhile
+            return
         frame_id = p["frame_id"] or cloud_frame
         T_cloud_from_cam = invert_transform(res.T_cam_from_cloud)
         inl = np.asarray(res.inliers, bool)

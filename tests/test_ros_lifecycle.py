@@ -80,6 +80,28 @@ def test_transitions_create_and_release_what_each_state_has(managed):
     assert node.localizer.map_points is None and node.trigger_shutdown() == SUCCESS
 
 
+def test_a_cleanup_during_inference_publishes_nothing_and_raises_nothing(managed):
+    """The lifecycle services run beside the inference thread: an image being registered
+    when cleanup releases the localizer and publishers finishes quietly."""
+    from a2si_core.geometry import make_transform
+    from test_ros_publish import _frame, _result
+    node = managed()
+    assert node.trigger_configure() == SUCCESS and node.trigger_activate() == SUCCESS
+
+    def register_then_cleanup(*_args, **_kwargs):
+        assert node.trigger_deactivate() == SUCCESS and node.trigger_cleanup() == SUCCESS
+        return _result(make_transform(np.eye(3), [0.0, 0.0, 2.0]))   # registered
+    node.registrar.register = register_then_cleanup
+    frame = _frame(node.get_clock().now().nanoseconds)
+    frame.cloud = np.zeros((100, 3), np.float32)
+    node.slot.put(frame)
+    node._infer()                                   # must not raise
+    assert node.localizer is None and node.pub_pose is None
+    assert node.counts["errors"] == 0 and node.counts["registered"] == 1
+    node.slot.put(frame)
+    node._infer()                                   # unconfigured: nothing happens
+
+
 def test_a_failed_configure_leaves_the_node_unconfigured(managed, tmp_path):
     node = managed(preset="", checkpoint=str(tmp_path / "missing.pt"))
     assert node.trigger_configure() == FAILURE
