@@ -28,8 +28,9 @@ import sys
 from pathlib import Path
 
 from a2si_core.metrics import json_safe
-from bags.evaluate_live import (DIAGNOSTICS_TOPIC, FASTDDS_PROFILE, NODE_POSE_TOPIC, REPO,
-                                evaluate_live, node_command, ros_environment)
+from a2si_ros.environment import FASTDDS_PROFILE, ros_environment
+from bags.evaluate_live import (DIAGNOSTICS_TOPIC, NODE_POSE_TOPIC, REPO, evaluate_live,
+                                node_command)
 from bags.evaluate_offline import (AcceptanceGate, MapLocalizer, evaluate_offline,
                                    node_parameters)
 from bags.records import FrameRecord, frame_record, map_from_cloud

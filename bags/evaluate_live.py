@@ -23,12 +23,12 @@ import numpy as np
 from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
+from a2si_ros.environment import ros_environment
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import BagInfo, Replayer, inspect_bag, read_frames, read_static_transforms
 
 REPO = Path(__file__).resolve().parents[1]
-FASTDDS_PROFILE = REPO / "config" / "fastdds.xml"
 
 # What the node publishes (a2si_ros/register_node.py); the evaluator subscribes to these.
 NODE_POSE_TOPIC = "/a2si/pose"   # set on the node through its pose_topic parameter
@@ -36,22 +36,6 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
 DISCOVERY_SETTLE_S = 1.0         # after the node subscribes: let discovery finish both ways
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
-
-
-def ros_environment(env: dict | None = None, domain_id: int | None = None) -> dict:
-    """A copy of ``env`` with the project's mandatory ROS settings filled in where unset:
-    loopback-only discovery, a domain id, a temporary log folder, the Fast DDS profile."""
-    env = dict(os.environ if env is None else env)
-    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    if domain_id is not None:
-        env["ROS_DOMAIN_ID"] = str(domain_id)
-    else:
-        env.setdefault("ROS_DOMAIN_ID", str(40 + os.getpid() % 30))
-    if "ROS_LOG_DIR" not in env:
-        env["ROS_LOG_DIR"] = tempfile.mkdtemp(prefix="a2si-roslog-")
-    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in env and FASTDDS_PROFILE.is_file():
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
-    return env
 
 
 def node_command(info: BagInfo, checkpoint: str | None, pose_topic: str,

@@ -22,7 +22,7 @@ def node_parameters(node_args: list[str] | None) -> dict:
     """The node's parameter defaults with the ``-p name:=value`` pairs of ``node_args``
     applied (values parsed as the node's YAML would), so offline runs use the live settings."""
     import yaml
-    from a2si_ros.register_node import PARAMETERS
+    from a2si_core.node_params import PARAMETERS
     params = {k: v[0] for k, v in PARAMETERS.items()}
     args = list(node_args or [])
     for i, arg in enumerate(args):
