@@ -145,6 +145,16 @@ class PnPConfig:
     # map or fused fragment holds surfaces the image cannot see); 0 disables the test.
     guided_visibility_margin: float = 0.0
     guided_visibility_cells: int = 4
+    # A second hypothesis (a2si_core/verification.py): PnP over fine points matched against the
+    # whole image (no patch step), refined like the first; the pose whose projection agrees best
+    # with the fine image features is kept. Off by default (the paper's pipeline has one pose).
+    global_hypothesis: bool = False
+    global_points: int = 1500                 # fine points matched globally (fixed random subset)
+    global_cell_stride: int = 2               # every n-th fine cell along both axes is a candidate
+    global_iterations: int = 2000             # RANSAC iterations of the second hypothesis
+    verify_window: int = 1                    # agreement: best cosine within +-n fine cells
+    # agreement's visibility test: metres behind the nearest depth in a block (as guided_*)
+    verify_visibility_margin: float = 0.1
 
 
 @dataclass

@@ -341,8 +341,8 @@ def _oracle(reg: Registrar, T: np.ndarray, K_net: np.ndarray):
         idx = torch.from_numpy(np.nonzero(ok)[0])
         empty = torch.zeros(0, dtype=torch.long)
         return Correspondences(torch.from_numpy(uv[ok]).float(), outputs.pcd_points_f[idx], idx,
-                               idx, torch.ones(len(idx)), CoarseMatches(empty, empty,
-                                                                        torch.zeros(0)))
+                               idx, torch.ones(len(idx)), torch.zeros(len(idx), dtype=torch.long),
+                               CoarseMatches(empty, empty, torch.zeros(0)))
     return match
 
 

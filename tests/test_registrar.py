@@ -105,7 +105,8 @@ def _oracle_match(K_net, T, size):
         idx = torch.from_numpy(np.nonzero(ok)[0])
         empty = torch.zeros(0, dtype=torch.long)
         return Correspondences(torch.from_numpy(uv[ok]).float(), outputs.pcd_points_f[idx], idx,
-                               idx, torch.ones(len(idx)), CoarseMatches(empty, empty, torch.zeros(0)))
+                               idx, torch.ones(len(idx)), torch.zeros(len(idx), dtype=torch.long),
+                               CoarseMatches(empty, empty, torch.zeros(0)))
     return oracle
 
 
@@ -139,7 +140,7 @@ def test_too_few_correspondences_is_a_normal_unregistered_result(monkeypatch):
     def three(outputs, cfg=None):
         c = full(outputs, cfg)
         return Correspondences(c.pixels[:3], c.points[:3], c.point_indices[:3],
-                               c.pixel_indices[:3], c.scores[:3], c.coarse)
+                               c.pixel_indices[:3], c.scores[:3], c.pair_indices[:3], c.coarse)
 
     monkeypatch.setattr(reg.model, "match", three)
     cloud = CLOUD.copy()

@@ -286,6 +286,7 @@ class Correspondences:
     point_indices: torch.Tensor  # (F,) long into the fine points
     pixel_indices: torch.Tensor  # (F,) long into the flattened fine map
     scores: torch.Tensor         # (F,) cosine similarity
+    pair_indices: torch.Tensor   # (F,) long into ``coarse``: the patch pair each came from
     coarse: CoarseMatches        # the patch pairs they came from
 
 
@@ -515,4 +516,5 @@ class A2SI(nn.Module):
         return Correspondences(pixels=outputs.img_coords_f[fine.pixel_indices],
                                points=outputs.pcd_points_f[fine.point_indices],
                                point_indices=fine.point_indices, pixel_indices=fine.pixel_indices,
-                               scores=fine.scores, coarse=coarse)
+                               scores=fine.scores, pair_indices=fine.pair_indices,
+                               coarse=coarse)

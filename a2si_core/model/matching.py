@@ -34,6 +34,7 @@ class FineMatches:
     pixel_indices: torch.Tensor  # (F,) long, into the flattened fine map (row * W_f + col)
     point_indices: torch.Tensor  # (F,) long, into the fine points
     scores: torch.Tensor         # (F,) cosine similarity
+    pair_indices: torch.Tensor   # (F,) long, into the coarse matches: the patch pair it came from
 
 
 def mutual_topk_mask(similarity: torch.Tensor, k: int) -> torch.Tensor:
@@ -127,7 +128,7 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
         cfg: MatchingConfig.
 
     Returns:
-        FineMatches, deduplicated, best first.
+        FineMatches, deduplicated, best first; ``pair_indices`` index ``coarse``'s pairs.
     """
     device = img_feats_f.device
     num_points = pcd_feats_f.shape[0]
@@ -139,7 +140,7 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
     pixel_counts = img_patch_pixel_mask.sum(dim=1)                       # (M,)
     order = torch.argsort(pixel_counts[coarse.img_indices], stable=True)
     img_order, pcd_order = coarse.img_indices[order], coarse.pcd_indices[order]
-    pix_all, pts_all, score_all = [], [], []
+    pix_all, pts_all, score_all, pair_all = [], [], [], []
     for start in range(0, img_order.numel(), cfg.fine_batch):
         img_idx = img_order[start:start + cfg.fine_batch]
         pcd_idx = pcd_order[start:start + cfg.fine_batch]
@@ -161,19 +162,22 @@ def fine_matching(img_feats_f: torch.Tensor, pcd_feats_f: torch.Tensor,
         pix_all.append(pix[b, i])
         pts_all.append(pts[b, j])
         score_all.append(sim[b, i, j])
+        pair_all.append(order[start:start + cfg.fine_batch][b])
     if not pix_all:
         empty = torch.zeros(0, dtype=torch.long, device=device)
-        return FineMatches(empty, empty, img_feats_f.new_zeros(0))
+        return FineMatches(empty, empty, img_feats_f.new_zeros(0), empty)
     pix, pts, scores = torch.cat(pix_all), torch.cat(pts_all), torch.cat(score_all)
-    # Dedup: best score first, then the first occurrence of each (pixel, point) key survives.
-    order = torch.argsort(scores, descending=True)
-    pix, pts, scores = pix[order], pts[order], scores[order]
+    pairs = torch.cat(pair_all)
+    # Dedup: best score first, then the first occurrence of each (pixel, point) key survives
+    # (with the patch pair of its best score).
+    by_score = torch.argsort(scores, descending=True)
+    pix, pts, scores, pairs = pix[by_score], pts[by_score], scores[by_score], pairs[by_score]
     key = pix * (num_points + 1) + pts
     unique, inverse = torch.unique(key, return_inverse=True)
     first = torch.full((unique.numel(),), key.numel(), dtype=torch.long, device=device)
     first.scatter_reduce_(0, inverse, torch.arange(key.numel(), device=device), reduce="amin")
     first = torch.sort(first).values
-    return FineMatches(pix[first], pts[first], scores[first])
+    return FineMatches(pix[first], pts[first], scores[first], pairs[first])
 
 
 def _batched_mutual_topk(sim: torch.Tensor, k: int) -> torch.Tensor:

@@ -1,0 +1,119 @@
+"""Global matches and dense agreement (a2si_core.verification), and the registrar's choice
+between the patch matches' pose and the global matches' pose, on hand-made features: every
+fine point carries a random unit feature, and the image map holds, in each cell, the feature
+of the front-most point the true pose projects there (the rest are noise)."""
+import dataclasses
+import types
+
+import cv2
+import numpy as np
+import torch
+
+from a2si_core.config import make_config
+from a2si_core.geometry import make_transform, project, transform_points
+from a2si_core.registrar import Registrar
+from a2si_core.tracking import TrackingConfig
+from a2si_core.verification import dense_agreement, global_matches
+
+H_F, W_F, STRIDE, C = 60, 80, 4, 32          # fine map of a 240x320 network input
+K_NET = np.array([[260.0, 0.0, 159.5], [0.0, 260.0, 119.5], [0.0, 0.0, 1.0]])
+T_TRUE = make_transform(cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0], [0.1, 0.0, 2.5])
+
+
+def _scene(seed=0):
+    """Fine points on a plane in front of the camera, their features, and an image map that
+    holds them where T_TRUE projects them."""
+    rng = np.random.default_rng(seed)
+    cam = np.stack([rng.uniform(-1.1, 1.1, 1500), rng.uniform(-0.8, 0.8, 1500),
+                    np.full(1500, 2.5) + rng.uniform(-0.05, 0.05, 1500)], 1)
+    points = transform_points(np.linalg.inv(T_TRUE), cam)
+    feats = torch.nn.functional.normalize(torch.randn(len(points), C, generator=torch.Generator().manual_seed(seed)), dim=1)
+    img = torch.nn.functional.normalize(torch.randn(C, H_F, W_F, generator=torch.Generator().manual_seed(seed + 1)), dim=0)
+    uv, z = project(K_NET, transform_points(T_TRUE, points))
+    col, row = np.floor((uv + 0.5) / STRIDE).astype(int).T
+    inside = (col >= 0) & (col < W_F) & (row >= 0) & (row < H_F) & (z > 0)
+    img[:, row[inside], col[inside]] = feats[inside].T
+    vs, us = np.mgrid[0:H_F, 0:W_F]
+    coords = np.stack([us.ravel() * STRIDE + (STRIDE - 1) / 2, vs.ravel() * STRIDE + (STRIDE - 1) / 2], 1)
+    return types.SimpleNamespace(img_feats_f=img, img_coords_f=torch.from_numpy(coords).float(),
+                                 pcd_feats_f=feats, pcd_points_f=torch.from_numpy(points).float())
+
+
+def _pnp_cfg(**kw):
+    cfg = make_config("live", "M8").pnp
+    return dataclasses.replace(cfg, refine="cauchy", iterations=1000, **kw)
+
+
+def test_dense_agreement_is_highest_at_the_true_pose():
+    o = _scene()
+    cfg = _pnp_cfg()
+    at_truth = dense_agreement(T_TRUE, o.img_feats_f, o.pcd_feats_f, o.pcd_points_f, K_NET, STRIDE, cfg)
+    shifted = T_TRUE.copy()
+    shifted[:3, 3] += [0.3, 0.0, 0.0]
+    turned = make_transform(cv2.Rodrigues(np.array([0.0, 0.15, 0.0]))[0], [0, 0, 0]) @ T_TRUE
+    assert at_truth > 0.7       # < 1: cells that two points share hold one of them
+    for T in (shifted, turned):
+        assert dense_agreement(T, o.img_feats_f, o.pcd_feats_f, o.pcd_points_f, K_NET, STRIDE,
+                               cfg) < at_truth - 0.3
+
+
+def test_dense_agreement_of_a_pose_that_shows_nothing_is_minus_one():
+    o = _scene()
+    behind = T_TRUE.copy()
+    behind[2, 3] = -10.0
+    assert dense_agreement(behind, o.img_feats_f, o.pcd_feats_f, o.pcd_points_f, K_NET, STRIDE,
+                           _pnp_cfg()) == -1.0
+
+
+def test_global_matches_find_the_projections_and_repeat():
+    o = _scene()
+    cfg = _pnp_cfg(global_points=500, global_cell_stride=1)
+    pixels, points, scores = global_matches(o.img_feats_f, o.img_coords_f, o.pcd_feats_f,
+                                            o.pcd_points_f, cfg)
+    assert 100 < len(pixels) <= 500 and len(points) == len(scores) == len(pixels)
+    uv, _ = project(K_NET, transform_points(T_TRUE, points))
+    assert np.median(np.linalg.norm(uv - pixels, axis=1)) < STRIDE
+    again = global_matches(o.img_feats_f, o.img_coords_f, o.pcd_feats_f, o.pcd_points_f, cfg)
+    assert np.array_equal(again[0], pixels) and np.array_equal(again[1], points)
+
+
+def _registrar(cfg_pnp):
+    cfg = make_config("live", "M8")
+    cfg = dataclasses.replace(cfg, pnp=cfg_pnp, image=dataclasses.replace(cfg.image, fine_stride=STRIDE))
+    reg = object.__new__(Registrar)          # the post-matching steps only: no network needed
+    reg.cfg, reg.tracking = cfg, TrackingConfig()
+    return reg
+
+
+def test_the_global_hypothesis_wins_over_a_look_alike_cluster():
+    """The patch matches agree on a wrong pose (a dense look-alike cluster); the global matches
+    on the true one: the kept pose is the true one, with its inliers among both sets."""
+    from a2si_core.pnp import solve_pnp
+    o = _scene()
+    cfg = _pnp_cfg(global_hypothesis=True, global_points=800, guided=False)
+    reg = _registrar(cfg)
+    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.4, 0.0]))[0], [0.5, 0.0, 0.0]) @ T_TRUE
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix, _ = project(K_NET, transform_points(wrong, pts))
+    patch = solve_pnp(pix, pts, K_NET, cfg)
+    assert patch.registered
+    pnp, pixels_all, points_all, _ = reg._with_global_hypothesis(
+        patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
+    assert pnp.registered, pnp.reason
+    assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.05
+    assert len(pixels_all) > len(pix) and len(pnp.inliers) == len(pixels_all)
+    assert not pnp.inliers[:len(pix)].any()          # the look-alike cluster is not inlying
+
+
+def test_without_a_wrong_cluster_the_patch_pose_is_kept():
+    """Both hypotheses right: the result is a right pose (the choice cannot make it worse)."""
+    from a2si_core.pnp import solve_pnp
+    o = _scene()
+    cfg = _pnp_cfg(global_hypothesis=True, global_points=800, guided=False)
+    reg = _registrar(cfg)
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix, _ = project(K_NET, transform_points(T_TRUE, pts))
+    patch = solve_pnp(pix, pts, K_NET, cfg)
+    pnp, *_ = reg._with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
+    assert pnp.registered
+    assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.02
