@@ -24,24 +24,31 @@ def test_replay_publishes_bytes_as_is_at_rate(ros_env, tiny_bag):
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile
+    from rclpy.qos import DurabilityPolicy
     from sensor_msgs.msg import Image, PointCloud2
-    expected = {t: [bytes(raw) for _, _, raw in _messages(tiny_bag, [t])]
-                for t in ("/camera/image_raw", "/cloud/fragment")}
+    from tf2_msgs.msg import TFMessage          # ./run setup builds it into .venv
+    types = {"/camera/image_raw": Image, "/cloud/fragment": PointCloud2,
+             "/tf_static": TFMessage}
+    expected = {t: [bytes(raw) for _, _, raw in _messages(tiny_bag, [t])] for t in types}
+    assert len(expected["/tf_static"]) == 1                  # the bag's map -> cloud frames
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     try:
         node = rclpy.create_node("replay_test", context=ctx)
         got = {t: [] for t in expected}
-        for topic, cls in (("/camera/image_raw", Image), ("/cloud/fragment", PointCloud2)):
+        for topic, cls in types.items():
+            # /tf_static as tf2's static listener subscribes: latched (transient local)
+            qos = QoSProfile(depth=50, durability=DurabilityPolicy.TRANSIENT_LOCAL
+                             if topic == "/tf_static" else DurabilityPolicy.VOLATILE)
             node.create_subscription(cls, topic, lambda b, t=topic: got[t].append(bytes(b)),
-                                     QoSProfile(depth=50), raw=True)
+                                     qos, raw=True)
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(node)
         spin = threading.Thread(target=ex.spin, daemon=True)
         spin.start()
         rep = Replayer(node, tiny_bag, rate=2.0)
-        assert "/tf_static" in rep.skipped               # tf2_msgs has no rclpy package here
-        assert rep.wait_for_subscribers(["/camera/image_raw", "/cloud/fragment"], 10.0)
+        assert rep.skipped == [] and "/tf_static" in rep.publishers     # replayed too
+        assert rep.wait_for_subscribers(list(types), 10.0)
         t0 = time.monotonic()
         sent = rep.run()
         elapsed = time.monotonic() - t0
@@ -52,6 +59,7 @@ def test_replay_publishes_bytes_as_is_at_rate(ros_env, tiny_bag):
     finally:
         rclpy.try_shutdown(context=ctx)
     assert sent == sum(len(v) for v in expected.values()) + 2 * 5      # + camera_info, GT
+    assert sent == 5 * 4 + 1                             # every message of the bag, /clock aside
     assert got == expected                                             # byte for byte, in order
     bag_span = 4 * 10 / 30                                             # 5 images, 10 frames apart
     assert bag_span / 2 * 0.9 <= elapsed <= bag_span / 2 + 1.0
