@@ -20,7 +20,7 @@ def _ruff() -> list[str]:
 
 
 def test_ruff_check_passes():
-    paths = ["a2si_core", "a2si_ros", "bags", "tests", "setup.py"]
+    paths = ["a2si_core", "a2si_ros", "bags", "benchmarks", "tests", "setup.py"]
     out = subprocess.run(_ruff() + ["check", "--output-format", "concise", *paths], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
