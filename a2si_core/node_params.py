@@ -1,8 +1,8 @@
 """a2si_core.node_params: register_node's parameter table and its checks, without ROS.
 
 One table serves the node (a2si_ros.register_node declares every entry with a
-ParameterDescriptor built from it) and the offline evaluator (bags/evaluate.py reads the
-defaults and ranges to accept ``-p name:=value`` the way the node would), so offline
+ParameterDescriptor built from it) and the offline evaluator (bags/evaluate_offline.py reads
+the defaults and ranges to accept ``-p name:=value`` the way the node would), so offline
 evaluation needs no rclpy. Every entry is documented again, with its default, in
 config/register_node.yaml (a test holds the two equal).
 """
@@ -183,3 +183,14 @@ def tracking_config(values: dict) -> TrackingConfig:
     # itself needs >= 1
     return TrackingConfig(max_rejections=values["max_rejections"],
                           seeded_iterations=max(values["pnp_seeded_iterations"], 1))
+
+
+def pnp_overrides(values: dict) -> dict:
+    """The ``PnPConfig`` fields the ``pnp_*`` parameters override (0 / "model" = keep the
+    model config's), for ``dataclasses.replace`` on the registrar's ``cfg.pnp``."""
+    pnp = {k: v for k, v in (("reprojection_error", values["pnp_reprojection_error"]),
+                             ("iterations", values["pnp_iterations"]),
+                             ("confidence", values["pnp_confidence"])) if v}
+    if values["pnp_guided"] != "model":
+        pnp["guided"] = values["pnp_guided"] == "on"
+    return pnp

@@ -51,7 +51,7 @@ from sensor_msgs.msg import Image
 from a2si_core import localization
 from a2si_core.geometry import invert_transform
 from a2si_core.localizer import REGISTERED, REJECTED
-from a2si_core.node_params import PARAMETERS, check_value, cross_check
+from a2si_core.node_params import PARAMETERS, check_value, cross_check, pnp_overrides
 from a2si_ros.conversions import (ConversionError, make_pose_stamped,
                                   make_pose_with_covariance, numpy_to_image, to_model_image)
 from a2si_ros.diagnostics import DiagnosticsMixin
@@ -155,11 +155,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         from a2si_core.config import make_config
         from a2si_core.registrar import Registrar
         p = self.p
-        pnp = {k: v for k, v in (("reprojection_error", p["pnp_reprojection_error"]),
-                                 ("iterations", p["pnp_iterations"]),
-                                 ("confidence", p["pnp_confidence"])) if v}
-        if p["pnp_guided"] != "model":
-            pnp["guided"] = p["pnp_guided"] == "on"
+        pnp = pnp_overrides(p)
         device = p["device"]
         if device.startswith("cuda"):
             import torch

@@ -3,7 +3,9 @@
     a2si-bag-eval BAG [--live] [--rate R] [--checkpoint PATH] --json OUT.json [--out-dir DIR]
 
 - offline (default): reads every synchronised (image, camera_info, cloud) of the bag and runs
-  the ``Registrar`` on it directly; no frame is dropped, latency is the Registrar's own time.
+  the ``Registrar`` on it directly, through the node's own per-image policy
+  (``a2si_core.localizer.Localizer``: acceptance gate, map crops, tracker, global search);
+  no frame is dropped, latency is the time of that call.
 - ``--live``: starts ``register_node`` as its own process, replays the bag into live topics
   (serialized messages as recorded, ``--rate`` x real time), records the node's pose and
   ``/diagnostics``, then stops everything. A published image the node answered with no pose
@@ -31,14 +33,13 @@ from a2si_core.metrics import json_safe
 from a2si_ros.environment import FASTDDS_PROFILE, ros_environment
 from bags.evaluate_live import (DIAGNOSTICS_TOPIC, NODE_POSE_TOPIC, REPO, evaluate_live,
                                 node_command)
-from bags.evaluate_offline import (AcceptanceGate, MapLocalizer, evaluate_offline,
-                                   node_parameters)
+from bags.evaluate_offline import evaluate_offline, node_parameters
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import inspect_bag
 from bags.report import print_summary, summarize, trajectory_view, write_csv, write_plots
 
-__all__ = ["DIAGNOSTICS_TOPIC", "FASTDDS_PROFILE", "NODE_POSE_TOPIC", "REPO", "AcceptanceGate",
-           "FrameRecord", "MapLocalizer", "evaluate_live", "evaluate_offline", "frame_record",
+__all__ = ["DIAGNOSTICS_TOPIC", "FASTDDS_PROFILE", "NODE_POSE_TOPIC", "REPO", "FrameRecord",
+           "evaluate_live", "evaluate_offline", "frame_record",
            "inspect_bag", "main", "map_from_cloud", "node_command", "node_parameters",
            "print_summary", "ros_environment", "run_evaluation", "summarize",
            "trajectory_view", "write_csv", "write_plots"]

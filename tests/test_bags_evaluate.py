@@ -7,17 +7,22 @@ import threading
 import time
 from pathlib import Path
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from a2si_core.checkpoint import save_checkpoint
 from a2si_core.config import make_config
+from a2si_core.localizer import Localizer
 from a2si_core.registrar import Registrar
 from bags import evaluate
 from bags.replay import Replayer, _messages
-from _bags import ros_env, tiny_bag  # noqa: F401 (fixtures)
+from _bags import ros_env, tiny_bag, write_tiny_7scenes  # noqa: F401 (fixtures)
 
 REPO = Path(__file__).resolve().parents[1]
+K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
+IMAGE = np.zeros((120, 160, 3), np.uint8)
 
 
 def test_replay_publishes_bytes_as_is_at_rate(ros_env, tiny_bag):
@@ -114,11 +119,25 @@ def test_offline_and_live_agree(ros_env, tiny_bag, tmp_path):
     assert all(float(b["latency_ms"]) > 0 for _, b in answered)
 
 
-class _Result:
-    def __init__(self, inliers, ratio, x):
-        self.num_inliers, self.inlier_ratio = inliers, ratio
-        self.T_cam_from_cloud = np.eye(4)
-        self.T_cam_from_cloud[0, 3] = -x              # camera centre at x in the cloud
+class _Registrar:
+    """A stand-in Registrar: hands out ``results`` in turn (the last one again when they run
+    out) and records the prior each call was given."""
+
+    def __init__(self, *results):
+        self.results, self.priors, self.tracking = list(results), [], None
+        self.cfg = make_config("live", "M8")
+
+    def register(self, image, K, points, colors=None, prior=None):
+        self.priors.append(prior)
+        return self.results.pop(0) if len(self.results) > 1 else self.results[0]
+
+
+def _result(inliers: int, x: float = 0.0, T: np.ndarray | None = None):
+    if T is None:
+        T = np.eye(4)
+        T[0, 3] = -x                                  # camera centre at x in the cloud
+    return SimpleNamespace(registered=True, reason="", T_cam_from_cloud=T, num_inliers=inliers,
+                           inlier_ratio=0.5, pnp_iterations=10, pnp_seeding="no prior")
 
 
 def test_offline_gate_is_the_nodes():
@@ -133,16 +152,79 @@ def test_offline_gate_is_the_nodes():
         evaluate.node_parameters(["-p", "min_inliers:=many"])
     with pytest.raises(ValueError, match="mode must be one of"):
         evaluate.node_parameters(["-p", "mode:=both"])
+    with pytest.raises(ValueError, match="crop_depth_min 7.0 must be < crop_depth_max 6.0"):
+        evaluate.node_parameters(["-p", "crop_depth_min:=7.0"])    # the node's cross check
     assert evaluate.node_parameters(["-p", "max_rotation_jump:=10"])["max_rotation_jump"] == 10
-    gate, s = evaluate.AcceptanceGate(params), 10**9
-    assert gate.rejection(0, _Result(9, 0.5, 0.0), "f") == "9 inliers < min_inliers 10"
-    assert gate.rejection(s, _Result(20, 0.5, 0.0), "f") == ""     # first accepted pose
-    assert gate.rejection(s + s // 5, _Result(20, 0.5, 0.8), "f") == (
-        "implausible jump of 0.80 m > max_translation_jump 0.5")
-    assert gate.rejection(s + s // 2, _Result(20, 0.5, 0.3), "f") == ""   # small step: accepted
-    assert gate.rejection(10 * s, _Result(20, 0.5, 9.0), "f") == ""  # older than jump_timeout
-    assert gate.rejection(10 * s + 1, _Result(20, 0.5, -5.0), "g") == ""  # other cloud frame
-    assert gate.rejection(10 * s + 2, _Result(20, 0.5, 0.0), "g").startswith("implausible")
+    # offline drives the node's own policy object with these parameters
+    s = 10**9
+    loc = Localizer(_Registrar(_result(9), _result(20), _result(20, 0.8), _result(20, 0.3),
+                               _result(20, 9.0), _result(20, -5.0), _result(20)),
+                    params, map_mode=False)
+    cloud = np.zeros((100, 3), np.float32)
+    got = [loc.localize(IMAGE, K, t, cloud, frame).message for t, frame in (
+        (0, "f"), (s, "f"), (s + s // 5, "f"), (s + s // 2, "f"), (10 * s, "f"),
+        (10 * s + 1, "g"), (10 * s + 2, "g"))]
+    assert got[0] == "rejected: 9 inliers < min_inliers 10"
+    assert got[1] == "registered with 20 inliers"                   # first accepted pose
+    assert got[2] == "rejected: implausible jump of 0.80 m > max_translation_jump 0.5"
+    assert got[3] == "registered with 20 inliers"                   # small step: accepted
+    assert got[4] == "registered with 20 inliers"                   # older than jump_timeout
+    assert got[5] == "registered with 20 inliers"                   # other cloud frame
+    assert got[6].startswith("rejected: implausible jump")
+
+
+@pytest.fixture(scope="module")
+def tiny_map_bag(tmp_path_factory) -> Path:
+    """The tiny room's 5 images against one latched map (map mode)."""
+    from bags import convert
+
+    root = tmp_path_factory.mktemp("tinymap")
+    write_tiny_7scenes(root, num_frames=50)
+    out = tmp_path_factory.mktemp("mapbag") / "tinymap"
+    convert.convert("7scenes", root, out, clouds="map", stride=10, progress=False)
+    return out
+
+
+def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
+    """Map mode offline is the node's Localizer: the first image searches the map globally
+    (no prior), every later one registers once against the crop at the tracker's prediction
+    (the constant-velocity model over the accepted poses), which seeds PnP; the reasons are
+    the node's messages and the node's pnp_* parameters reach the registrar."""
+    from a2si_core.tracking import ConstantVelocityModel
+    from bags.replay import read_frames
+    frames = list(read_frames(tiny_map_bag))
+    assert len(frames) == 5 and frames[0].cloud_frame == "map"
+    truth = {f.image.tobytes(): f.T_cam_from_cloud_gt for f in frames}
+
+    class Perfect(_Registrar):
+        """Registers every image at its ground truth."""
+
+        def register(self, image, K, points, colors=None, prior=None):
+            self.priors.append(prior)
+            return _result(50, T=truth[image.tobytes()])
+
+    reg = Perfect(None)
+    monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
+    records = evaluate.evaluate_offline(tiny_map_bag, progress=False)
+    assert [r.status for r in records] == ["registered"] * 5 and all(r.success for r in records)
+    assert all(r.reason == "" for r in records)
+    searched = len(reg.priors) - 4                   # the first image: one call per map crop
+    assert searched >= 1 and all(p is None for p in reg.priors[:searched])
+    model = ConstantVelocityModel()
+    for f, prior, before in zip(frames[1:], reg.priors[searched:], frames):
+        model.update(before.stamp_ns * 1e-9, before.T_cam_from_cloud_gt)
+        np.testing.assert_allclose(prior, model.predict(f.stamp_ns * 1e-9), atol=1e-9)
+    assert reg.cfg.pnp == make_config("live", "M8").pnp    # no pnp_* parameter given
+    # nothing accepted (the inlier floor): no prior ever, every image searches the map
+    reg = Perfect(None)
+    monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
+    # (a bare off is a YAML bool to the node's parser as to node_parameters: quoted)
+    records = evaluate.evaluate_offline(tiny_map_bag, progress=False, node_args=[
+        "-p", "pnp_iterations:=77", "-p", "pnp_guided:='off'", "-p", "min_inliers:=60"])
+    assert reg.cfg.pnp.iterations == 77 and reg.cfg.pnp.guided is False
+    assert all(r.status == "failed" for r in records) and all(p is None for p in reg.priors)
+    assert all(r.reason.startswith("rejected: 50 inliers < min_inliers 60 (global search, best of")
+               for r in records)
 
 
 def test_trajectory_view_keeps_the_path_visible():
