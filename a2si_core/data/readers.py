@@ -53,6 +53,7 @@ from typing import Iterable, Iterator
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from a2si_core.geometry import (backproject_depth, invert_transform, make_transform,
                                 orthonormalize, project, transform_points)
@@ -421,10 +422,7 @@ def quaternion_pose(qw: float, qx: float, qy: float, qz: float, tx: float, ty: f
     n = np.linalg.norm(q)
     if not np.isfinite(n) or n < 1e-9:
         raise ValueError(f"degenerate quaternion {q}")
-    w, x, y, z = q / n
-    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    R = Rotation.from_quat(q[[1, 2, 3, 0]]).as_matrix()    # scipy: (x, y, z, w); normalises
     return make_transform(R, [tx, ty, tz])
 
 
