@@ -97,7 +97,7 @@ def read_cameras(dataset: str, root: str | Path, frames: Sequence[range] | None 
     """Camera poses of every frame of a raw root's selection.
 
     dataset: '7scenes' or 'rgbdv2' (a raw layout, see ``a2si_core.data.readers``); frames:
-    frame-index ranges whose union is kept (``a2si_core.train.train.parse_frames`` output;
+    frame-index ranges whose union is kept (``a2si_core.data.sources.parse_frames`` output;
     None = all); split, scenes: as ``open_reader``. A selection with no frame is an error (a
     wrong root or range would otherwise read as 'no training view' everywhere).
     """
