@@ -189,7 +189,7 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
         replayer = Replayer(node, bag, rate=rate)
         for topic in replayer.skipped:
             print(f"[a2si-bag-eval] {topic} ({info.topics[topic]}) is not replayed: its "
-                  "message package is not installed for rclpy (the node does not use it)")
+                  "message package is not installed for rclpy")
         executor = MultiThreadedExecutor(num_threads=2, context=context)
         executor.add_node(node)
         spin = threading.Thread(target=executor.spin, daemon=True)

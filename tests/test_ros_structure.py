@@ -35,5 +35,5 @@ def test_node_module_reexports_what_its_users_import():
     pytest.importorskip("rclpy")
     from a2si_core.node_params import PARAMETERS
     from a2si_ros import register_node
-    assert register_node.PARAMETERS is PARAMETERS      # bags/evaluate.py reads it there
+    assert register_node.PARAMETERS is PARAMETERS      # tests and a2si-bench read it there
     assert {"Frame", "RegisterNode", "T_OPTICAL_FROM_BODY"} <= set(register_node.__all__)
