@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import open3d as o3d
 
+from a2si_core.data.synthetic.photos import PHOTO_SALT, PhotoMaterial, random_photo_material
 from a2si_core.data.synthetic.textures import Material, random_material
 from a2si_core.geometry import invert_transform, make_transform
 
 WIDTH, HEIGHT = 640, 480
+SHADOW_MARGIN = 0.01                # metres; nearer occluders are the surface itself (float32)
 
 
 @functools.lru_cache(maxsize=8)
@@ -26,7 +30,7 @@ class SceneObject:
     """One rigid object of a room: its mesh, its pose in the room and its material."""
     mesh: o3d.geometry.TriangleMesh      # in the object frame
     T_room_from_obj: np.ndarray
-    material: Material
+    material: Material | PhotoMaterial
 
 
 @dataclass
@@ -78,13 +82,38 @@ class Room:
             obj = self.objects[id_to_obj[int(g)]]
             T_obj = invert_transform(obj.T_room_from_obj)
             local = np.einsum("ij,kj->ik", p_room[sel], T_obj[:3, :3]) + T_obj[:3, 3]
-            color_ok[sel] = obj.material.color(local) * shade[sel, None]
+            if obj.material.needs_normals:
+                n_local = np.einsum("ij,kj->ik", normal[sel], T_obj[:3, :3])
+                color_ok[sel] = obj.material.color(local, n_local) * shade[sel, None]
+            else:
+                color_ok[sel] = obj.material.color(local) * shade[sel, None]
         color = np.zeros((height * width, 3))
         depth = np.zeros(height * width)
         inc = np.zeros(height * width)
         color[ok], depth[ok], inc[ok] = color_ok, z, cos_inc
         return (np.clip(color, 0, 1).reshape(height, width, 3), depth.reshape(height, width),
                 inc.reshape(height, width))
+
+    def projector_shadow(self, T_room_from_cam: np.ndarray, K: np.ndarray, depth: np.ndarray,
+                         baseline: float) -> np.ndarray:
+        """(H,W) bool: the pixels of ``depth`` (this camera's exact render) whose surface point
+        a projector ``baseline`` metres along the camera's +x cannot see: a structured-light
+        sensor has no depth there (the shadow beside a foreground edge)."""
+        height, width = depth.shape
+        d_cam = _ray_grid(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+        z = depth.reshape(-1)
+        ok = z > 0
+        R, t = T_room_from_cam[:3, :3], T_room_from_cam[:3, 3]
+        p_room = np.einsum("ij,kj->ik", d_cam[ok] * z[ok, None], R) + t
+        origin = R @ np.array([baseline, 0.0, 0.0]) + t
+        to_point = p_room - origin
+        rays = np.concatenate([np.broadcast_to(origin, to_point.shape), to_point], 1)
+        t_hit = self.scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
+        # in units of the ray's length: an occluder more than SHADOW_MARGIN in front of the point
+        length = np.linalg.norm(to_point, axis=1)
+        shadow = np.zeros(height * width, dtype=bool)
+        shadow[ok] = t_hit * length < length - SHADOW_MARGIN
+        return shadow.reshape(height, width)
 
     def sample_cloud(self, voxel_size: float = 0.025, seed: int = 0) -> o3d.geometry.PointCloud:
         """Coloured surface samples of the whole room (room frame), voxelised."""
@@ -96,7 +125,15 @@ class Room:
             o3d.utility.random.seed(seed)
             pc = m.sample_points_uniformly(n)
             pts = np.asarray(pc.points)
-            pc.colors = o3d.utility.Vector3dVector(obj.material.color(pts))
+            if obj.material.needs_normals:       # the normal of the nearest triangle
+                mesh_scene = o3d.t.geometry.RaycastingScene()
+                mesh_scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+                near = mesh_scene.compute_closest_points(
+                    o3d.core.Tensor(pts.astype(np.float32)))
+                normals = near["primitive_normals"].numpy().astype(np.float64)
+                pc.colors = o3d.utility.Vector3dVector(obj.material.color(pts, normals))
+            else:
+                pc.colors = o3d.utility.Vector3dVector(obj.material.color(pts))
             pc.transform(obj.T_room_from_obj)
             clouds += pc
         return clouds.voxel_down_sample(voxel_size)
@@ -129,8 +166,15 @@ def _clutter(rng, base_xy, top_z, area, count) -> list[SceneObject]:
     return out
 
 
-def make_room(seed: int) -> Room:
+def make_room(seed: int, photos: Sequence[Path] | None = None, photo_share: float = 0.5,
+              photo_jitter: float = 1.0) -> Room:
     """The room of ``seed``: size, furniture, wall fixtures and materials all drawn from it.
+
+    With ``photos`` (``photos.photo_paths``) each surface's material is replaced, with
+    probability ``photo_share``, by a crop of one of them (``random_photo_material``, colour
+    jitter ``photo_jitter``; low contrast where it replaces plain paint). Those draws come from
+    their own generator seeded by ``seed``: the geometry is the procedural room's, and the same
+    arguments give the same room.
 
     Strong image texture comes with relief, as in real rooms: walls and ceiling are plain
     paint, and the high-contrast materials sit on things that stand out from them by more
@@ -234,4 +278,14 @@ def make_room(seed: int) -> Room:
         else:
             mesh = o3d.geometry.TriangleMesh.create_cylinder(r, h, resolution=48, split=1)
             objs.append(SceneObject(mesh, make_transform(np.eye(3), [xy[0], xy[1], h / 2]), mat))
+    if photos is not None:
+        if not 0.0 <= photo_share <= 1.0:
+            raise ValueError(f"photo share must be in [0, 1], got {photo_share}")
+        if photo_jitter < 0:
+            raise ValueError(f"photo jitter must be >= 0, got {photo_jitter}")
+        photo_rng = np.random.default_rng([seed, PHOTO_SALT])
+        for obj in objs:
+            if photo_rng.random() < photo_share:
+                obj.material = random_photo_material(photo_rng, photos,
+                                                     obj.material.kind == "plain", photo_jitter)
     return Room(np.array([sx, sy, sz]), objs, light=np.array([0.3, -0.2, sz - 0.2]))

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -60,6 +61,7 @@ class Material:
     scale: float
     salt: int
     axis: int = 0                   # orients stripes and planks (object-frame axis)
+    needs_normals: ClassVar[bool] = False   # solid textures need only the points
 
     def color(self, p: np.ndarray) -> np.ndarray:
         """(N,3) object-frame points -> (N,3) albedo in [0,1]."""
