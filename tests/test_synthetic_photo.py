@@ -147,7 +147,8 @@ def test_photo_paths_of_a_folder_and_of_seven_scenes_frames(tmp_path):
     scene = _fake_seven_scenes(tmp_path / "7s")
     picked = synthetic.photo_paths(scene, "0:2,3:5")
     assert [p.name for p in picked] == [f"frame-{i:06d}.color.png" for i in (0, 1, 3, 4)]
-    assert len(synthetic.photo_paths(tmp_path / "7s")) == 5        # a folder of scenes too
+    with pytest.warns(UserWarning, match="validation"):    # a folder of scenes too, all frames
+        assert len(synthetic.photo_paths(tmp_path / "7s")) == 5
     with pytest.raises(ValueError, match="7-Scenes"):
         synthetic.photo_paths(tmp_path / "imgs", "0:2")
     (tmp_path / "empty").mkdir()

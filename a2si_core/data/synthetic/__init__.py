@@ -106,9 +106,9 @@ def main(argv=None) -> int:
     ap.add_argument("--photo-frames", metavar="A:B[,C:D...]", default=None,
                     help="7-Scenes frames the photos come from, END exclusive (e.g. "
                          "0:275,475:600 for the far-view split); default all")
-    ap.add_argument("--photo-share", type=float, default=None,
+    ap.add_argument("--photo-share", type=float, default=None, metavar="F",
                     help="fraction of the surfaces that get a photo texture (default 0.5)")
-    ap.add_argument("--photo-jitter", type=float, default=None,
+    ap.add_argument("--photo-jitter", type=float, default=None, metavar="S",
                     help="strength of the photos' colour jitter, 0 = none (default 1)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)

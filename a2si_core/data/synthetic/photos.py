@@ -17,6 +17,7 @@ the images are read where they are, and only the ones a room draws are loaded.
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar, Sequence
@@ -61,6 +62,9 @@ def photo_paths(spec: str | Path, frames: str | None = None) -> list[Path]:
         reader = open_reader("7scenes", root, frames=keep)
         paths = [f.color_path for seq in reader.sequences() for f in seq.frames]
         what = f"7-Scenes root '{spec}'" + ("" if frames is None else f" frames {frames}")
+        if frames is None:
+            warnings.warn(f"photo textures from every frame of {spec}: if some are validation "
+                          f"frames, keep them out with photo frames (e.g. 0:275,475:600)")
     else:
         if ranges is not None:
             raise ValueError(f"photo frames '{frames}' select 7-Scenes frames, but '{spec}' "
