@@ -131,6 +131,10 @@ PARAMETERS: dict[str, tuple] = {
     "pnp_guided": ("model", "guided re-matching after PnP (more accurate on scenes unlike the "
                    "training data, costs CPU time): on, off, or model = the model config's",
                    ("model", "on", "off"), True),
+    "pnp_global_hypothesis": ("model", "a second pose from fine matches over the whole image, the "
+                              "one the image features agree with best kept (registers more on "
+                              "unseen views, costs CPU time; a2si_core/verification.py): on, "
+                              "off, or model = the model config's", ("model", "on", "off"), True),
     "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
                         "(colour models use it, others ignore it)", None, True),
     "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
@@ -193,4 +197,6 @@ def pnp_overrides(values: dict) -> dict:
                              ("confidence", values["pnp_confidence"])) if v}
     if values["pnp_guided"] != "model":
         pnp["guided"] = values["pnp_guided"] == "on"
+    if values["pnp_global_hypothesis"] != "model":
+        pnp["global_hypothesis"] = values["pnp_global_hypothesis"] == "on"
     return pnp

@@ -157,6 +157,9 @@ register_node:
     pnp_confidence: 0.0
     # Guided re-matching after PnP (a2si_core/guided.py): on, off, or model (the checkpoint's).
     pnp_guided: model
+    # A second pose hypothesis from fine matches over the whole image, the one the image
+    # features agree with best kept (a2si_core/verification.py): on, off, or model.
+    pnp_global_hypothesis: model
     # ---------------------------------------------------------------- point colour (read-only)
     # Pass the rgb/rgba field of clouds and the map to the model; models trained with colour
     # use it, colourless models ignore it. false: the colour field is not even read.
