@@ -8,6 +8,11 @@
    the node's poses and diagnostics, and compares them with the ground truth.
 3. Prints the summary and where the JSON, CSV and plots are.
 
+``--map`` runs the node's main job instead, live: map mode at real time (1x) on the far-view
+validation frames 300-449 (a map fused from them, an image every 5 frames at 6 Hz): the node
+keeps the latest image and drops what arrives while it is busy, so the summary's drops and
+latency are what a camera at that rate would see on this machine.
+
 ROS settings for the processes it starts (when not set already): loopback-only discovery,
 a ROS_DOMAIN_ID, a temporary ROS_LOG_DIR and the project's Fast DDS profile.
 """
@@ -30,14 +35,25 @@ REAL_STRIDE = 5                 # 30 images, 6 fragments
 SYNTH_FRAMES = 50               # two fragment windows; ~1 s of rendering per frame here
 SYNTH_STRIDE = 5
 DEMO_RATE = 0.1                 # bag time x0.1: an image every 1.7 s, several times the model's latency
+MAP_FRAMES = "300:450"          # --map: the far-view validation frames (docs/training.md)
+MAP_STRIDE = 5                  # an image every 5 frames: 6 Hz at the recorded 30 Hz
+MAP_RATE = 1.0                  # --map: real time
 
 
-def build_input(work: Path, force_synthetic: bool = False) -> tuple[Path, str]:
+def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = False
+                ) -> tuple[Path, str]:
     """The demo bag (rebuilt each run) and a line saying what it holds."""
     bag = work / "demo_bag"
     if bag.exists():
         shutil.rmtree(bag)
     redkitchen = SHARED_DATA / "7scenes" / "redkitchen"
+    if map_mode:
+        if not redkitchen.is_dir():
+            raise ValueError(f"--map needs the real redkitchen frames at {redkitchen}")
+        convert("7scenes", SHARED_DATA / "7scenes", bag, scene="redkitchen", sequence="seq-01",
+                frames=MAP_FRAMES, clouds="map", stride=MAP_STRIDE)
+        return bag, (f"7-Scenes redkitchen frames {MAP_FRAMES} in map mode (a map fused from "
+                     f"them, every {MAP_STRIDE}th image) from {redkitchen}")
     if redkitchen.is_dir() and not force_synthetic:
         convert("7scenes", SHARED_DATA / "7scenes", bag, scene="redkitchen",
                 frames=REAL_FRAMES, clouds="fragments", stride=REAL_STRIDE)
@@ -54,7 +70,10 @@ def build_input(work: Path, force_synthetic: bool = False) -> tuple[Path, str]:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="a2si-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out-dir", default="out/demo", help="where the bag, JSON, CSV and plots go")
-    p.add_argument("--rate", type=float, default=DEMO_RATE, help="live replay speed factor")
+    p.add_argument("--rate", type=float, default=None,
+                   help=f"live replay speed factor (default {DEMO_RATE}, with --map {MAP_RATE})")
+    p.add_argument("--map", action="store_true",
+                   help="map mode at real time on the far-view frames 300-449 (the node's job)")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
                    help="use a synthetic scene even when the real sample data is present")
@@ -72,16 +91,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[a2si-demo] ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} (loopback only), "
           f"logs in {os.environ['ROS_LOG_DIR']}")
     try:
-        bag, what = build_input(work, a.synthetic)
+        bag, what = build_input(work, a.synthetic, a.map)
         print(f"[a2si-demo] input: {what}\n[a2si-demo] bag: {bag}\n[a2si-demo] model: {model}")
-        summary = run_evaluation(bag, work / "live.json", live=True, rate=a.rate,
-                                 checkpoint=checkpoint, out_dir=work)
+        rate = a.rate or (MAP_RATE if a.map else DEMO_RATE)
+        summary = run_evaluation(bag, work / "live.json", live=True, rate=rate,
+                                 checkpoint=checkpoint, out_dir=work,
+                                 node_args=["-p", "mode:=map"] if a.map else None)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-demo: error: {exc}", file=sys.stderr)
         return 2
+    latency = ("no pose" if summary["latency_ms_median"] is None else
+               f"{summary['latency_ms_median']:.0f} ms (p90 {summary['latency_ms_p90']:.0f} ms)")
     print(f"[a2si-demo] done in {time.monotonic() - t0:.0f} s: {summary['registered']}/"
-          f"{summary['frames']} frames got a pose, RR {100 * summary['RR']:.1f} %, median "
-          f"latency {summary['latency_ms_median']:.0f} ms, {summary['dropped']} dropped.\n"
+          f"{summary['frames']} frames got a pose, {summary['successful']} within 10 cm (RR "
+          f"{100 * summary['RR']:.1f} %), median latency {latency}, "
+          f"{summary['dropped']} dropped.\n"
           f"[a2si-demo] trajectory plot: {summary['trajectory_plot']}\n"
           f"[a2si-demo] error plot:      {summary['error_plot']}\n"
           f"[a2si-demo] per-frame CSV:   {summary['csv']}\n"
