@@ -259,9 +259,12 @@ class Localizer:
                 return None, "", f"global search impossible: {exc}"
         # global_search hands the callback points[crop]; given the identity index array as
         # the points, it hands over the crop's indices, which select the colours as well.
+        # Each crop is a pose hypothesis of its own: the registrar's second, whole-image one
+        # would multiply the search's cost (p90 7 s instead of ~5 s on the far-view map).
         out = localization.global_search(
             lambda idx: self.registrar.register(image, K, pts[idx],
-                                                None if colors is None else colors[idx]),
+                                                None if colors is None else colors[idx],
+                                                global_hypothesis=False),
             self.map_crops, np.arange(len(pts)), time.monotonic)
         self.log(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
         if out.result is None:

@@ -149,8 +149,8 @@ class Registrar:
     # ----------------------------------------------------------------------------------------
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
-                 colors: np.ndarray | None = None, prior: np.ndarray | None = None
-                 ) -> RegistrationResult:
+                 colors: np.ndarray | None = None, prior: np.ndarray | None = None,
+                 global_hypothesis: bool | None = None) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -164,6 +164,10 @@ class Registrar:
             prior: optional (4, 4) predicted ``T_cam_from_cloud`` (e.g. the motion model's):
                 seeds PnP when the matches agree with it (module docstring); None = full
                 RANSAC, the same result as without it.
+            global_hypothesis: run the second, whole-image hypothesis (module docstring) for
+                this call; None = ``cfg.pnp.global_hypothesis``. A search over many map crops
+                turns it off: each crop is already a hypothesis, and it would multiply the
+                search's cost.
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -225,7 +229,9 @@ class Registrar:
         pnp, seeding = seeded_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp, prior,
                                   self.tracking)
         timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
-        if self.cfg.pnp.global_hypothesis and not seeding.use_prior:
+        if global_hypothesis is None:
+            global_hypothesis = self.cfg.pnp.global_hypothesis
+        if global_hypothesis and not seeding.use_prior:
             # an agreeing prior is already a hypothesis independent of the patch matches
             pnp, pixels_net, points_m, scores = self._with_global_hypothesis(
                 pnp, outputs, inputs.K, pixels_net, points_m, scores, timings)

@@ -21,9 +21,11 @@ class Registrar:
 
     def __init__(self, *results):
         self.results, self.calls, self.tracking = list(results), [], None
+        self.hypothesis_flags = []
 
-    def register(self, image, K_, points, colors=None, prior=None):
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None):
         self.calls.append((np.asarray(points), prior))
+        self.hypothesis_flags.append(global_hypothesis)
         return self.results.pop(0)
 
 
@@ -71,3 +73,20 @@ def test_map_mode_needs_a_map_then_follows_the_prior_and_goes_lost():
     assert loc.tracker.state.value == "TRACKING"
     loc.localize(IMAGE, K, 3 * SECOND)                                 # second rejection
     assert loc.tracker.state.value == "LOST" and not loc.has_prior()
+
+
+def test_the_global_search_runs_without_the_second_hypothesis():
+    """Each map crop is a hypothesis of its own: the search asks the registrar for one pose per
+    crop (global_hypothesis=False); registering at a prior leaves the choice to the model."""
+    p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 4}
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    reg = Registrar(*[result(0.0, inliers=1)] * 8)
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, None, "map")
+    loc.localize(IMAGE, K, SECOND)                                     # no prior: search
+    searched = len(reg.calls)
+    assert searched >= 1 and reg.hypothesis_flags == [False] * searched
+    loc.set_prior(np.eye(4))
+    loc.localize(IMAGE, K, 2 * SECOND)
+    assert reg.hypothesis_flags[searched:] == [None]

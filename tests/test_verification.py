@@ -117,3 +117,17 @@ def test_without_a_wrong_cluster_the_patch_pose_is_kept():
     pnp, *_ = reg._with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
     assert pnp.registered
     assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.02
+
+
+def test_register_switches_the_second_hypothesis_per_call():
+    """``register(global_hypothesis=...)`` overrides the config for one call (the map search's
+    use); None follows ``pnp.global_hypothesis``. Random weights: only the path is checked."""
+    cfg = make_config("live", "M8")
+    cfg = dataclasses.replace(cfg, pnp=dataclasses.replace(cfg.pnp, global_hypothesis=True))
+    reg = Registrar.from_config(cfg)
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    cloud = np.column_stack([rng.uniform(-1, 1, (4000, 2)), rng.uniform(2.0, 2.2, 4000)])
+    K = np.array([[260.0, 0, 159.5], [0, 260.0, 119.5], [0, 0, 1]])
+    assert "global" in reg.register(image, K, cloud).timings_ms
+    assert "global" not in reg.register(image, K, cloud, global_hypothesis=False).timings_ms
