@@ -48,6 +48,8 @@ FORMAT_VERSION = 1
 
 @dataclass
 class Checkpoint:
+    """A loaded checkpoint (what ``load_checkpoint`` returns): the stored model config, the
+    weights by parameter name, and the metadata dict (version, created, dtype, caller's keys)."""
     config: ModelConfig
     state_dict: dict[str, torch.Tensor]
     metadata: dict[str, Any]

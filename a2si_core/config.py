@@ -22,6 +22,8 @@ from typing import Any, Literal
 
 @dataclass
 class ImageBackboneConfig:
+    """Image branch: the ResNet-FPN trained from scratch, or a pretrained ALIKED encoder under
+    a trained head (``encoder``); coarse map at 1/8, fine map at ``fine_stride``."""
     in_channels: int = 1                      # 1: grayscale (baseline), 3: RGB
     stem_channels: int = 128                  # 7x7 stride-2 stem width
     stage_channels: tuple[int, ...] = (128, 256, 512)  # ResNet stages at 1/2, 1/4, 1/8
@@ -42,6 +44,7 @@ class ImageBackboneConfig:
 
 @dataclass
 class PhaseConfig:
+    """The phase-map input (paper eqs. 1-4) and the small CNN adaptor that embeds it."""
     enabled: bool = True                      # paper's "Phase" column (eqs. 1-4)
     adaptor_channels: int = 64                # width of the three-layer CNN adaptor
     num_groups: int = 8                       # GroupNorm groups in the adaptor (must divide its widths)
@@ -49,6 +52,8 @@ class PhaseConfig:
 
 @dataclass
 class PointBackboneConfig:
+    """Point branch: a KPFCNN over a voxel pyramid, superpoint patches for the coarse level
+    and the fine points at ``fine_stage``; optional point colour as input."""
     input_voxel: float = 0.025                # metres; stage-1 grid (clouds are voxelised to it)
     num_stages: int = 4                       # KPFCNN encoder stages, voxel doubles per stage
     stage_channels: tuple[int, ...] = (128, 256, 512, 1024)
@@ -78,6 +83,8 @@ class PointBackboneConfig:
 
 @dataclass
 class InteractionConfig:
+    """Cross-modal interaction: RAI blocks (A2SI) or [self, cross] transformer blocks (the M1
+    baseline), with Fourier positional encodings over the coarse patch grids."""
     kind: Literal["rai", "transformer"] = "rai"   # RAI (A2SI) or [self, cross] x n (M1 baseline)
     d_model: int = 256
     num_heads: int = 4
@@ -90,6 +97,8 @@ class InteractionConfig:
 
 @dataclass
 class AgentConfig:
+    """Agent queries for the RAI: how the k agents are picked from the query pool (fixed, top-k
+    or the tri-stage reinforcement schedule) and that schedule's constants."""
     selection: Literal["fixed", "topk", "tri_stage"] = "tri_stage"
     num_agents: int = 12                      # k selected agents (paper: 12)
     pool_size: int = 48                       # redundant query pool (paper: "redundant"; ours 4k)
@@ -106,6 +115,8 @@ class AgentConfig:
 
 @dataclass
 class MatchingConfig:
+    """Coarse patch matching (mutual top-k under a distance threshold, with a fallback count)
+    and fine pixel-point matching inside the matched patch pairs."""
     coarse_topk: int = 3                      # mutual top-k patch matches (7-Scenes 3, RGB-D v2 5)
     coarse_max_distance: float = 0.75         # sqrt(2-2cos) threshold (7-Scenes 0.75, RGB-D v2 0.85)
     coarse_fallback: int = 96                 # if too few survive, keep this many best
@@ -117,6 +128,8 @@ class MatchingConfig:
 
 @dataclass
 class PnPConfig:
+    """Pose from the fine matches: RANSAC PnP, an optional robust refit, the optional guided
+    re-matching and the optional second (global) hypothesis with its verification."""
     method: Literal["p3p", "usac_magsac"] = "p3p"
     iterations: int = 50000
     reprojection_error: float = 8.0           # pixels, at the network's input resolution
@@ -159,6 +172,8 @@ class PnPConfig:
 
 @dataclass
 class ModelConfig:
+    """The whole model's configuration: one sub-config per component, plus the preset and variant
+    names it was made from and the network's input size. Built by ``make_config``."""
     preset: str = "paper"
     variant: str = "M8"
     image_size: tuple[int, int] = (480, 640)  # (H, W) the network sees; inputs are resized
@@ -171,6 +186,7 @@ class ModelConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
 
     def to_dict(self) -> dict[str, Any]:
+        """Nested plain dict of every field (what a checkpoint stores); ``from_dict`` inverts it."""
         return dataclasses.asdict(self)
 
     @classmethod

@@ -20,6 +20,7 @@ def orthonormalize(R: np.ndarray) -> np.ndarray:
 
 
 def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 float64 rigid transform from a 3x3 rotation and a translation (any 3-element shape)."""
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
@@ -27,6 +28,7 @@ def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (R^T, -R^T t): exact for rotations, no general inverse."""
     R, t = T[:3, :3], T[:3, 3]
     return make_transform(R.T, -R.T @ t)
 
@@ -72,6 +74,7 @@ def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
 
 
 def translation_error(t_a: np.ndarray, t_b: np.ndarray) -> float:
+    """Euclidean distance between two translations (metres, when they are)."""
     return float(np.linalg.norm(np.asarray(t_a) - np.asarray(t_b)))
 
 

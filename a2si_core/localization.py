@@ -177,6 +177,7 @@ class MapIndex:
 
     @property
     def num_cells(self) -> int:
+        """Occupied cells of the grid (cells holding at least one map point)."""
         return len(self.cell_keys)
 
     def _cell_of(self, points: np.ndarray) -> np.ndarray:

@@ -29,6 +29,8 @@ from a2si_core.geometry import is_rigid, make_transform, project, transform_poin
 
 @dataclass
 class PnPResult:
+    """Outcome of ``solve_pnp``: whether a pose was found, the pose, which correspondences are
+    inliers, and why not when it failed."""
     registered: bool
     T_cam_from_cloud: np.ndarray   # (4, 4) float64; identity when not registered
     inliers: np.ndarray            # (M,) bool
@@ -36,6 +38,7 @@ class PnPResult:
 
     @property
     def num_inliers(self) -> int:
+        """Number of inlier correspondences."""
         return int(self.inliers.sum())
 
 

@@ -146,6 +146,7 @@ class ConstantVelocityModel:
 
     @property
     def has_pose(self) -> bool:
+        """True once a pose was accepted (since the last ``reset``)."""
         return self._last is not None
 
     @property
@@ -155,6 +156,8 @@ class ConstantVelocityModel:
 
     @property
     def has_velocity(self) -> bool:
+        """True when the last two accepted poses were close enough in time (``max_velocity_gap_s``)
+        to give a twist; ``predict`` then extrapolates."""
         return self._twist is not None
 
     def reset(self) -> None:

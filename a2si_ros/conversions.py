@@ -83,6 +83,8 @@ def stamp_to_ns(stamp) -> int:
 
 
 def ns_to_stamp(ns: int) -> Time:
+    """Integer nanoseconds -> builtin_interfaces/Time (the inverse of ``stamp_to_ns`` for
+    non-negative stamps)."""
     return Time(sec=int(ns // 1_000_000_000), nanosec=int(ns % 1_000_000_000))
 
 
@@ -486,6 +488,7 @@ class Undistorter:
 
     @staticmethod
     def needed(D: np.ndarray) -> bool:
+        """True when ``D`` has a non-zero coefficient, i.e. the image must be remapped."""
         return bool(np.any(D != 0))
 
     def __call__(self, img: np.ndarray, K: np.ndarray, D: np.ndarray, model: str) -> np.ndarray:
@@ -517,6 +520,8 @@ class Undistorter:
 # ----------------------------------------------------------------------------- poses
 
 def matrix_to_pose(T: np.ndarray) -> Pose:
+    """4x4 rigid transform -> geometry_msgs/Pose, the quaternion with w >= 0 (one sign, so
+    consecutive poses compare); ConversionError for a non-finite or non-4x4 matrix."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ConversionError("pose matrix must be a finite 4x4 array")
@@ -546,6 +551,7 @@ def pose_to_matrix(pose: Pose) -> np.ndarray:
 
 
 def make_pose_stamped(T: np.ndarray, frame_id: str, stamp: Time) -> PoseStamped:
+    """PoseStamped of ``T`` (via ``matrix_to_pose``) in ``frame_id`` at ``stamp``."""
     msg = PoseStamped(pose=matrix_to_pose(T))
     msg.header.frame_id = frame_id
     msg.header.stamp = stamp

@@ -312,6 +312,9 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
 
 
 def main(args=None) -> int:
+    """Entry point of the ``register_node`` executable: build the node and spin it on a
+    multi-threaded executor until shutdown. Returns the exit status: 0 (also for Ctrl-C
+    during start-up), 2 for invalid parameters."""
     # A crash in native code (DDS, torch) then leaves the Python stacks of every thread in the
     # log instead of a bare exit status.
     faulthandler.enable()

@@ -100,6 +100,7 @@ class ApproximateSync:
         return best
 
     def pending(self) -> int:
+        """Messages queued across all streams, waiting for a match."""
         return sum(len(q) for q in self._queues.values())
 
     def reset(self) -> None:
@@ -130,12 +131,14 @@ class LatestSlot:
         self.busy_drops = 0
 
     def put(self, item: Any) -> None:
+        """Store ``item``, replacing (and counting as a busy drop) one not yet taken."""
         with self._lock:
             if self._item is not None:
                 self.busy_drops += 1
             self._item = item
 
     def take(self) -> Any:
+        """The stored item, or None when empty; the slot is empty afterwards."""
         with self._lock:
             item, self._item = self._item, None
             return item
@@ -152,11 +155,14 @@ class RateMeter:
         self.total = 0
 
     def tick(self, now: float | None = None) -> None:
+        """Record one event at ``now`` (default: ``time.monotonic()``) and count it in ``total``."""
         with self._lock:
             self._times.append(time.monotonic() if now is None else now)
             self.total += 1
 
     def rate(self, now: float | None = None) -> float:
+        """Events per second at ``now``: events in the last ``window_s`` over the window (over the
+        kept span once ``max_events`` are kept); 0.0 with none."""
         now = time.monotonic() if now is None else now
         with self._lock:
             while self._times and now - self._times[0] > self.window_s:

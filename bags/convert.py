@@ -17,7 +17,10 @@ The ground-truth pose is the camera's pose in the frame of the cloud it is paire
 pose; its inverse is the registration target ``T_cam_from_cloud``. All messages of one image
 share its stamp: ``start_time + index / rate`` with ``index`` the dataset frame number, so the
 stamps run at the dataset's frame rate (30 Hz for 7-Scenes) with gaps of ``stride`` frames.
-"""
+
+Over 400 lines on purpose: the topic table above is the bag format's one definition; the
+message builders, the atomic bag writer and the per-dataset planning are short functions
+over it, and ``bags.replay`` reads the same constants from here, so the writer stays whole."""
 from __future__ import annotations
 
 import argparse
@@ -88,10 +91,12 @@ def _types():
 
 
 def stamp_of(ns: int):
+    """Integer nanoseconds -> the typestore's builtin_interfaces/Time."""
     return _types()["builtin_interfaces/msg/Time"](sec=int(ns // 10**9), nanosec=int(ns % 10**9))
 
 
 def header(ns: int, frame_id: str):
+    """std_msgs/Header at ``ns`` in ``frame_id``."""
     return _types()["std_msgs/msg/Header"](stamp=stamp_of(ns), frame_id=frame_id)
 
 
@@ -108,6 +113,8 @@ def image_msg(ns: int, frame_id: str, rgb: np.ndarray):
 
 
 def camera_info_msg(ns: int, frame_id: str, K: np.ndarray, height: int, width: int):
+    """CameraInfo for an undistorted pinhole camera: ``K``, zero plumb_bob D, identity R,
+    P = [K | 0]; ValueError unless ``K`` is a finite 3x3."""
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)):
         raise ValueError(f"K must be a finite 3x3 matrix, got {K.shape}")
@@ -209,6 +216,8 @@ class BagPlan:
 
 
 def stamp_ns(index: int, rate_hz: float, start_time_ns: int = DEFAULT_START_TIME_NS) -> int:
+    """Bag stamp (ns) of frame ``index`` at ``rate_hz``: frames are evenly spaced from
+    ``start_time_ns`` (rounded to the nanosecond)."""
     return int(start_time_ns + round(index * 1e9 / rate_hz))
 
 
@@ -469,6 +478,8 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``a2si-bag-convert``: parse the flags and ``convert``; returns the exit status (0, 2 after
+    a ValueError, 130 when interrupted, no bag left behind)."""
     p = argparse.ArgumentParser(prog="a2si-bag-convert", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", required=True, choices=sorted(FRAME_RATES))

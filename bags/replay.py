@@ -6,7 +6,11 @@ synchronised ``BagFrame`` per image (image, intrinsics, its cloud, ground truth)
 scaled by a rate factor, and that clock on /clock for nodes run with ``use_sim_time``. The
 topic layout is the one ``bags.convert`` writes; bags recorded elsewhere work when they carry
 the same topics and types.
-"""
+
+Over 400 lines on purpose: reading a bag (``inspect_bag``, ``read_frames``) and replaying
+it (``Replayer``, about 145 lines, rclpy imported lazily) share the topic table, the decoders
+and ``_messages``, and the tests and ``bags.evaluate_live`` import both from here. If it
+grows, the cut is ``Replayer`` and its QoS helpers into a module of their own."""
 from __future__ import annotations
 
 import importlib
@@ -54,6 +58,8 @@ def decode_image(msg) -> np.ndarray:
 
 
 def decode_camera_info(msg) -> np.ndarray:
+    """CameraInfo -> its 3x3 K (float64); ValueError when K is non-finite or a focal length
+    is not positive."""
     K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
         raise ValueError(f"camera_info has no valid intrinsics: k={K.reshape(-1).tolist()}")
@@ -108,12 +114,16 @@ def decode_tf(msg) -> dict[tuple[str, str], np.ndarray]:
 
 
 def stamp_to_ns(stamp) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds (no validation; see
+    ``a2si_ros.conversions.stamp_to_ns`` for the checked one)."""
     return int(stamp.sec) * 10**9 + int(stamp.nanosec)
 
 
 # ----------------------------------------------------------------------------- bag contents
 @dataclass
 class BagInfo:
+    """What ``inspect_bag`` reads from a converted bag: its cloud mode, topics and message
+    counts, the converter's custom metadata, time span, storage plugin and offered QoS."""
     path: Path
     clouds: str                          # "fragments" | "map"
     cloud_topic: str
@@ -127,10 +137,12 @@ class BagInfo:
 
     @property
     def num_images(self) -> int:
+        """Image messages in the bag."""
         return self.counts.get(TOPIC_IMAGE, 0)
 
     @property
     def has_ground_truth(self) -> bool:
+        """True when the bag carries ground-truth poses."""
         return self.counts.get(TOPIC_GT, 0) > 0
 
 
@@ -418,6 +430,8 @@ class Replayer:
         self._clock_thread.start()
 
     def stop_clock(self) -> None:
+        """Stop the /clock thread started by ``start_clock`` (waits up to 2 s for it); no-op
+        without one."""
         if self._clock_thread is not None:
             self._clock_stop.set()
             self._clock_thread.join(timeout=2.0)

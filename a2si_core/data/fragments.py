@@ -57,6 +57,7 @@ class Fragment:
 
     @property
     def name(self) -> str:
+        """``<seq>/frag-<start>-<end>``: the fragment's id (its PLY's path under the scene)."""
         return f"{self.seq}/frag-{self.start:06d}-{self.end:06d}"
 
 

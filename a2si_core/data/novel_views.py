@@ -27,7 +27,10 @@ matching is trained on views that are not memorised; inference never sees a rend
 
 A ``RenderedView`` has what a real ``Frame`` offers for training: ``load_color()``,
 ``load_depth()`` (z-depth on the image's own camera), ``K`` and ``T_world_from_cam``.
-"""
+
+Over 400 lines on purpose: fusion, rendering and pose perturbation are the three steps of
+one training-data source, share ``ColoredCloud`` and the render settings, and are used
+together (``a2si_core.data.training_mix``); the notes above are their common reference."""
 from __future__ import annotations
 
 import functools

@@ -27,7 +27,11 @@ Colour: fragments are fused with the colour of their depth pixels (``fuse_fragme
 ``with_colors``) and their PLY holds it; a fragment written before colour was stored has
 none, and its pairs come with ``colors=None``. Such a folder stays valid (nothing else
 changed); prepare into a new ``--out`` to get colour.
-"""
+
+Over 400 lines on purpose: the writer of the prepared format (``Preparer``, about 125
+lines, and its command line) and its reader (``PairDataset``, about 80) share the manifest
+layout, the PLY reader/writer and ``PrepareSettings``; one module keeps that file format
+defined in one place."""
 from __future__ import annotations
 
 import argparse
@@ -65,6 +69,8 @@ class PrepareSettings:
     max_depth: float = MAX_DEPTH
 
     def resolved(self) -> "PrepareSettings":
+        """These settings checked (ValueError naming the bad one, before any work is done), with
+        ``min_overlap`` None replaced by the dataset's paper value."""
         if self.dataset not in DATASETS:
             raise ValueError(f"unknown dataset '{self.dataset}', expected one of {DATASETS}")
         # Checked here, before any output folder is touched, so a typo costs no work.
@@ -83,6 +89,7 @@ class PrepareSettings:
         return self
 
     def as_dict(self) -> dict:
+        """The resolved settings as a plain dict (the manifest's and caches' record of them)."""
         return dict(self.resolved().__dict__)
 
     def fragment_key(self) -> str:
@@ -162,6 +169,8 @@ class Preparer:
             _atomic_write_text(path, key)
 
     def cloud_path(self, frag_name: tuple[str, str, int, int]) -> Path:
+        """Where the fragment (scene, seq, start, end) is written: ``out/fragments/<scene>/<seq>/
+        frag-<start>-<end>.ply``."""
         scene, seq, start, end = frag_name
         return self.out / "fragments" / scene / seq / f"frag-{start:06d}-{end:06d}.ply"
 
@@ -418,6 +427,8 @@ def frame_range_arg(text: str) -> slice:
 
 
 def main(argv=None) -> int:
+    """``a2si-prepare``: parse the flags, run ``prepare`` and print its counts; returns the exit
+    status (0, or 2 after a ValueError, printed as one line)."""
     ap = argparse.ArgumentParser(prog="a2si-prepare", description=(
         "Turn a raw 7-Scenes or RGB-D Scenes v2 download into image/point-cloud pairs: "
         "25-frame fused fragments (PLY) and manifest.json. Resumable."))

@@ -112,6 +112,8 @@ class SceneMaps:
         self._maps: dict[tuple[str, str], SequenceMap] = {}
 
     def get(self, scene: str, seq: str) -> SequenceMap:
+        """The fused map of ``scene``/``seq``, fused (or read from the cache) on first use and kept;
+        ValueError when none of its frames were selected."""
         key = (scene, seq)
         if key not in self._maps:
             if key not in self.sequences:

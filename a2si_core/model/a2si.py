@@ -17,7 +17,10 @@ Pipeline of ``A2SI.forward`` (no depth, no ground truth, nothing but the image a
 PnP lives in ``a2si_core.pnp`` and the user-facing pipeline in ``a2si_core.registrar``.
 ``prepare_inputs`` does the numpy side (validation, resize with K scaled, grayscale, mean
 subtraction, point pyramid, with the cloud's colours when ``point.use_color``).
-"""
+
+Over 400 lines on purpose: the model (``A2SI``, about 200 lines) with its interface, the
+input preparation it requires (``prepare_inputs`` and the validators, about 180) and the
+output types it returns; one file shows what goes in, what comes out and what runs between."""
 from __future__ import annotations
 
 import logging
@@ -72,6 +75,7 @@ class ModelInputs:
     num_invalid_points: int = 0
 
     def to(self, device: str | torch.device) -> "ModelInputs":
+        """A copy with the image and pyramid tensors on ``device`` (K and the sizes stay on CPU)."""
         return ModelInputs(self.image.to(device), self.K, self.pyramid.to(device),
                            self.original_size, self.scale, self.num_invalid_points)
 
@@ -83,6 +87,8 @@ def finest_grid(cfg: ModelConfig) -> tuple[int, int]:
 
 
 def validate_image(image) -> np.ndarray:
+    """The caller's image checked: a uint8 HxWx3 RGB or HxW array (HxWx1 is squeezed to HxW);
+    ValueError naming what is wrong otherwise."""
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
     if image.dtype != np.uint8:
@@ -95,6 +101,8 @@ def validate_image(image) -> np.ndarray:
 
 
 def validate_intrinsics(K) -> np.ndarray:
+    """``K`` as a float64 3x3 array, checked: real and finite, non-singular, positive focal
+    lengths, last row [0, 0, 1]; ValueError naming what is wrong otherwise."""
     K = np.asarray(K)
     if K.shape != (3, 3):
         raise ValueError(f"K must be 3x3, got shape {K.shape}")

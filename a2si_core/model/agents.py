@@ -107,6 +107,7 @@ class IterativeAgentsSelection(nn.Module):
 
     @property
     def pool_size(self) -> int:
+        """Number of learned queries the k agents are selected from."""
         return self.queries.shape[0]
 
     def set_stage(self, stage: int) -> None:
@@ -116,6 +117,9 @@ class IterativeAgentsSelection(nn.Module):
         self.stage = stage
 
     def effective_stage(self) -> int:
+        """The stage this forward pass runs: 0 for ``fixed`` (no policy); for ``topk`` warm-up in
+        training, optimal in eval; for ``tri_stage`` the ``set_stage`` stage in training, optimal
+        in eval."""
         if self.cfg.selection == "fixed":
             return 0
         if self.cfg.selection == "topk":
@@ -180,6 +184,7 @@ class IterativeAgentsSelection(nn.Module):
 
 @dataclass
 class StageInfo:
+    """What ``TriStageSchedule`` gives for one epoch: the stage and that epoch's alpha and tau."""
     stage: int      # 1 (warm-up) or 2 (rewards-guided)
     alpha: float    # local/global reward mix
     tau: float      # time constant of alpha at this epoch
@@ -201,16 +206,20 @@ class TriStageSchedule:
         self.cfg = cfg
 
     def stage(self, epoch: int) -> int:
+        """Stage of ``epoch``: II (rewards-guided) on the epochs the class docstring names, I
+        otherwise, and always I unless the selection is ``tri_stage``."""
         if epoch < self.cfg.warmup_epochs or self.cfg.selection != "tri_stage":
             return STAGE_WARMUP
         return (STAGE_REINFORCE if (epoch - self.cfg.warmup_epochs) % self.cfg.stage2_every == 0
                 else STAGE_WARMUP)
 
     def tau(self, epoch: int) -> float:
+        """``max(tau_min, tau_init * tau_decay ** (epoch // tau_decay_every))``."""
         c = self.cfg
         return max(c.tau_min, c.tau_init * c.tau_decay ** (epoch // c.tau_decay_every))
 
     def alpha(self, epoch: int) -> float:
+        """Local/global reward mix of ``epoch``: ``1 - exp(-epoch / tau(epoch))`` (0 at epoch 0)."""
         return 1.0 - math.exp(-epoch / self.tau(epoch))
 
     def __call__(self, epoch: int) -> StageInfo:

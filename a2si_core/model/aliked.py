@@ -35,7 +35,11 @@ run against ALIKED's own code, which needs torchvision); otherwise (e.g. 248 ->
 0 before, 8 after, where ALIKED pads 4 and 4) they differ by that shift near the border. x4
 (stride 32) can not be un-padded: it is returned for the padded image, see ``padding``;
 ``align_x4`` resamples it onto the image's own 1/8 (or finer) grid.
-"""
+
+Over 400 lines on purpose: one concept, ALIKED's encoder rebuilt under the pretrained
+parameter names. The layout and padding notes above are 38 of them, and ``ALIKEDEncoder``
+(about 180) is built from the deformable convolution and blocks defined beside it, which
+nothing else uses."""
 from __future__ import annotations
 
 import hashlib

@@ -60,6 +60,7 @@ def _merge_heads(x: torch.Tensor) -> torch.Tensor:
 
 
 class FeedForward(nn.Module):
+    """The transformer feed-forward block: Linear -> ReLU -> Dropout -> Linear, (L, C) -> (L, C)."""
     def __init__(self, d_model: int, ffn_dim: int, dropout: float):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(d_model, ffn_dim), nn.ReLU(inplace=True),

@@ -24,6 +24,7 @@ from a2si_core.model.point_backbone import gather_rows
 
 @dataclass
 class CoarseMatches:
+    """Matched (image patch, superpoint) pairs with their cosine similarity."""
     img_indices: torch.Tensor   # (K,) long, into the concatenated image patches
     pcd_indices: torch.Tensor   # (K,) long, into the superpoints
     scores: torch.Tensor        # (K,) cosine similarity of the pair
@@ -31,6 +32,8 @@ class CoarseMatches:
 
 @dataclass
 class FineMatches:
+    """Matched (fine-map pixel, fine point) pairs, with their cosine similarity and the coarse
+    pair each came from."""
     pixel_indices: torch.Tensor  # (F,) long, into the flattened fine map (row * W_f + col)
     point_indices: torch.Tensor  # (F,) long, into the fine points
     scores: torch.Tensor         # (F,) cosine similarity

@@ -67,6 +67,8 @@ class PretrainedImageBackbone(nn.Module):
             self.encoder.eval()                  # BatchNorm keeps the pretrained statistics
 
     def train(self, mode: bool = True) -> "PretrainedImageBackbone":
+        """``nn.Module.train``, then the encoder's mode re-applied: a frozen encoder stays in eval
+        mode (BatchNorm keeps the pretrained statistics) while the head trains."""
         super().train(mode)
         self._set_encoder_mode()
         return self

@@ -21,6 +21,8 @@ _EXCLUDE = 1e5
 
 @dataclass
 class LossConfig:
+    """Margins, optima and scales of the coarse (patch) and fine (pixel-point) circle losses,
+    with the overlaps and radii that make a pair positive or negative."""
     # coarse (patch) circle loss
     coarse_pos_margin: float = 0.1            # Delta_p: positives pulled below this distance
     coarse_neg_margin: float = 1.4            # Delta_n: negatives pushed beyond this distance
