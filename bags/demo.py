@@ -68,6 +68,8 @@ def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = Fals
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``a2si-demo``: build the input bag, replay it live through the node, print the summary.
+    Returns 0, or 2 when the input or the run failed (the error is printed)."""
     p = argparse.ArgumentParser(prog="a2si-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out-dir", default="out/demo", help="where the bag, JSON, CSV and plots go")
     p.add_argument("--rate", type=float, default=None,

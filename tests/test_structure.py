@@ -23,12 +23,8 @@ MAX_LINES = 400
 # The docstring sentence giving the reason states the size: "over / about / longer than N lines".
 REASON = re.compile(r"\b(over|about|longer than|more than) \d{3,} lines\b", re.IGNORECASE)
 
-# Findings in files that another change was editing when this test was written, allowed
-# here until it lands ("path::name"). TODO(issue 22): add the docstring / reason, then remove
-# the entry; the sets should end empty.
-MISSING_DOCSTRING_ALLOWED: set[str] = {
-    "bags/demo.py::main",           # the a2si-demo entry point: no docstring
-}
+# Exceptions ("path::name"), each with its reason; none today.
+MISSING_DOCSTRING_ALLOWED: set[str] = set()
 LONG_MODULE_ALLOWED: set[str] = set()
 
 
