@@ -121,17 +121,42 @@ def reprojection_errors(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, r
 def refine_pose_robust(pixels: np.ndarray, points: np.ndarray, K: np.ndarray, rvec: np.ndarray,
                       tvec: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
     """Pose (rvec (3,), tvec (3,)) minimising the Cauchy-robust reprojection error of all
-    correspondences, started at (rvec, tvec); ``scale`` in pixels."""
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    correspondences, started at (rvec, tvec); ``scale`` in pixels.
 
-    def residuals(x):
-        R = cv2.Rodrigues(x[:3])[0]
-        cam = points @ R.T + x[3:]
-        z = np.maximum(cam[:, 2], 1e-6)      # points behind the camera: a large residual
-        return np.concatenate([fx * cam[:, 0] / z + cx - pixels[:, 0],
-                               fy * cam[:, 1] / z + cy - pixels[:, 1]])
-
+    The Jacobian is analytic (``reprojection_jacobian``): scipy's finite differences cost six
+    extra residual evaluations per step and were most of the guided step's time."""
     x0 = np.concatenate([np.ravel(rvec), np.ravel(tvec)]).astype(np.float64)
-    fit = least_squares(residuals, x0, loss="cauchy", f_scale=scale, method="trf",
+    fit = least_squares(reprojection_residuals, x0, jac=reprojection_jacobian,
+                        args=(pixels, points, K), loss="cauchy", f_scale=scale, method="trf",
                         x_scale="jac", max_nfev=50)
     return fit.x[:3].copy(), fit.x[3:].copy()
+
+
+def reprojection_residuals(x: np.ndarray, pixels: np.ndarray, points: np.ndarray,
+                           K: np.ndarray) -> np.ndarray:
+    """(2M,) u residuals then v residuals of ``points`` projected at x = (rvec, tvec); points
+    behind the camera are projected from a depth of 1e-6 m (a large residual)."""
+    cam = points @ cv2.Rodrigues(x[:3])[0].T + x[3:]
+    z = np.maximum(cam[:, 2], 1e-6)
+    return np.concatenate([K[0, 0] * cam[:, 0] / z + K[0, 2] - pixels[:, 0],
+                           K[1, 1] * cam[:, 1] / z + K[1, 2] - pixels[:, 1]])
+
+
+def reprojection_jacobian(x: np.ndarray, pixels: np.ndarray, points: np.ndarray,
+                          K: np.ndarray) -> np.ndarray:
+    """(2M, 6) derivative of ``reprojection_residuals`` with respect to x = (rvec, tvec), with
+    OpenCV's derivative of the Rodrigues formula (where the depth is clamped, its derivative
+    is 0, as the residual is constant in it there)."""
+    R, dR = cv2.Rodrigues(x[:3])                  # dR: (3, 9), d vec(R) / d rvec
+    cam = points @ R.T + x[3:]
+    clamped = cam[:, 2] < 1e-6
+    z = np.where(clamped, 1e-6, cam[:, 2])
+    # d cam / d rvec_k = (dR / d rvec_k) @ point, d cam / d t = I
+    d_cam = np.empty((len(points), 3, 6))
+    d_cam[:, :, :3] = np.einsum("kij,nj->nik", dR.reshape(3, 3, 3), points)
+    d_cam[:, :, 3:] = np.eye(3)
+    du = K[0, 0] * (d_cam[:, 0] / z[:, None]
+                    - np.where(clamped, 0.0, cam[:, 0] / z ** 2)[:, None] * d_cam[:, 2])
+    dv = K[1, 1] * (d_cam[:, 1] / z[:, None]
+                    - np.where(clamped, 0.0, cam[:, 1] / z ** 2)[:, None] * d_cam[:, 2])
+    return np.concatenate([du, dv])

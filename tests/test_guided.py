@@ -124,3 +124,20 @@ def test_a_point_budget_re_matches_a_fixed_subset():
     T2, _ = refine_pose_guided(T0, img_f, coords, pcd_f, points, K, STRIDE, cfg)
     assert 200 < used <= 300 and np.array_equal(T, T2)
     assert registration_rmse(points.double().numpy(), T, T_GT) < 0.02
+
+
+def test_the_refit_jacobian_is_the_residuals_derivative():
+    """The robust refit's analytic Jacobian against scipy's finite differences, including a
+    point behind the camera (clamped depth: zero derivative in depth)."""
+    from scipy.optimize._numdiff import approx_derivative
+
+    from a2si_core.pnp import reprojection_jacobian, reprojection_residuals
+    rng = np.random.default_rng(0)
+    points = np.vstack([rng.uniform(-1, 1, (40, 3)) + [0, 0, 3], [[0.0, 0.0, -5.0]]])
+    pixels = rng.uniform(0, 300, (41, 2))
+    K = np.array([[260.0, 0, 160], [0, 260.0, 120], [0, 0, 1]])
+    x = np.array([0.1, -0.2, 0.3, 0.05, 0.1, -0.2])
+    numeric = approx_derivative(reprojection_residuals, x, method="3-point",
+                                args=(pixels, points, K))
+    analytic = reprojection_jacobian(x, pixels, points, K)
+    assert np.abs(analytic - numeric).max() < 1e-5 * np.abs(numeric).max()
