@@ -88,8 +88,10 @@ def dense_agreement(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         The agreement in [-1, 1]; -1 when fewer than ``min_inliers`` points project into the
         image (a pose that shows nothing of the cloud explains nothing).
     """
-    _, height, width = img_feats_f.shape
-    img_f = img_feats_f.float().cpu()
+    channels, height, width = img_feats_f.shape
+    # rows of a (cells, Cf) table: embedding() gathers them several times faster than
+    # indexing the (Cf, H, W) map (as in guided.py)
+    img_f = img_feats_f.reshape(channels, -1).T.float().contiguous().cpu()
     points = pcd_points_f.double().cpu().numpy()
     uv, z = project(K, transform_points(np.asarray(T_cam_from_cloud, np.float64), points))
     col, row = np.floor((uv + 0.5) / stride).T
@@ -103,7 +105,9 @@ def dense_agreement(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
     w = cfg.verify_window
     for d_row in range(-w, w + 1):
         for d_col in range(-w, w + 1):
-            r = torch.from_numpy(np.clip(row[visible] + d_row, 0, height - 1).astype(np.int64))
-            c = torch.from_numpy(np.clip(col[visible] + d_col, 0, width - 1).astype(np.int64))
-            best = torch.maximum(best, (img_f[:, r, c].T * pcd_f).sum(dim=1))
+            r = np.clip(row[visible] + d_row, 0, height - 1).astype(np.int64)
+            c = np.clip(col[visible] + d_col, 0, width - 1).astype(np.int64)
+            cells = torch.from_numpy(r * width + c)
+            window = torch.nn.functional.embedding(cells, img_f)              # (n, Cf)
+            best = torch.maximum(best, (window * pcd_f).sum(dim=1))
     return float(best.mean())

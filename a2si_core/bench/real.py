@@ -225,14 +225,15 @@ def run_real_case(case: dict) -> dict:
         checkpoint=case["checkpoint"], loadavg=loadavg,
         settings={"image_size": list(cfg.image_size), "max_points": cfg.point.max_points,
                   "pnp_iterations": cfg.pnp.iterations, "pnp_refine": cfg.pnp.refine,
-                  "pnp_guided": cfg.pnp.guided, **(NODE_MAP if world_map is not None else {})})
+                  "pnp_guided": cfg.pnp.guided,
+                  "pnp_global_hypothesis": cfg.pnp.global_hypothesis, **(NODE_MAP if world_map is not None else {})})
     return row
 
 
 def _real_table(rows: list[dict]) -> str:
     head = (f"{'model':7} {'mode':8} {'map pts':>10} {'cloud':>6} {'n':>3} {'total':>7} "
             f"{'p90':>7} {'cpu':>7} {'crop':>6} {'pyr':>5} {'img':>5} {'pcd':>5} {'match':>5} "
-            f"{'pnp':>5} {'guide':>5} {'RR':>5} {'RSS MB':>7} {'thr':>3} {'blas':>4}")
+            f"{'pnp':>5} {'glob':>5} {'guide':>5} {'verif':>5} {'RR':>5} {'RSS MB':>7} {'thr':>3} {'blas':>4}")
     lines = [head, "-" * len(head)]
     for r in rows:
         s = r["stages_ms"]
@@ -244,7 +245,8 @@ def _real_table(rows: list[dict]) -> str:
             f"{r['frames'] * r['repeats']:>3} {r['total_ms']:>7.0f} {r['total_p90_ms']:>7.0f} "
             f"{r['cpu_ms']:>7.0f} {s.get('crop', 0):>6.0f} {s.get('point_pyramid', 0):>5.0f} "
             f"{img:>5.0f} {s.get('point_backbone', 0):>5.0f} {match:>5.0f} {s.get('pnp', 0):>5.0f} "
-            f"{s.get('guided', 0):>5.0f} {100 * r['rr']:>4.0f}% {r['peak_rss_mb']:>7.0f} "
+            f"{s.get('global', 0):>5.0f} {s.get('guided', 0):>5.0f} {s.get('verify', 0):>5.0f} "
+            f"{100 * r['rr']:>4.0f}% {r['peak_rss_mb']:>7.0f} "
             f"{r['threads']:>3} {r['blas_threads'] or 'def':>4}")
     return "\n".join(lines)
 
