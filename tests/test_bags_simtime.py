@@ -81,16 +81,20 @@ def test_clock_follows_the_replayed_stamps(ros_env, tiny_bag):
 def test_live_replay_keeps_max_image_age_on(ros_env, tiny_bag, tmp_path):
     """A max_image_age that refuses every stamp of the bag under wall time (they are from
     2023); on the replayer's /clock the node answers the frames."""
-    max_age = 0.5
+    max_age = 1.0
     stamps = _image_stamps(tiny_bag)
     assert time.time() - stamps[-1] * 1e-9 > 1e7 * max_age     # stale by wall time
     cmd = evaluate.node_command(evaluate.inspect_bag(tiny_bag), None, "/a2si/pose")
     assert "use_sim_time:=true" in cmd and not any("max_image_age" in c for c in cmd)
-    # rate 0.05: an image every 6.7 s of wall time, 0.5 s of bag time = 10 s of wall time to
-    # answer it, so a loaded machine neither drops nor (rightly) refuses one as stale.
+    # rate 0.05: an image every 6.7 s of wall time, 1 s of bag time = 20 s of wall time to
+    # answer it, so a loaded machine neither drops nor (rightly) refuses one as stale (with
+    # 0.5 s, one frame of five was refused once in a full fresh-clone run, after the shipped
+    # settings gained the second pose hypothesis; it is switched off here: this test is
+    # about the clock, not the model).
     records, extras = evaluate.evaluate_live(
         tiny_bag, rate=0.05, out_dir=tmp_path, progress=False,
-        node_args=["-p", f"max_image_age:={max_age}", "-p", "min_inliers:=0"])
+        node_args=["-p", f"max_image_age:={max_age}", "-p", "min_inliers:=0",
+                   "-p", "pnp_global_hypothesis:='off'"])
     log = Path(extras["node_log"]).read_text(errors="replace")
     assert extras["node_exit_code"] == 0, log
     assert len(records) == 5
