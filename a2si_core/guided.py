@@ -63,7 +63,7 @@ def refine_pose_guided(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
         col, row = np.floor((uv + 0.5) / stride).T
         visible = np.nonzero((col >= 0) & (col < width) & (row >= 0) & (row < height))[0]
         if cfg.guided_visibility_margin > 0:
-            visible = visible[_front_most(z[visible], row[visible], col[visible], width, cfg)]
+            visible = visible[front_most(z[visible], row[visible], col[visible], width, cfg)]
         offsets = _window_offsets(radius, cfg.guided_window_side)
         d_row, d_col = (a.ravel() for a in np.meshgrid(offsets, offsets, indexing="ij"))
         best_sim = np.empty(len(visible), dtype=np.float32)
@@ -101,7 +101,7 @@ def _window_offsets(radius: int, side: int) -> np.ndarray:
     return np.arange(-radius, radius + 1, step)
 
 
-def _front_most(z: np.ndarray, row: np.ndarray, col: np.ndarray, width: int, cfg: PnPConfig
+def front_most(z: np.ndarray, row: np.ndarray, col: np.ndarray, width: int, cfg: PnPConfig
                 ) -> np.ndarray:
     """(n,) bool: the points within ``guided_visibility_margin`` of the nearest depth in their
     block of fine cells (a coarse z-buffer: blocks, not cells, so that the sparse points of the

@@ -14,7 +14,7 @@ Two pieces:
   fine matching without the patch step. PnP-RANSAC over these gives a second hypothesis.
 - ``dense_agreement``: how well a pose explains the image, judged by the learned features
   rather than by the matches that proposed it: the mean, over the fine points the pose makes
-  visible (front-most in their block, ``guided._front_most``), of the best cosine similarity
+  visible (front-most in their block, ``guided.front_most``), of the best cosine similarity
   within ``verify_window`` cells of where each projects. A wrong pose supported by a dense
   cluster of look-alike matches explains that cluster and little else; the right pose explains
   the whole visible cloud. Counting inliers cannot tell them apart (the cluster often has
@@ -32,7 +32,7 @@ import torch
 
 from a2si_core.config import PnPConfig
 from a2si_core.geometry import project, transform_points
-from a2si_core.guided import _front_most
+from a2si_core.guided import front_most
 
 
 def global_matches(img_feats_f: torch.Tensor, img_coords_f: torch.Tensor,
@@ -99,7 +99,7 @@ def dense_agreement(T_cam_from_cloud: np.ndarray, img_feats_f: torch.Tensor,
     if len(visible) < cfg.min_inliers:
         return -1.0
     visibility = dataclasses.replace(cfg, guided_visibility_margin=cfg.verify_visibility_margin)
-    visible = visible[_front_most(z[visible], row[visible], col[visible], width, visibility)]
+    visible = visible[front_most(z[visible], row[visible], col[visible], width, visibility)]
     pcd_f = pcd_feats_f[torch.from_numpy(visible)].float().cpu()             # (n, Cf)
     best = torch.full((len(visible),), -1.0)
     w = cfg.verify_window
