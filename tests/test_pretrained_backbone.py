@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from _train import TINY_OVERRIDES, synthetic_pairs
+from a2si_core.checkpoint import load_checkpoint
 from a2si_core.config import apply_overrides, make_config
 from a2si_core.model.a2si import A2SI, prepare_image
 from a2si_core.model.pretrained_backbone import PretrainedImageBackbone
@@ -94,3 +95,43 @@ def test_a_checkpoint_of_it_builds_without_the_wheel(tmp_path):
     again.load_state_dict(model.state_dict())
     assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(),
                                                  again.state_dict().values()))
+
+
+@needs_wheel
+def test_init_skip_keeps_a_trained_model_but_its_image_branch(tmp_path):
+    """--init-skip: a ResNet model's weights start an ALIKED one everywhere but the skipped
+    modules, which start as from scratch (the encoder from its published weights)."""
+    from a2si_core.model.aliked import load_pretrained
+
+    torch.set_num_threads(1)
+    pairs = synthetic_pairs(2)
+    resnet = TrainConfig(variant="M8", overrides=TINY_OVERRIDES, epochs=1, iters_per_epoch=1,
+                         keep_epoch_checkpoints=False)
+    Trainer(resnet, tmp_path / "resnet", progress=False, train_data=pairs).run()
+    ckpt = str(tmp_path / "resnet" / "last.pt")
+    stored = load_checkpoint(ckpt).state_dict
+    tcfg = TrainConfig(preset="live-aliked", variant="M8", overrides=TINY_OVERRIDES, epochs=1,
+                       iters_per_epoch=1, keep_epoch_checkpoints=False, init=ckpt,
+                       init_skip=["image_backbone", "phase"])
+    model = Trainer(tcfg, tmp_path / "g", progress=False, train_data=pairs).model
+    own = model.state_dict()
+    skipped = [k for k in own if k.startswith(("image_backbone.", "phase."))]
+    kept = [k for k in own if k not in skipped]
+    assert kept and skipped
+    assert all(torch.equal(own[k], stored[k]) for k in kept)
+    published = load_pretrained("aliked-t16").state_dict()
+    assert all(torch.equal(model.image_backbone.encoder.state_dict()[k], v)
+               for k, v in published.items())
+
+    with pytest.raises(ValueError, match="different config"):        # no skip: refused
+        Trainer(dataclasses.replace(tcfg, init_skip=[]), tmp_path / "a", progress=False,
+                train_data=pairs)
+    with pytest.raises(ValueError, match=r"do not match.*phase\.adaptor"):  # phase's input differs
+        Trainer(dataclasses.replace(tcfg, init_skip=["image_backbone"]), tmp_path / "b",
+                progress=False, train_data=pairs)
+    with pytest.raises(ValueError, match="no module"):
+        Trainer(dataclasses.replace(tcfg, init_skip=["image_backbone", "phase", "nonesuch"]),
+                tmp_path / "c", progress=False, train_data=pairs)
+    with pytest.raises(ValueError, match="needs --init"):
+        Trainer(dataclasses.replace(tcfg, init=None), tmp_path / "d", progress=False,
+                train_data=pairs)

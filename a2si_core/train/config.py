@@ -55,6 +55,7 @@ class TrainConfig:
     val_every: int = 0                        # epochs between validations (0 = never)
     val_max_pairs: int = 0                    # 0 = all validation pairs
     init: str | None = None                   # checkpoint whose weights start the run (fine-tune)
+    init_skip: list[str] = field(default_factory=list)   # module prefixes of init NOT loaded
     novel_views: float = 0.0                  # share of samples whose image is a novel view
     map_crops: float = 0.0                    # share of samples whose cloud is a training-map crop
     photometric: bool = False                 # photometric augmentation of the training images
@@ -167,6 +168,12 @@ _FIELD_FLAGS: dict[str, dict] = {
     "init": dict(metavar="CKPT",
                  help="start from CKPT's weights (same preset/variant architecture), e.g. to "
                       "fine-tune on corrected data; optimiser and schedule start afresh"),
+    "init_skip": dict(metavar="PREFIX",
+                      help="with --init: a module prefix (e.g. image_backbone, phase) whose "
+                           "weights are not taken from CKPT but start as in a run from scratch "
+                           "(the image encoder from its published weights); every other weight "
+                           "must match CKPT's in name and shape. Lets a run change one branch "
+                           "(e.g. --preset live-aliked) and keep the rest of a trained model"),
 }
 
 

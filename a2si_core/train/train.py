@@ -88,10 +88,11 @@ class Trainer:
             raise ValueError("epochs must be >= 1 and iters_per_epoch >= 0")
         torch.manual_seed(tcfg.seed)
         self.model = A2SI(self.cfg).to(self.device)
+        if tcfg.init_skip and not tcfg.init:
+            raise ValueError("--init-skip needs --init (the checkpoint the other weights come from)")
         if tcfg.init:
             # weights only: optimiser, lr schedule and the tri-stage epochs start afresh
-            self.model.load_state_dict(load_checkpoint(tcfg.init, self.cfg,
-                                                       map_location=self.device).state_dict)
+            self._load_init(tcfg.init, tcfg.init_skip)
         elif self.cfg.image.encoder != "resnet":
             # from scratch, but the image encoder starts from its published weights (a resume
             # overwrites them with the run's own in try_resume)
@@ -115,6 +116,37 @@ class Trainer:
         self.train_data = train_data
         self.val_data = val_data
         self.writer = None
+
+    def _load_init(self, path: str, skip: list[str]) -> None:
+        """Start from ``path``'s weights. With ``skip`` (module prefixes) those modules keep a
+        from-scratch start (a pretrained image encoder its published weights) and the config
+        may differ from the checkpoint's only inside them; every other weight must match in
+        name and shape, else a ValueError lists what does not."""
+        if not skip:
+            self.model.load_state_dict(load_checkpoint(path, self.cfg,
+                                                       map_location=self.device).state_dict)
+            return
+        skipped = lambda k: any(k == p or k.startswith(p + ".") for p in skip)  # noqa: E731
+        own = self.model.state_dict()
+        if self.cfg.image.encoder != "resnet" and any(
+                skipped(k) for k in own if k.startswith("image_backbone.")):
+            self.model.image_backbone.load_pretrained_encoder()
+            own = self.model.state_dict()
+        stored = load_checkpoint(path, map_location=self.device).state_dict
+        wrong = [k for k in own if not skipped(k)
+                 and (k not in stored or stored[k].shape != own[k].shape)]
+        wrong += [k for k in stored if not skipped(k) and k not in own]
+        if wrong:
+            raise ValueError(f"--init {path}: outside --init-skip {skip} these weights do not "
+                             f"match the model in name or shape: {sorted(set(wrong))[:12]}"
+                             f"{' ...' if len(set(wrong)) > 12 else ''}")
+        unknown = [p for p in skip if not any(k == p or k.startswith(p + ".") for k in own)]
+        if unknown:
+            raise ValueError(f"--init-skip {unknown}: no module of the model has that prefix")
+        kept = {k: v for k, v in stored.items() if not skipped(k)}
+        self.model.load_state_dict({**own, **kept})
+        log.info("init from %s: %d tensors loaded, %d kept from scratch (%s)", path, len(kept),
+                 len(own) - len(kept), ", ".join(skip))
 
     # -- data ---------------------------------------------------------------------------------
 
