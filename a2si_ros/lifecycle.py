@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
@@ -28,7 +27,19 @@ from std_srvs.srv import Trigger
 
 from a2si_core.localizer import Localizer
 from a2si_ros.conversions import Undistorter
+from a2si_ros.inference_worker import InferenceWorker
 from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
+
+
+class _NoWorker:
+    """``inference_thread=False``: nothing runs inference by itself; whoever built the node
+    calls ``_infer`` (tests step the node this way)."""
+
+    def trigger(self) -> None:
+        pass
+
+    def stop(self, timeout_s: float = 0.0) -> None:
+        pass
 
 
 class LifecycleMixin:
@@ -73,8 +84,8 @@ class LifecycleMixin:
         self.localizer = Localizer(self.registrar, p, self.map_mode, log=self.get_logger().info)
         # log key -> (monotonic time of its last line, lines suppressed since): see _log_event
         self._log_last: dict[str, tuple[float, int]] = {}
-        self.infer_group = MutuallyExclusiveCallbackGroup()
-        self.wake = self.create_guard_condition(self._infer, callback_group=self.infer_group)
+        # inference runs on its own thread, outside the executor (a2si_ros.inference_worker)
+        self.wake = InferenceWorker(self._infer) if self._inference_thread else _NoWorker()
         self.pub_pose = self.create_publisher(PoseStamped, p["pose_topic"], 10)
         self.pub_cov = self.create_publisher(PoseWithCovarianceStamped, p["pose_cov_topic"], 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -176,7 +187,7 @@ class LifecycleMixin:
                 self.destroy_publisher(getattr(self, name))
                 setattr(self, name, None)
         if getattr(self, "wake", None) is not None:
-            self.destroy_guard_condition(self.wake)
+            self.wake.stop()
             self.wake = None
         self.registrar = self.localizer = None
         self.lifecycle_state = "unconfigured"

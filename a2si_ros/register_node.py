@@ -10,12 +10,13 @@ Fragment mode: Image + CameraInfo + a local PointCloud2, paired by approximate t
 Map mode: a latched map PointCloud2 plus a prior pose (topic or the last good estimate);
 the map is cropped to the prior frustum, or searched coarsely when no prior exists.
 
-Threading: subscriptions and the diagnostics timer share the default (mutually exclusive)
-group and only convert, validate and hand off; a guard condition wakes the inference
-callback, which runs alone in its own MutuallyExclusiveCallbackGroup and always takes the
-newest synchronised input from a single-slot mailbox. A MultiThreadedExecutor runs both, so
-no subscription ever waits for inference and memory is bounded by the sync queues plus one
-slot. Topics, parameters, frames and the covariance are documented in docs/ros.md.
+Threading: a single-threaded executor runs the subscriptions, services and the diagnostics
+timer, which only convert, validate and hand off; inference runs on its own thread
+(a2si_ros.inference_worker, woken per synchronised set), which always takes the newest input
+from a single-slot mailbox. No subscription ever waits for inference, memory is bounded by the
+sync queues plus one slot, and a fast /clock under ``use_sim_time`` cannot starve inference
+(it did with inference as a MultiThreadedExecutor callback). Topics, parameters, frames and
+the covariance are documented in docs/ros.md.
 
 Input policy (every stream): a message is dropped with a diagnostic when it is malformed, when
 its header says it is over the size limit (images and clouds are taken serialized and sized
@@ -44,7 +45,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 from rclpy.exceptions import InvalidParameterValueException, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import Image
 
@@ -60,10 +61,6 @@ from a2si_ros.lifecycle import LifecycleMixin
 from a2si_ros.tf import TfMixin
 
 __all__ = ["PARAMETERS", "T_OPTICAL_FROM_BODY", "Frame", "RegisterNode", "main"]
-
-# The inference group needs one thread, conversions and diagnostics one more; a third keeps
-# diagnostics flowing while a burst of large clouds is being converted.
-EXECUTOR_THREADS = 3
 
 _F, _I, _S, _B = (ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_INTEGER,
                   ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_BOOL)
@@ -103,10 +100,14 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
     unsubscribes; ``cleanup`` drops the model and the map. With ``autostart`` (default) the
     node configures and activates itself at start-up; ``autostart: false`` leaves it
     unconfigured for a lifecycle manager.
+
+    ``inference_thread=False`` leaves inference to whoever built the node (it calls
+    ``_infer``): tests step it so; the executable always runs it on its own thread.
     """
 
-    def __init__(self, **kwargs):
+    def __init__(self, inference_thread: bool = True, **kwargs):
         super().__init__("register_node", **kwargs)
+        self._inference_thread = inference_thread
         for name, (default, text, spec, ro) in PARAMETERS.items():
             self.declare_parameter(name, default, _descriptor(name, default, text, spec, ro))
         for name in PARAMETERS:
@@ -313,7 +314,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
 
 def main(args=None) -> int:
     """Entry point of the ``register_node`` executable: build the node and spin it on a
-    multi-threaded executor until shutdown. Returns the exit status: 0 (also for Ctrl-C
+    single-threaded executor (inference has its own thread) until shutdown. Returns the exit status: 0 (also for Ctrl-C
     during start-up), 2 for invalid parameters."""
     # A crash in native code (DDS, torch) then leaves the Python stacks of every thread in the
     # log instead of a bare exit status.
@@ -333,7 +334,7 @@ def main(args=None) -> int:
                 print("register_node: interrupted during start-up", file=sys.stderr)
                 return 0
             raise
-        executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+        executor = SingleThreadedExecutor()
         executor.add_node(node)
         try:
             executor.spin()
@@ -349,6 +350,8 @@ def main(args=None) -> int:
         return 0
     finally:
         if node is not None:
+            if getattr(node, "wake", None) is not None:
+                node.wake.stop()      # the running inference ends before the node goes
             node.destroy_node()
         rclpy.try_shutdown()
 

@@ -91,7 +91,9 @@ class InProcessNode:
                    signal_handler_options=SignalHandlerOptions.NO)
         overrides = [Parameter("preset", value="live")]
         overrides += [Parameter(k, value=v) for k, v in params.items()]
-        self.node = RegisterNode(context=self.ctx, parameter_overrides=overrides)
+        # inference_thread=False: the tests step inference themselves (node._infer)
+        self.node = RegisterNode(inference_thread=False, context=self.ctx,
+                                 parameter_overrides=overrides)
         self.statuses: list[DiagnosticStatus] = []
         publish = self.node._publish_status
 

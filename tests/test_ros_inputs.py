@@ -77,7 +77,9 @@ class Node:
                    signal_handler_options=SignalHandlerOptions.NO)
         overrides = [Parameter("preset", value="live")]
         overrides += [Parameter(k, value=v) for k, v in params.items()]
-        self.node = RegisterNode(context=self.ctx, parameter_overrides=overrides)
+        # inference_thread=False: the tests read the hand-off slot themselves
+        self.node = RegisterNode(inference_thread=False, context=self.ctx,
+                                 parameter_overrides=overrides)
         self.calls: list[tuple[np.ndarray, np.ndarray | None]] = []
 
         def spy(image, K_, points, colors=None, **_):

@@ -94,10 +94,13 @@ def test_a_cleanup_during_inference_publishes_nothing_and_raises_nothing(managed
     node.registrar.register = register_then_cleanup
     frame = _frame(node.get_clock().now().nanoseconds)
     frame.cloud = np.zeros((100, 3), np.float32)
+    worker = node.wake
     node.slot.put(frame)
-    node._infer()                                   # must not raise
-    assert node.localizer is None and node.pub_pose is None
-    assert node.counts["errors"] == 0 and node.counts["registered"] == 1
+    worker.trigger()                                # on the inference thread, as in the node
+    assert wait_for(lambda: node.counts["registered"] == 1, 10.0)
+    assert wait_for(lambda: not worker.alive, 5.0)  # cleanup stopped it from inside: no deadlock
+    assert node.localizer is None and node.pub_pose is None and node.wake is None
+    assert node.counts["errors"] == 0
     node.slot.put(frame)
     node._infer()                                   # unconfigured: nothing happens
 

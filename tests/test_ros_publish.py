@@ -55,7 +55,8 @@ def node_and_client(ros, extra_params):
     from rclpy.signals import SignalHandlerOptions
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros.domain, signal_handler_options=SignalHandlerOptions.NO)
-    node = RegisterNode(context=ctx, parameter_overrides=[
+    # inference_thread=False: these tests call the output path themselves
+    node = RegisterNode(inference_thread=False, context=ctx, parameter_overrides=[
         Parameter("preset", value="live"), Parameter("publish_match_image", value=True),
         Parameter("min_inliers", value=20), *extra_params])
     client = rclpy.create_node("collector", context=ctx)
