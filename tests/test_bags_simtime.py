@@ -98,14 +98,14 @@ def test_live_replay_keeps_max_image_age_on(ros_env, tiny_bag, tmp_path):
     log = Path(extras["node_log"]).read_text(errors="replace")
     assert extras["node_exit_code"] == 0, log
     assert len(records) == 5
+    # Every frame is answered. One of five once went unanswered in a full-suite run while
+    # inference was a MultiThreadedExecutor callback, starved by the /clock stream (issue 20,
+    # docs/ros.md "Threading"); it now runs on its own thread.
     answered = [r for r in records if r.status in ("registered", "failed")]
-    # One frame of five once went unanswered in a full-suite run (no stale, busy or unmatched
-    # count in the node; cause not found, noted in issue 20): the property here is that none is
-    # refused by its age, which the control below shows wall time would do to all five.
-    assert len(answered) >= 4, [(r.status, r.reason) for r in records]
+    assert len(answered) == 5, [(r.status, r.reason) for r in records]
     assert not [r.reason for r in records if "stale" in r.reason or "future" in r.reason]
     counts = extras["node_counts"]
-    assert counts["registered"] + counts["rejected"] + counts["not_registered"] >= 4, counts
+    assert counts["registered"] + counts["rejected"] + counts["not_registered"] == 5, counts
     assert "stale" not in log and "in the future" not in log, log
 
 
