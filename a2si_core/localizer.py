@@ -23,6 +23,7 @@ import numpy as np
 
 from a2si_core import frames, localization
 from a2si_core.node_params import tracking_config
+from a2si_core.registrar import ImageCache
 from a2si_core.tracking import Tracker, TrackingState
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
@@ -261,10 +262,13 @@ class Localizer:
         # the points, it hands over the crop's indices, which select the colours as well.
         # Each crop is a pose hypothesis of its own: the registrar's second, whole-image one
         # would multiply the search's cost (p90 7 s instead of ~5 s on the far-view map).
+        # The image's features do not depend on the crop: computed for the first, reused.
+        image_cache = ImageCache()
         out = localization.global_search(
             lambda idx: self.registrar.register(image, K, pts[idx],
                                                 None if colors is None else colors[idx],
-                                                global_hypothesis=False),
+                                                global_hypothesis=False,
+                                                image_cache=image_cache),
             self.map_crops, np.arange(len(pts)), time.monotonic)
         self.log(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
         if out.result is None:

@@ -41,6 +41,7 @@ prior. ``res.pnp_iterations`` / ``res.pnp_seeding`` say which ran.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import logging
 import os
 import time
@@ -90,6 +91,26 @@ class RegistrationResult:
     num_outlier_points: int = 0      # far outliers removed (localization.far_outliers)
     pnp_iterations: int = 0          # RANSAC iterations run (fewer when a prior agreed)
     pnp_seeding: str = ""            # the seeding decision ("no prior", "prior agrees: ...")
+
+
+@dataclass
+class ImageCache:
+    """The image branch's output for one image, kept for the next ``register`` call of the same
+    image and K: a global search registers one camera image against every map crop, and the
+    image backbone and phase map (~60-70 ms per call here) do not depend on the cloud. Make
+    one per image and pass it to each of that image's calls; a call with another image or K
+    (compared by content) recomputes and replaces it, so a stale cache is never used."""
+    key: bytes | None = None
+    value: tuple | None = None       # (network image, K_net, scale, image features)
+
+
+def _image_key(image: np.ndarray, K: np.ndarray) -> bytes:
+    h = hashlib.blake2b(digest_size=16)
+    for a in (image, K):
+        a = np.ascontiguousarray(a)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
 
 class Registrar:
@@ -150,7 +171,8 @@ class Registrar:
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray | None = None, prior: np.ndarray | None = None,
-                 global_hypothesis: bool | None = None) -> RegistrationResult:
+                 global_hypothesis: bool | None = None,
+                 image_cache: ImageCache | None = None) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -168,6 +190,9 @@ class Registrar:
                 this call; None = ``cfg.pnp.global_hypothesis``. A search over many map crops
                 turns it off: each crop is already a hypothesis, and it would multiply the
                 search's cost.
+            image_cache: optional ``ImageCache`` of this image: its image features are used
+                when it holds this image and K, and stored otherwise (the same result as
+                without it; "image_backbone" and "phase" then time 0 ms).
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -197,13 +222,23 @@ class Registrar:
                              "from its origin, where float32 points are coarser than the voxel "
                              "grid; express the cloud in a local frame")
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
-        img, K_net, scale = prepare_image(image, K, self.cfg)
+        key = None if image_cache is None else _image_key(image, K)
+        cached = image_cache is not None and image_cache.key == key
+        if cached:
+            img, K_net, scale, image_features = image_cache.value
+        else:
+            img, K_net, scale = prepare_image(image, K, self.cfg)
         timings = {"preprocess": 1000.0 * (time.perf_counter() - t0)}
         removed_note = "".join(
             f" ({n} {what} removed)" for n, what in ((removed, "NaN/Inf points"),
                                                      (num_far, "far outlier points")) if n)
         with torch.no_grad():
-            image_features = self.model.encode_image(img.to(self.device), timings)
+            if cached:
+                timings.update(image_backbone=0.0, **({"phase": 0.0} if self.model.phase is not None else {}))
+            else:
+                image_features = self.model.encode_image(img.to(self.device), timings)
+                if image_cache is not None:
+                    image_cache.key, image_cache.value = key, (img, K_net, scale, image_features)
             pyramid, timings["point_pyramid"] = future.result()
             sizes = [len(level) for level in pyramid.points]
             if min(sizes) < 2:

@@ -11,7 +11,9 @@
 ``--map`` runs the node's main job instead, live: map mode at real time (1x) on the far-view
 validation frames 300-449 (a map fused from them, an image every 5 frames at 6 Hz): the node
 keeps the latest image and drops what arrives while it is busy, so the summary's drops and
-latency are what a camera at that rate would see on this machine.
+latency are what a camera at that rate would see on this machine. Its first image has no pose
+to start from, so the node searches the whole map first; ``--map --initial-pose`` gives it the
+first image's true pose instead (a user's "2D Pose Estimate"), which measures tracking.
 
 ROS settings for the processes it starts (when not set already): loopback-only discovery,
 a ROS_DOMAIN_ID, a temporary ROS_LOG_DIR and the project's Fast DDS profile.
@@ -76,10 +78,15 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"live replay speed factor (default {DEMO_RATE}, with --map {MAP_RATE})")
     p.add_argument("--map", action="store_true",
                    help="map mode at real time on the far-view frames 300-449 (the node's job)")
+    p.add_argument("--initial-pose", action="store_true",
+                   help="with --map: start the node at the first image's true pose (as RViz's "
+                        "2D Pose Estimate would) instead of a global search")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
                    help="use a synthetic scene even when the real sample data is present")
     a = p.parse_args(argv)
+    if a.initial_pose and not a.map:
+        p.error("--initial-pose needs --map")
     t0 = time.monotonic()
     os.environ.update(ros_environment())
     work = Path(a.out_dir).resolve()
@@ -98,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         rate = a.rate or (MAP_RATE if a.map else DEMO_RATE)
         summary = run_evaluation(bag, work / "live.json", live=True, rate=rate,
                                  checkpoint=checkpoint, out_dir=work,
-                                 node_args=["-p", "mode:=map"] if a.map else None)
+                                 node_args=["-p", "mode:=map"] if a.map else None,
+                                 initial_pose=a.initial_pose)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-demo: error: {exc}", file=sys.stderr)
         return 2

@@ -48,8 +48,10 @@ __all__ = ["DIAGNOSTICS_TOPIC", "FASTDDS_PROFILE", "NODE_POSE_TOPIC", "REPO", "F
 def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    rate: float = 1.0, checkpoint: str | None = None,
                    out_dir: str | Path | None = None, node_args: list[str] | None = None,
-                   domain_id: int | None = None, progress: bool = True) -> dict:
-    """Evaluate, print, and write JSON + CSV + plots; returns the summary dict."""
+                   domain_id: int | None = None, progress: bool = True,
+                   initial_pose: bool = False) -> dict:
+    """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
+    ``initial_pose`` (live, map bags): the node gets the first image's true pose first."""
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -57,8 +59,10 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     if live:
         records, extras = evaluate_live(bag, rate=rate, checkpoint=checkpoint, out_dir=out_dir,
                                         node_args=node_args, domain_id=domain_id,
-                                        progress=progress)
+                                        progress=progress, initial_pose=initial_pose)
     else:
+        if initial_pose:
+            raise ValueError("--initial-pose needs --live (offline map mode has no start-up)")
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
                                    node_args=node_args)
         extras = {}
@@ -95,11 +99,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out-dir", default=None, help="CSV and plots (default: the JSON's folder)")
     p.add_argument("--node-arg", action="append", default=[],
                    help="extra ROS argument for the node, e.g. --node-arg=-p --node-arg=preset:=live")
+    p.add_argument("--initial-pose", action="store_true",
+                   help="live, map bags: send the first image's ground-truth camera pose to the "
+                        "node's prior_pose topic before the replay (as RViz's 2D Pose Estimate "
+                        "would), so the run measures tracking, not the first global search")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         run_evaluation(a.bag, a.json, live=a.live, rate=a.rate, checkpoint=a.checkpoint,
-                       out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress)
+                       out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress,
+                       initial_pose=a.initial_pose)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-bag-eval: error: {exc}", file=sys.stderr)
         return 2

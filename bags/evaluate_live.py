@@ -5,6 +5,10 @@ then everything stopped and each image scored.
 
 A published image the node answered with no pose within the drain time is counted as not
 registered if the node reported a failure for it, and as dropped otherwise.
+
+``initial_pose`` (map mode): before the replay, the first image's ground-truth camera pose goes
+to the node's ``prior_pose`` topic once, what a user's "2D Pose Estimate" in RViz does for a
+robot whose start is known, so the run measures tracking instead of the first global search.
 """
 from __future__ import annotations
 
@@ -36,6 +40,9 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
 DISCOVERY_SETTLE_S = 1.0         # after the node subscribes: let discovery finish both ways
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
+PRIOR_TOPIC = "/prior_pose"       # the node's prior_pose_topic (default), read as a camera pose
+PRIOR_ACK_TIMEOUT_S = 10.0        # for the node to log the prior's receipt
+PRIOR_RESEND_S = 0.5              # resent at this period until then (a first send may be lost)
 
 
 def node_command(info: BagInfo, checkpoint: str | None, pose_topic: str,
@@ -141,9 +148,13 @@ def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
                   out_dir: str | Path | None = None, node_args: list[str] | None = None,
                   pose_topic: str = NODE_POSE_TOPIC, domain_id: int | None = None,
-                  progress: bool = True) -> tuple[list[FrameRecord], dict]:
-    """Replay ``bag`` through a ``register_node`` process; returns (records, live extras)."""
+                  progress: bool = True, initial_pose: bool = False
+                  ) -> tuple[list[FrameRecord], dict]:
+    """Replay ``bag`` through a ``register_node`` process; returns (records, live extras).
+    ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
+    bags only; a ValueError otherwise or without ground truth)."""
     info = inspect_bag(bag)
+    prior = _initial_prior(bag, info) if initial_pose else None
     static = read_static_transforms(bag)
     env = ros_environment(domain_id=domain_id)
     # This process joins the same (loopback-only) domain as the node it starts.
@@ -155,7 +166,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     log_path = out_dir / "register_node.log"
     recorder, replay_s, node_rc = _replay_through_node(bag, info, env, rate, checkpoint,
                                                        node_args, pose_topic, log_path,
-                                                       progress)
+                                                       progress, prior)
     with recorder.lock:
         poses, published = dict(recorder.poses), dict(recorder.published)
         diagnostics = list(recorder.diagnostics)
@@ -166,13 +177,49 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
                        or k.startswith("dropped.")) and str(v).isdigit()}
     extras = {"node_counts": node_counts, "replay_s": replay_s, "rate": rate,
               "node_log": str(log_path), "node_exit_code": node_rc,
-              "images_published": len(published), "diagnostics_received": len(diagnostics)}
+              "images_published": len(published), "diagnostics_received": len(diagnostics),
+              "initial_pose": "ground truth of the first image" if initial_pose else "none"}
     return records, extras
+
+
+def _initial_prior(bag: str | Path, info: BagInfo) -> tuple[str, np.ndarray]:
+    """(map frame, T_map_from_cam) of the bag's first image with ground truth."""
+    if info.clouds != "map":
+        raise ValueError(f"an initial pose needs a map bag (a2si-bag-convert --clouds map); "
+                         f"'{bag}' has {info.clouds}")
+    for f in read_frames(bag, info):
+        if f.T_cam_from_cloud_gt is not None:
+            return f.cloud_frame, invert_transform(f.T_cam_from_cloud_gt)
+    raise ValueError(f"an initial pose needs ground truth: '{bag}' has no pose for any image")
+
+
+def _send_prior(node, prior: tuple[str, np.ndarray], proc, log_path: Path) -> None:
+    """Publish the prior on ``PRIOR_TOPIC`` until the node's log says it was received (a
+    ``RuntimeError`` after ``PRIOR_ACK_TIMEOUT_S`` or if the node exits)."""
+    from rclpy.qos import QoSProfile
+    from geometry_msgs.msg import PoseStamped
+    from a2si_ros.conversions import make_pose_stamped, ns_to_stamp
+    frame, T_map_from_cam = prior
+    pub = node.create_publisher(PoseStamped, PRIOR_TOPIC, QoSProfile(depth=1))
+    msg = make_pose_stamped(T_map_from_cam, frame, ns_to_stamp(0))
+    deadline = time.monotonic() + PRIOR_ACK_TIMEOUT_S
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            pub.publish(msg)
+            time.sleep(PRIOR_RESEND_S)
+            if "prior pose received" in log_path.read_text(errors="replace"):
+                return
+    finally:
+        node.destroy_publisher(pub)
+    raise RuntimeError(f"register_node did not take the initial pose on {PRIOR_TOPIC} within "
+                       f"{PRIOR_ACK_TIMEOUT_S:.0f} s; its log: {log_path}\n{_tail(log_path)}")
 
 
 def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
                          checkpoint: str | None, node_args: list[str] | None, pose_topic: str,
-                         log_path: Path, progress: bool) -> tuple[_Recorder, float, int | None]:
+                         log_path: Path, progress: bool,
+                         prior: tuple[str, np.ndarray] | None = None
+                         ) -> tuple[_Recorder, float, int | None]:
     """Start the node (its output to ``log_path``), replay the bag into it, drain, stop it:
     (what was recorded, seconds from the first image to the end of the drain, node exit
     code). A node that dies is a ``RuntimeError`` with its log's tail."""
@@ -206,6 +253,8 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
         # and /clock flows all along (and `-p use_sim_time:=false` has none).
         _wait_for_node(proc, replayer, [TOPIC_IMAGE, TOPIC_CAMERA_INFO, info.cloud_topic],
                        log_path)
+        if prior is not None:
+            _send_prior(node, prior, proc, log_path)
         t_start = time.time()
         bar = tqdm(total=info.num_images, desc=f"live x{rate:g}", unit="img",
                    disable=not progress)

@@ -171,3 +171,5 @@ def print_summary(s: dict) -> None:
     print(f"  latency median {_fmt(s['latency_ms_median'], '.0f')} ms (p90 "
           f"{_fmt(s['latency_ms_p90'], '.0f')} ms)   failed {s['failed']}   dropped "
           f"{s['dropped']}")
+    if s.get("initial_pose", "none") != "none":
+        print(f"  initial pose: {s['initial_pose']} (the node did not search the map for it)")

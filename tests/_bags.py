@@ -88,3 +88,15 @@ def tiny_bag(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bag") / "tiny"
     convert.convert("7scenes", root, out, clouds="fragments", stride=10, progress=False)
     return out
+
+
+@pytest.fixture(scope="module")
+def tiny_map_bag(tmp_path_factory) -> Path:
+    """The tiny room's 5 images against one latched map (map mode)."""
+    from bags import convert
+
+    root = tmp_path_factory.mktemp("tinymap")
+    write_tiny_7scenes(root, num_frames=50)
+    out = tmp_path_factory.mktemp("mapbag") / "tinymap"
+    convert.convert("7scenes", root, out, clouds="map", stride=10, progress=False)
+    return out

@@ -18,7 +18,7 @@ from a2si_core.localizer import Localizer
 from a2si_core.registrar import Registrar
 from bags import evaluate
 from bags.replay import Replayer, _messages
-from _bags import ros_env, tiny_bag, write_tiny_7scenes  # noqa: F401 (fixtures)
+from _bags import ros_env, tiny_bag, tiny_map_bag  # noqa: F401 (fixtures)
 
 REPO = Path(__file__).resolve().parents[1]
 K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
@@ -127,7 +127,8 @@ class _Registrar:
         self.results, self.priors, self.tracking = list(results), [], None
         self.cfg = make_config("live", "M8")
 
-    def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None):
+    def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
         self.priors.append(prior)
         return self.results.pop(0) if len(self.results) > 1 else self.results[0]
 
@@ -173,18 +174,6 @@ def test_offline_gate_is_the_nodes():
     assert got[6].startswith("rejected: implausible jump")
 
 
-@pytest.fixture(scope="module")
-def tiny_map_bag(tmp_path_factory) -> Path:
-    """The tiny room's 5 images against one latched map (map mode)."""
-    from bags import convert
-
-    root = tmp_path_factory.mktemp("tinymap")
-    write_tiny_7scenes(root, num_frames=50)
-    out = tmp_path_factory.mktemp("mapbag") / "tinymap"
-    convert.convert("7scenes", root, out, clouds="map", stride=10, progress=False)
-    return out
-
-
 def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     """Map mode offline is the node's Localizer: the first image searches the map globally
     (no prior), every later one registers once against the crop at the tracker's prediction
@@ -199,7 +188,8 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     class Perfect(_Registrar):
         """Registers every image at its ground truth."""
 
-        def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None):
+        def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
+                     image_cache=None):
             self.priors.append(prior)
             return _result(50, T=truth[image.tobytes()])
 

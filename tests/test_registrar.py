@@ -329,3 +329,35 @@ def test_prior_seeds_pnp_only_when_the_matches_agree_with_it(monkeypatch):
     np.testing.assert_array_equal(full.inliers, plain.inliers)
     with pytest.raises(ValueError, match="prior must be a finite rigid"):
         reg.register(IMAGE, K0, CLOUD, prior=np.full((4, 4), np.nan))
+
+
+def test_image_cache_reuses_the_image_features_across_clouds(live_registrar, monkeypatch):
+    """A global search's calls for one image: the image branch runs once, and every result is
+    the one a call without the cache gives; another image replaces the cache."""
+    halves = [CLOUD[: len(CLOUD) // 2], CLOUD[len(CLOUD) // 3:]]
+    plain = [live_registrar.register(IMAGE, K0, c) for c in halves]
+    calls = []
+    encode = live_registrar.model.encode_image
+    monkeypatch.setattr(live_registrar.model, "encode_image",
+                        lambda *a, **k: calls.append(1) or encode(*a, **k))
+    cache = registrar_mod.ImageCache()
+    cached = [live_registrar.register(IMAGE, K0, c, image_cache=cache) for c in halves]
+    assert len(calls) == 1
+    for a, b in zip(plain, cached):
+        assert a.registered == b.registered and a.num_inliers == b.num_inliers
+        np.testing.assert_array_equal(a.T_cam_from_cloud, b.T_cam_from_cloud)
+        np.testing.assert_array_equal(a.pixels, b.pixels)
+        np.testing.assert_array_equal(a.points, b.points)
+    assert cached[1].timings_ms["image_backbone"] == 0.0
+    # another image, or the same image with another K, is encoded again
+    live_registrar.register(IMAGE[::-1].copy(), K0, halves[0], image_cache=cache)
+    K1 = K0.copy()
+    K1[0, 0] += 1.0
+    live_registrar.register(IMAGE, K1, halves[0], image_cache=cache)
+    assert len(calls) == 3
+    # and an in-place change of the cached image is seen (the key is its content)
+    image = IMAGE.copy()
+    live_registrar.register(image, K0, halves[0], image_cache=cache)
+    image[0, 0] ^= 1
+    live_registrar.register(image, K0, halves[0], image_cache=cache)
+    assert len(calls) == 5

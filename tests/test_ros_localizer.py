@@ -21,11 +21,13 @@ class Registrar:
 
     def __init__(self, *results):
         self.results, self.calls, self.tracking = list(results), [], None
-        self.hypothesis_flags = []
+        self.hypothesis_flags, self.image_caches = [], []
 
-    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None):
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
         self.calls.append((np.asarray(points), prior))
         self.hypothesis_flags.append(global_hypothesis)
+        self.image_caches.append(image_cache)
         return self.results.pop(0)
 
 
@@ -77,7 +79,8 @@ def test_map_mode_needs_a_map_then_follows_the_prior_and_goes_lost():
 
 def test_the_global_search_runs_without_the_second_hypothesis():
     """Each map crop is a hypothesis of its own: the search asks the registrar for one pose per
-    crop (global_hypothesis=False); registering at a prior leaves the choice to the model."""
+    crop (global_hypothesis=False), with one image cache for all of them; registering at a
+    prior leaves the choice to the model."""
     p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 4}
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
@@ -87,6 +90,8 @@ def test_the_global_search_runs_without_the_second_hypothesis():
     loc.localize(IMAGE, K, SECOND)                                     # no prior: search
     searched = len(reg.calls)
     assert searched >= 1 and reg.hypothesis_flags == [False] * searched
+    assert reg.image_caches[0] is not None
+    assert all(c is reg.image_caches[0] for c in reg.image_caches)
     loc.set_prior(np.eye(4))
     loc.localize(IMAGE, K, 2 * SECOND)
     assert reg.hypothesis_flags[searched:] == [None]
