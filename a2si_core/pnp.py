@@ -153,7 +153,9 @@ def reprojection_jacobian(x: np.ndarray, pixels: np.ndarray, points: np.ndarray,
     z = np.where(clamped, 1e-6, cam[:, 2])
     # d cam / d rvec_k = (dR / d rvec_k) @ point, d cam / d t = I
     d_cam = np.empty((len(points), 3, 6))
-    d_cam[:, :, :3] = np.einsum("kij,nj->nik", dR.reshape(3, 3, 3), points)
+    # (a matrix product: several times faster than the equivalent einsum "kij,nj->nik")
+    d_cam[:, :, :3] = (points @ dR.reshape(3, 3, 3).transpose(2, 1, 0).reshape(3, 9)
+                       ).reshape(-1, 3, 3)
     d_cam[:, :, 3:] = np.eye(3)
     du = K[0, 0] * (d_cam[:, 0] / z[:, None]
                     - np.where(clamped, 0.0, cam[:, 0] / z ** 2)[:, None] * d_cam[:, 2])

@@ -141,3 +141,22 @@ def test_the_refit_jacobian_is_the_residuals_derivative():
                                 args=(pixels, points, K))
     analytic = reprojection_jacobian(x, pixels, points, K)
     assert np.abs(analytic - numeric).max() < 1e-5 * np.abs(numeric).max()
+
+
+
+def test_the_refit_jacobian_is_the_einsum_it_replaced():
+    """The matrix-product form of d cam / d rvec equals the einsum it replaced (speed only)."""
+    import cv2
+
+    from a2si_core.pnp import reprojection_jacobian
+    rng = np.random.default_rng(2)
+    points = rng.uniform(-1, 1, (500, 3)) + [0, 0, 3]
+    pixels = rng.uniform(0, 300, (500, 2))
+    K = np.array([[260.0, 0, 160], [0, 260.0, 120], [0, 0, 1]])
+    x = np.array([0.3, -0.2, 0.1, 0.05, 0.1, -0.2])
+    R, dR = cv2.Rodrigues(x[:3])
+    cam = points @ R.T + x[3:]
+    d_rot = np.einsum("kij,nj->nik", dR.reshape(3, 3, 3), points)       # (n, 3, 3)
+    du = K[0, 0] * (d_rot[:, 0] / cam[:, 2:] - (cam[:, 0] / cam[:, 2] ** 2)[:, None] * d_rot[:, 2])
+    J = reprojection_jacobian(x, pixels, points, K)
+    np.testing.assert_allclose(J[:500, :3], du, rtol=1e-12, atol=1e-9)
