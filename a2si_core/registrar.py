@@ -234,7 +234,9 @@ class Registrar:
                                                      (num_far, "far outlier points")) if n)
         with torch.no_grad():
             if cached:
-                timings.update(image_backbone=0.0, **({"phase": 0.0} if self.model.phase is not None else {}))
+                timings["image_backbone"] = 0.0
+                if self.model.phase is not None:
+                    timings["phase"] = 0.0
             else:
                 image_features = self.model.encode_image(img.to(self.device), timings)
                 if image_cache is not None:

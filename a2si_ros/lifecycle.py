@@ -171,8 +171,22 @@ class LifecycleMixin:
         self._release()
         return TransitionCallbackReturn.SUCCESS
 
+    def destroy_node(self):
+        """Stop the inference thread before the node goes (whoever destroys it: the
+        executable, a test, a container)."""
+        self._stop_inference()
+        return super().destroy_node()
+
+    def _stop_inference(self) -> None:
+        """A running inference finishes (the thread is joined), then no other starts."""
+        if getattr(self, "wake", None) is not None:
+            self.wake.stop()
+            self.wake = None
+
     def _release(self) -> None:
-        """Destroy what configure made (whatever part of it exists)."""
+        """Destroy what configure made (whatever part of it exists), inference first: it
+        publishes on what follows."""
+        self._stop_inference()
         for sub, _ in getattr(self, "_sized", {}).values():
             self.destroy_subscription(sub)
         self._sized = {}
@@ -186,8 +200,5 @@ class LifecycleMixin:
             if getattr(self, name, None) is not None:
                 self.destroy_publisher(getattr(self, name))
                 setattr(self, name, None)
-        if getattr(self, "wake", None) is not None:
-            self.wake.stop()
-            self.wake = None
         self.registrar = self.localizer = None
         self.lifecycle_state = "unconfigured"

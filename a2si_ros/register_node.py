@@ -350,9 +350,7 @@ def main(args=None) -> int:
         return 0
     finally:
         if node is not None:
-            if getattr(node, "wake", None) is not None:
-                node.wake.stop()      # the running inference ends before the node goes
-            node.destroy_node()
+            node.destroy_node()       # stops the inference thread first
         rclpy.try_shutdown()
 
 
