@@ -12,7 +12,7 @@ import re
 
 from a2si_core import frames
 from a2si_core.frames import OPTICAL_RPY
-from a2si_core.tracking import TrackingConfig
+from a2si_core.tracking import PRIOR_USES, TrackingConfig
 
 # name -> (default, description, range (lo, hi) or choices tuple or None, read_only)
 PARAMETERS: dict[str, tuple] = {
@@ -124,6 +124,10 @@ PARAMETERS: dict[str, tuple] = {
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
+    "prior_use": ("seed", "map mode: what a predicted pose the matches disagree with is used "
+                  "for: seed = nothing (full RANSAC, the model's second hypothesis), hypothesis "
+                  "= it competes with PnP's pose, direct = guided re-matching starts from it "
+                  "without PnP (a2si_core/tracking.py)", PRIOR_USES, False),
     "pnp_reprojection_error": (0.0, "PnP RANSAC threshold in network-input pixels; 0 = the "
                                "model config's", (0.0, 100.0), True),
     "pnp_iterations": (0, "PnP RANSAC iterations; 0 = the model config's", (0, 1_000_000), True),
@@ -186,7 +190,8 @@ def tracking_config(values: dict) -> TrackingConfig:
     # seeded_iterations 0 (no seeding) is honoured by not passing the prior; the config
     # itself needs >= 1
     return TrackingConfig(max_rejections=values["max_rejections"],
-                          seeded_iterations=max(values["pnp_seeded_iterations"], 1))
+                          seeded_iterations=max(values["pnp_seeded_iterations"], 1),
+                          prior_use=values["prior_use"])
 
 
 def pnp_overrides(values: dict) -> dict:

@@ -9,7 +9,9 @@ Stages (``res.timings_ms``): "preprocess" (validation, grayscale, resize), "poin
 "point_backbone", "patches", "agents", "interaction", "heads", "coarse_matching",
 "fine_matching", then "pnp", "global" (the global matches and their PnP, with
 ``pnp.global_hypothesis`` only), "guided" (guided re-matching of every hypothesis, with
-``pnp.guided`` only), "verify" (their dense agreement, with ``pnp.global_hypothesis``) and
+``pnp.guided`` only), "verify" (their dense agreement, with ``pnp.global_hypothesis`` or
+``tracking.prior_use="hypothesis"``), "direct" (guided re-matching from the prior, with
+``tracking.prior_use="direct"``) and
 "total" (wall time of the whole call). The point pyramid is built on a worker thread while
 the image backbone runs, so on a multi-core machine "point_pyramid" overlaps
 "image_backbone"/"phase" and the stages sum to more than "total".
@@ -36,11 +38,13 @@ reproject within ``tracking.agree_reprojection_px`` at the predicted pose
 (``tracking.prior_agreement``); when enough agree (``tracking.pnp_seeding``, thresholds in
 ``Registrar.tracking``) PnP runs ``tracking.seeded_iterations`` RANSAC iterations with the prior
 as the hypothesis to beat, otherwise the configuration's full RANSAC, exactly as without a
-prior. ``res.pnp_iterations`` / ``res.pnp_seeding`` say which ran.
+prior. ``res.pnp_iterations`` / ``res.pnp_seeding`` say which ran. ``tracking.prior_use``
+says what a prior the matches disagree with does besides: nothing ("seed"), compete with
+PnP's pose instead of the whole-image hypothesis ("hypothesis"), or, tried before PnP, start
+guided re-matching, its result kept when the matches agree with it ("direct").
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import logging
 import os
@@ -49,7 +53,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -60,10 +63,8 @@ from a2si_core.localization import MAX_COORDINATE_M, far_outliers
 from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image, validate_colors,
                                   validate_pair)
 from a2si_core.model.point_backbone import build_point_pyramid
-from a2si_core.guided import refine_pose_guided
-from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
-from a2si_core.tracking import TrackingConfig, seeded_pnp
-from a2si_core.verification import dense_agreement, global_matches
+from a2si_core.pose_solver import PoseSolver
+from a2si_core.tracking import TrackingConfig
 
 log = logging.getLogger(__name__)
 
@@ -258,25 +259,14 @@ class Registrar:
             corr = self.model.match(outputs, self.cfg.matching)
         timings.update(outputs.timings_ms)
 
-        t1 = time.perf_counter()
         pixels_net = corr.pixels.double().cpu().numpy()
         points_m = corr.points.double().cpu().numpy()
         scores = corr.scores.double().cpu().numpy()
-        # the pose is the same at the network's resolution: only K is scaled
-        pnp, seeding = seeded_pnp(pixels_net, points_m, inputs.K, self.cfg.pnp, prior,
-                                  self.tracking)
-        timings["pnp"] = 1000.0 * (time.perf_counter() - t1)
         if global_hypothesis is None:
             global_hypothesis = self.cfg.pnp.global_hypothesis
-        if global_hypothesis and not seeding.use_prior:
-            # an agreeing prior is already a hypothesis independent of the patch matches
-            pnp, pixels_net, points_m, scores = self._with_global_hypothesis(
-                pnp, outputs, inputs.K, pixels_net, points_m, scores, timings)
-        elif pnp.registered and self.cfg.pnp.guided:
-            t2 = time.perf_counter()
-            T = self._guided(pnp.T_cam_from_cloud, outputs, inputs.K)
-            pnp = _guided_result(T, pixels_net, points_m, inputs.K, self.cfg)
-            timings["guided"] = 1000.0 * (time.perf_counter() - t2)
+        # the pose is the same at the network's resolution: only K is scaled
+        pnp, seeding, pixels_net, points_m, scores = PoseSolver(self.cfg, self.tracking).solve(
+            outputs, inputs.K, pixels_net, points_m, scores, prior, global_hypothesis, timings)
         timings["total"] = 1000.0 * (time.perf_counter() - t0)
 
         sx, sy = inputs.scale
@@ -291,68 +281,6 @@ class Registrar:
             reason=reason, num_invalid_points=inputs.num_invalid_points,
             num_outlier_points=num_far, pnp_iterations=seeding.iterations,
             pnp_seeding=seeding.reason)
-
-
-    def _guided(self, T: np.ndarray, outputs, K_net: np.ndarray) -> np.ndarray:
-        T, _ = refine_pose_guided(T, outputs.img_feats_f, outputs.img_coords_f,
-                                  outputs.pcd_feats_f, outputs.pcd_points_f, K_net,
-                                  self.cfg.image.fine_stride, self.cfg.pnp)
-        return T
-
-    def _with_global_hypothesis(self, pnp: PnPResult, outputs, K_net: np.ndarray,
-                                pixels_net: np.ndarray, points_m: np.ndarray, scores: np.ndarray,
-                                timings: dict[str, float]
-                                ) -> tuple[PnPResult, np.ndarray, np.ndarray, np.ndarray]:
-        """The patch matches' pose against the global matches' (``a2si_core.verification``):
-        each refined (guided re-matching when on), the one with the higher dense agreement
-        kept. The correspondences become both sets (the result's pixels, points, scores and
-        inliers cover them), and the kept pose must have ``min_inliers`` among them."""
-        cfg = self.cfg.pnp
-        t0 = time.perf_counter()
-        g_pixels, g_points, g_scores = global_matches(
-            outputs.img_feats_f, outputs.img_coords_f, outputs.pcd_feats_f, outputs.pcd_points_f,
-            cfg)
-        g_pnp = solve_pnp(g_pixels, g_points, K_net,
-                          dataclasses.replace(cfg, iterations=cfg.global_iterations))
-        timings["global"] = 1000.0 * (time.perf_counter() - t0)
-        pixels_all = np.concatenate([pixels_net, g_pixels])
-        points_all = np.concatenate([points_m, g_points])
-        scores_all = np.concatenate([scores, g_scores])
-        hypotheses = [r.T_cam_from_cloud for r in (pnp, g_pnp) if r.registered]
-        if not hypotheses:
-            none = np.zeros(len(pixels_all), bool)
-            return (PnPResult(False, np.eye(4), none, pnp.reason + "; global matches: " +
-                              g_pnp.reason), pixels_all, points_all, scores_all)
-        t1 = time.perf_counter()
-        if cfg.guided:
-            hypotheses = [self._guided(T, outputs, K_net) for T in hypotheses]
-        timings["guided"] = 1000.0 * (time.perf_counter() - t1)
-        t2 = time.perf_counter()
-        agreement = [dense_agreement(T, outputs.img_feats_f, outputs.pcd_feats_f,
-                                     outputs.pcd_points_f, K_net, self.cfg.image.fine_stride, cfg)
-                     for T in hypotheses]
-        timings["verify"] = 1000.0 * (time.perf_counter() - t2)
-        best = hypotheses[int(np.argmax(agreement))]
-        return (_guided_result(best, pixels_all, points_all, K_net, self.cfg), pixels_all,
-                points_all, scores_all)
-
-
-def _guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, K_net: np.ndarray,
-                   cfg: ModelConfig) -> PnPResult:
-    """The guided pose with its inliers among the correspondences, held to PnP's own rules: a
-    rigid, finite pose that at least ``pnp.min_inliers`` of them agree with."""
-    if not (np.isfinite(T).all() and is_rigid(T)):
-        return PnPResult(False, np.eye(4), np.zeros(len(pixels_net), bool),
-                         "guided re-matching returned a non-rigid pose")
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
-    inliers = reprojection_errors(pixels_net, points_m, K_net, rvec, T[:3, 3]
-                                  ) < cfg.pnp.reprojection_error
-    n = int(inliers.sum())
-    if n < cfg.pnp.min_inliers:
-        step = "guided re-matching" if cfg.pnp.guided else "the choice of hypothesis"
-        return PnPResult(False, np.eye(4), inliers, f"too few PnP inliers after {step}: "
-                                                    f"{n} < {cfg.pnp.min_inliers}")
-    return PnPResult(True, T, inliers, "")
 
 
 def _check_prior(T: np.ndarray) -> np.ndarray:

@@ -32,6 +32,7 @@ import dataclasses
 import enum
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -40,6 +41,8 @@ from scipy.spatial.transform import Rotation
 from a2si_core.config import PnPConfig
 from a2si_core.geometry import invert_transform
 from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
+
+PRIOR_USES = ("seed", "hypothesis", "direct")    # TrackingConfig.prior_use
 
 # Below this rotation angle (rad) the SE(3) coefficients use their Taylor series: the closed
 # forms divide 0 by 0 at theta = 0 and lose digits well before (1 - cos(theta) at 1e-4 rad).
@@ -71,6 +74,14 @@ class TrackingConfig:
     # from the prior (1/10 of the live preset's 1,000). Without an agreeing prior PnP runs its
     # configuration's full iterations (``pnp_seeding``'s ``full_iterations``).
     seeded_iterations: int = 100
+    # What a prediction the matches do not agree with is used for (an agreeing one always
+    # seeds PnP): "seed" - nothing, the frame runs as without a prior (full RANSAC and the
+    # configuration's second, whole-image hypothesis); "hypothesis" - it competes with PnP's
+    # pose as the second hypothesis instead of the whole-image one (each refined by guided
+    # re-matching, the one the image features agree with best kept); "direct" - guided
+    # re-matching starts from it without PnP, kept when the matches agree with the refined
+    # pose by the thresholds above, else the frame runs as with "seed".
+    prior_use: Literal["seed", "hypothesis", "direct"] = "seed"
 
     def __post_init__(self) -> None:
         if self.max_rejections < 1:
@@ -87,6 +98,8 @@ class TrackingConfig:
                              f"{self.agree_reprojection_px}")
         if self.seeded_iterations < 1:
             raise ValueError(f"seeded_iterations must be >= 1, got {self.seeded_iterations}")
+        if self.prior_use not in PRIOR_USES:
+            raise ValueError(f"prior_use must be one of {PRIOR_USES}, got {self.prior_use!r}")
 
 
 # ---------------------------------------------------------------------------- SE(3) maths
@@ -311,6 +324,13 @@ def prior_agreement(T_prior: np.ndarray, pixels: np.ndarray, points: np.ndarray,
     return int(np.count_nonzero(errors < threshold_px))
 
 
+def agrees(num_agreeing: int, num_correspondences: int, cfg: TrackingConfig) -> bool:
+    """Whether a pose with ``num_agreeing`` of ``num_correspondences`` correspondences within
+    ``cfg.agree_reprojection_px`` is one the frame's matches agree with (both thresholds)."""
+    ratio = num_agreeing / num_correspondences if num_correspondences else 0.0
+    return num_agreeing >= cfg.agree_min_inliers and ratio >= cfg.agree_min_inlier_ratio
+
+
 def pnp_seeding(prior_inliers: int | None, num_correspondences: int, cfg: TrackingConfig,
                 full_iterations: int) -> PnPSeeding:
     """The seeding policy, a pure function: a prior the matches agree with (``prior_inliers``
@@ -327,7 +347,7 @@ def pnp_seeding(prior_inliers: int | None, num_correspondences: int, cfg: Tracki
         raise ValueError(f"prior_inliers must lie in [0, {num_correspondences}], got "
                          f"{prior_inliers}")
     ratio = prior_inliers / num_correspondences if num_correspondences else 0.0
-    if prior_inliers >= cfg.agree_min_inliers and ratio >= cfg.agree_min_inlier_ratio:
+    if agrees(prior_inliers, num_correspondences, cfg):
         return PnPSeeding(min(cfg.seeded_iterations, full_iterations), True,
                           f"prior agrees: {prior_inliers} inliers ({ratio:.0%})")
     return PnPSeeding(full_iterations, False,

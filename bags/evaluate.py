@@ -51,7 +51,8 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    domain_id: int | None = None, progress: bool = True,
                    initial_pose: bool = False) -> dict:
     """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
-    ``initial_pose`` (live, map bags): the node gets the first image's true pose first."""
+    ``initial_pose`` (map bags): the node (or, offline, its localizer) gets the first image's
+    true pose as its prior first."""
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -61,11 +62,9 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                                         node_args=node_args, domain_id=domain_id,
                                         progress=progress, initial_pose=initial_pose)
     else:
-        if initial_pose:
-            raise ValueError("--initial-pose needs --live (offline map mode has no start-up)")
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
-                                   node_args=node_args)
-        extras = {}
+                                   node_args=node_args, initial_pose=initial_pose)
+        extras = {"initial_pose": "ground truth of the first image" if initial_pose else "none"}
     if not records:
         raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)
@@ -100,9 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--node-arg", action="append", default=[],
                    help="extra ROS argument for the node, e.g. --node-arg=-p --node-arg=preset:=live")
     p.add_argument("--initial-pose", action="store_true",
-                   help="live, map bags: send the first image's ground-truth camera pose to the "
+                   help="map bags: send the first image's ground-truth camera pose to the "
                         "node's prior_pose topic before the replay (as RViz's 2D Pose Estimate "
-                        "would), so the run measures tracking, not the first global search")
+                        "would; offline: the localizer's prior), so the run measures tracking, "
+                        "not the first global search")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:

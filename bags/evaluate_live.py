@@ -30,7 +30,8 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.environment import ros_environment
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
 from bags.records import FrameRecord, frame_record, map_from_cloud
-from bags.replay import BagInfo, Replayer, inspect_bag, read_frames, read_static_transforms
+from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
+                         read_static_transforms)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -154,7 +155,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
     bags only; a ValueError otherwise or without ground truth)."""
     info = inspect_bag(bag)
-    prior = _initial_prior(bag, info) if initial_pose else None
+    prior = initial_prior(bag, info) if initial_pose else None
     static = read_static_transforms(bag)
     env = ros_environment(domain_id=domain_id)
     # This process joins the same (loopback-only) domain as the node it starts.
@@ -180,17 +181,6 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
               "images_published": len(published), "diagnostics_received": len(diagnostics),
               "initial_pose": "ground truth of the first image" if initial_pose else "none"}
     return records, extras
-
-
-def _initial_prior(bag: str | Path, info: BagInfo) -> tuple[str, np.ndarray]:
-    """(map frame, T_map_from_cam) of the bag's first image with ground truth."""
-    if info.clouds != "map":
-        raise ValueError(f"an initial pose needs a map bag (a2si-bag-convert --clouds map); "
-                         f"'{bag}' has {info.clouds}")
-    for f in read_frames(bag, info):
-        if f.T_cam_from_cloud_gt is not None:
-            return f.cloud_frame, invert_transform(f.T_cam_from_cloud_gt)
-    raise ValueError(f"an initial pose needs ground truth: '{bag}' has no pose for any image")
 
 
 def _send_prior(node, prior: tuple[str, np.ndarray], proc, log_path: Path) -> None:

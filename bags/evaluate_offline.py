@@ -16,11 +16,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
 from a2si_core.node_params import cross_check, pnp_overrides
 from bags.records import FrameRecord, frame_record, map_from_cloud
-from bags.replay import inspect_bag, read_frames, read_static_transforms
+from bags.replay import initial_prior, inspect_bag, read_frames, read_static_transforms
 
 
 def node_parameters(node_args: list[str] | None) -> dict:
@@ -53,12 +54,13 @@ def node_parameters(node_args: list[str] | None) -> dict:
 
 
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
-                     progress: bool = True, node_args: list[str] | None = None
-                     ) -> list[FrameRecord]:
+                     progress: bool = True, node_args: list[str] | None = None,
+                     initial_pose: bool = False) -> list[FrameRecord]:
     """Run every synchronised input of the bag through the node's ``Localizer`` (fragment or
     map mode from the bag's clouds, as ``a2si-bag-eval --live`` starts the node) with the
     node's parameters (``node_args``' ``-p name:=value`` pairs over its defaults, the
-    ``pnp_*`` overrides included)."""
+    ``pnp_*`` overrides included). ``initial_pose`` (map bags): the first image's true pose
+    is the localizer's prior before the first image, as the node's prior topic makes it."""
     params = node_parameters(node_args)
     from a2si_core.registrar import InputError, Registrar
     info = inspect_bag(bag)
@@ -70,6 +72,9 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     reg.cfg = dataclasses.replace(reg.cfg, pnp=dataclasses.replace(reg.cfg.pnp,
                                                                    **pnp_overrides(params)))
     localizer = Localizer(reg, params, map_mode)
+    if initial_pose:
+        _, T_map_from_cam = initial_prior(bag, info)
+        localizer.set_prior(invert_transform(T_map_from_cam))
     records, t0, map_points = [], None, None
     frames = read_frames(bag, info)
     for i, f in enumerate(tqdm(frames, total=info.num_images, desc="offline", unit="img",

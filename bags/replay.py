@@ -278,6 +278,17 @@ def read_ground_truth(path: str | Path, info: BagInfo | None = None
     return out
 
 
+def initial_prior(bag: str | Path, info: BagInfo) -> tuple[str, np.ndarray]:
+    """(map frame, T_map_from_cam) of the bag's first image with ground truth."""
+    if info.clouds != "map":
+        raise ValueError(f"an initial pose needs a map bag (a2si-bag-convert --clouds map); "
+                         f"'{bag}' has {info.clouds}")
+    for f in read_frames(bag, info):
+        if f.T_cam_from_cloud_gt is not None:
+            return f.cloud_frame, invert_transform(f.T_cam_from_cloud_gt)
+    raise ValueError(f"an initial pose needs ground truth: '{bag}' has no pose for any image")
+
+
 def read_static_transforms(path: str | Path) -> dict[tuple[str, str], np.ndarray]:
     """All /tf_static transforms of the bag: {(parent, child): T_parent_from_child}."""
     info = inspect_bag(path)

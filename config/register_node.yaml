@@ -148,6 +148,12 @@ register_node:
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100
+    # What a predicted pose the matches do not agree with is used for: seed = nothing (full
+    # RANSAC and the model's second hypothesis, as without a prediction); hypothesis = it
+    # competes with PnP's pose, the one the image features agree with best kept; direct =
+    # guided re-matching starts from it without PnP, kept when the matches agree with the
+    # refined pose (else as seed). docs/experiments.md, 2026-12-24.
+    prior_use: seed
     # ---------------------------------------------------------------- PnP (read-only)
     # RANSAC reprojection threshold in network-input pixels; 0 = the model config's.
     pnp_reprojection_error: 0.0

@@ -1,35 +1,61 @@
-"""``a2si-bag-eval --live --initial-pose`` / ``a2si-demo --map --initial-pose``: the node gets
+"""``a2si-bag-eval [--live] --initial-pose`` / ``a2si-demo --map --initial-pose``: the node gets
 the first image's true pose on its prior topic before the replay, so map mode starts tracking
 at once instead of searching the map (what a user's RViz "2D Pose Estimate" does)."""
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
+from a2si_core.config import make_config
 from a2si_core.geometry import invert_transform
-from bags import demo, evaluate, evaluate_live
-from bags.replay import inspect_bag, read_frames
+from a2si_core.registrar import Registrar
+from bags import demo, evaluate
+from bags.replay import initial_prior, inspect_bag, read_frames
 from _bags import ros_env, tiny_bag, tiny_map_bag  # noqa: F401 (fixtures)
 
 
 def test_the_prior_is_the_first_images_ground_truth_in_the_map_frame(tiny_map_bag):
-    frame, T_map_from_cam = evaluate_live._initial_prior(tiny_map_bag, inspect_bag(tiny_map_bag))
+    frame, T_map_from_cam = initial_prior(tiny_map_bag, inspect_bag(tiny_map_bag))
     first = next(read_frames(tiny_map_bag))
     assert frame == first.cloud_frame == "map"
     np.testing.assert_allclose(T_map_from_cam, invert_transform(first.T_cam_from_cloud_gt))
 
 
-def test_an_initial_pose_needs_a_map_bag_and_a_live_run(tiny_bag, tiny_map_bag, tmp_path):
+def test_an_initial_pose_needs_a_map_bag(tiny_bag, tmp_path):
     with pytest.raises(ValueError, match="needs a map bag"):
-        evaluate_live._initial_prior(tiny_bag, inspect_bag(tiny_bag))
-    with pytest.raises(ValueError, match="needs --live"):
-        evaluate.run_evaluation(tiny_map_bag, tmp_path / "x.json", initial_pose=True)
-    assert evaluate.main([str(tiny_map_bag), "--json", str(tmp_path / "x.json"),
+        initial_prior(tiny_bag, inspect_bag(tiny_bag))
+    assert evaluate.main([str(tiny_bag), "--json", str(tmp_path / "x.json"),
                           "--initial-pose"]) == 2
     with pytest.raises(SystemExit):
         demo.main(["--initial-pose", "--out-dir", str(tmp_path / "demo")])
+
+
+def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch):
+    """Offline, the first image is registered at the crop around its true pose (the prior),
+    not searched for; without the flag it is searched for (the control)."""
+    first = next(read_frames(tiny_map_bag))
+    calls = []
+
+    class Recorder:
+        cfg, tracking = make_config("live", "M8"), None
+
+        def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
+                     image_cache=None):
+            calls.append((prior, image_cache))
+            return SimpleNamespace(registered=False, reason="stand-in", num_inliers=0,
+                                   inlier_ratio=0.0, T_cam_from_cloud=np.eye(4),
+                                   pnp_iterations=0, pnp_seeding="")
+
+    monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: Recorder())
+    evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True)
+    np.testing.assert_allclose(calls[0][0], first.T_cam_from_cloud_gt, atol=1e-9)
+    assert calls[0][1] is None                          # a crop registration, not the search
+    calls.clear()
+    evaluate.evaluate_offline(tiny_map_bag, progress=False)
+    assert calls[0][0] is None and calls[0][1] is not None    # the global search's crops
 
 
 def test_live_map_mode_starts_from_the_initial_pose(ros_env, tiny_map_bag, tmp_path):

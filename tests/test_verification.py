@@ -11,6 +11,7 @@ import torch
 
 from a2si_core.config import make_config
 from a2si_core.geometry import make_transform, project, transform_points
+from a2si_core.pose_solver import PoseSolver
 from a2si_core.registrar import Registrar
 from a2si_core.tracking import TrackingConfig
 from a2si_core.verification import dense_agreement, global_matches
@@ -77,12 +78,11 @@ def test_global_matches_find_the_projections_and_repeat():
     assert np.array_equal(again[0], pixels) and np.array_equal(again[1], points)
 
 
-def _registrar(cfg_pnp):
+def _solver(cfg_pnp, prior_use="seed"):
+    """The post-matching steps only: no network needed."""
     cfg = make_config("live", "M8")
     cfg = dataclasses.replace(cfg, pnp=cfg_pnp, image=dataclasses.replace(cfg.image, fine_stride=STRIDE))
-    reg = object.__new__(Registrar)          # the post-matching steps only: no network needed
-    reg.cfg, reg.tracking = cfg, TrackingConfig()
-    return reg
+    return PoseSolver(cfg, TrackingConfig(prior_use=prior_use))
 
 
 def test_the_global_hypothesis_wins_over_a_look_alike_cluster():
@@ -91,13 +91,13 @@ def test_the_global_hypothesis_wins_over_a_look_alike_cluster():
     from a2si_core.pnp import solve_pnp
     o = _scene()
     cfg = _pnp_cfg(global_hypothesis=True, global_points=800, guided=False)
-    reg = _registrar(cfg)
+    reg = _solver(cfg)
     wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.4, 0.0]))[0], [0.5, 0.0, 0.0]) @ T_TRUE
     pts = o.pcd_points_f.double().numpy()[:300]
     pix, _ = project(K_NET, transform_points(wrong, pts))
     patch = solve_pnp(pix, pts, K_NET, cfg)
     assert patch.registered
-    pnp, pixels_all, points_all, _ = reg._with_global_hypothesis(
+    pnp, pixels_all, points_all, _ = reg.with_global_hypothesis(
         patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
     assert pnp.registered, pnp.reason
     assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.05
@@ -110,11 +110,11 @@ def test_without_a_wrong_cluster_the_patch_pose_is_kept():
     from a2si_core.pnp import solve_pnp
     o = _scene()
     cfg = _pnp_cfg(global_hypothesis=True, global_points=800, guided=False)
-    reg = _registrar(cfg)
+    reg = _solver(cfg)
     pts = o.pcd_points_f.double().numpy()[:300]
     pix, _ = project(K_NET, transform_points(T_TRUE, pts))
     patch = solve_pnp(pix, pts, K_NET, cfg)
-    pnp, *_ = reg._with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
+    pnp, *_ = reg.with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
     assert pnp.registered
     assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.02
 
@@ -131,3 +131,77 @@ def test_register_switches_the_second_hypothesis_per_call():
     K = np.array([[260.0, 0, 159.5], [0, 260.0, 119.5], [0, 0, 1]])
     assert "global" in reg.register(image, K, cloud).timings_ms
     assert "global" not in reg.register(image, K, cloud, global_hypothesis=False).timings_ms
+
+
+def _look_alike(o, cfg, num_right=0):
+    """Patch matches of which ``num_right`` agree with the true pose and 300 - num_right, a
+    dense look-alike cluster, with a wrong one, and PnP over them."""
+    from a2si_core.pnp import solve_pnp
+    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.4, 0.0]))[0], [0.5, 0.0, 0.0]) @ T_TRUE
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix = np.concatenate([project(K_NET, transform_points(T_TRUE, pts[:num_right]))[0],
+                          project(K_NET, transform_points(wrong, pts[num_right:]))[0]])
+    return pix, pts, solve_pnp(pix, pts, K_NET, cfg)
+
+
+def _near_truth():
+    """A prediction 8 cm and ~2 deg off the true pose (a constant-velocity prediction's error)."""
+    turn = make_transform(cv2.Rodrigues(np.array([0.0, 0.03, 0.01]))[0], [0.06, -0.05, 0.02])
+    return turn @ T_TRUE
+
+
+def test_a_prior_hypothesis_wins_over_a_look_alike_cluster():
+    """prior_use=hypothesis: a third of the patch matches are right, the rest a look-alike
+    cluster PnP follows; the prediction, refined by guided re-matching, beats that pose by
+    dense agreement; the whole-image hypothesis is not computed."""
+    o = _scene()
+    cfg = _pnp_cfg(global_hypothesis=True, guided=True, guided_max_points=0)
+    reg = _solver(cfg, "hypothesis")
+    pix, pts, patch = _look_alike(o, cfg, num_right=100)
+    assert patch.registered and np.linalg.norm(patch.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) > 0.3
+    timings = {}
+    pnp, seeding, pixels, points, _ = reg.solve(o, K_NET, pix, pts, np.ones(len(pts)),
+                                                _near_truth(), True, timings)
+    assert not seeding.use_prior                     # the matches disagree with the prior
+    assert "global" not in timings and "verify" in timings
+    assert len(pixels) == len(pix)                   # no whole-image correspondences added
+    assert pnp.registered, pnp.reason
+    assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.02
+    assert pnp.inliers[:100].all() and not pnp.inliers[100:].any()
+    # the same frame with "seed" keeps today's path: the whole-image hypothesis runs
+    reg = _solver(cfg)
+    timings = {}
+    reg.solve(o, K_NET, pix, pts, np.ones(len(pts)), _near_truth(), True, timings)
+    assert "global" in timings
+
+
+def test_direct_prior_use_refines_the_prediction_without_pnp():
+    """prior_use=direct: correspondences that agree with the true pose; a prediction off by
+    8 cm is refined by guided re-matching and kept, no RANSAC runs; a prediction the refined
+    pose of which the matches do not agree with falls back to PnP."""
+    o = _scene()
+    cfg = _pnp_cfg(global_hypothesis=True, guided=True, guided_max_points=0)
+    reg = _solver(cfg, "direct")
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix, _ = project(K_NET, transform_points(T_TRUE, pts))
+    timings = {}
+    pnp, seeding, *_ = reg.solve(o, K_NET, pix, pts, np.ones(len(pts)), _near_truth(), True,
+                                 timings)
+    assert pnp.registered and seeding.iterations == 0 and seeding.use_prior
+    assert seeding.reason.startswith("prior refined directly: ")
+    assert "pnp" not in timings and "direct" in timings
+    assert np.linalg.norm(pnp.T_cam_from_cloud[:3, 3] - T_TRUE[:3, 3]) < 0.02
+    # a look-alike cluster as the matches: the refined prediction (the truth) is not what they
+    # agree with, so the frame runs PnP and the configured second hypothesis
+    pix, pts, _ = _look_alike(o, cfg)
+    timings = {}
+    _, seeding, *_ = reg.solve(o, K_NET, pix, pts, np.ones(len(pts)), _near_truth(), True,
+                               timings)
+    assert "direct" in timings and "pnp" in timings and "global" in timings
+    assert not seeding.use_prior
+
+
+def test_prior_use_is_checked():
+    import pytest
+    with pytest.raises(ValueError, match="prior_use must be one of"):
+        TrackingConfig(prior_use="always")
