@@ -58,7 +58,7 @@ import torch
 
 from a2si_core.checkpoint import load_model
 from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
-from a2si_core.geometry import is_rigid
+from a2si_core.geometry import invert_transform, is_rigid, transform_points
 from a2si_core.localization import MAX_COORDINATE_M, far_outliers
 from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image, validate_colors,
                                   validate_pair)
@@ -222,6 +222,15 @@ class Registrar:
             raise InputError(f"cloud coordinates reach {reach:.3g} m, beyond {MAX_COORDINATE_M:g} m "
                              "from its origin, where float32 points are coarser than the voxel "
                              "grid; express the cloud in a local frame")
+        to_prior = prior
+        if prior is not None:
+            # Every training cloud is a fragment in its own camera's frame (augmented by ~10 deg
+            # and ~6 cm), and the point branch and the 3-D positional encoding depend on the
+            # frame: a map crop in the map's frame (z up in ROS, any origin) is far outside
+            # what the model saw. It is registered in the prior's camera frame instead, where
+            # the prior is the identity, and the pose and points are mapped back below.
+            points = transform_points(prior, points)          # float32 in, float32 out
+            prior = np.eye(4)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
         key = None if image_cache is None else _image_key(image, K)
         cached = image_cache is not None and image_cache.key == key
@@ -267,6 +276,11 @@ class Registrar:
         # the pose is the same at the network's resolution: only K is scaled
         pnp, seeding, pixels_net, points_m, scores = PoseSolver(self.cfg, self.tracking).solve(
             outputs, inputs.K, pixels_net, points_m, scores, prior, global_hypothesis, timings)
+        T_cam_from_cloud = pnp.T_cam_from_cloud
+        if to_prior is not None:
+            points_m = transform_points(invert_transform(to_prior), points_m)
+            if pnp.registered:
+                T_cam_from_cloud = T_cam_from_cloud @ to_prior
         timings["total"] = 1000.0 * (time.perf_counter() - t0)
 
         sx, sy = inputs.scale
@@ -275,7 +289,7 @@ class Registrar:
         count = len(pixels)
         reason = pnp.reason if pnp.registered else pnp.reason + removed_note
         return RegistrationResult(
-            registered=pnp.registered, T_cam_from_cloud=pnp.T_cam_from_cloud, pixels=pixels,
+            registered=pnp.registered, T_cam_from_cloud=T_cam_from_cloud, pixels=pixels,
             points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
             inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
             reason=reason, num_invalid_points=inputs.num_invalid_points,

@@ -304,31 +304,65 @@ def test_bench_smoke(tmp_path):
 
 def test_prior_seeds_pnp_only_when_the_matches_agree_with_it(monkeypatch):
     """Oracle matches: a prior near the truth cuts RANSAC to the seeded iterations and keeps
-    the pose; a wrong prior gets the configuration's full RANSAC, the very result of no prior."""
+    the pose; a wrong prior gets the configuration's full RANSAC, and the pose is found as
+    without a prior."""
     reg = Registrar.from_config(make_config("live", "M8"))
     h, w = reg.cfg.image_size
     sx, sy = w / W0, h / H0
     K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
-    monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, T_CAM_FROM_CLOUD, (h, w)))
-    plain = reg.register(IMAGE, K0, CLOUD)
+
+    def register(prior=None):
+        # with a prior the network sees the cloud in the prior's camera frame (next test)
+        T = T_CAM_FROM_CLOUD if prior is None else T_CAM_FROM_CLOUD @ invert_transform(prior)
+        monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, T, (h, w)))
+        return reg.register(IMAGE, K0, CLOUD, prior=prior)
+
+    plain = register()
     assert plain.registered and plain.pnp_iterations == reg.cfg.pnp.iterations
     assert plain.pnp_seeding == "no prior"
 
     near = make_transform(cv2.Rodrigues(np.array([0.003, 0, 0]))[0], [0.01, 0, 0]) @ T_CAM_FROM_CLOUD
-    seeded = reg.register(IMAGE, K0, CLOUD, prior=near)
+    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.6, 0]))[0], [1.0, 0, 0]) @ T_CAM_FROM_CLOUD
+    seeded, full = register(near), register(wrong)
     assert seeded.pnp_iterations == reg.tracking.seeded_iterations < reg.cfg.pnp.iterations
     assert seeded.pnp_seeding.startswith("prior agrees")
-    assert rotation_error_deg(seeded.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
-    assert translation_error(seeded.T_cam_from_cloud[:3, 3], T_CAM_FROM_CLOUD[:3, 3]) < 0.01
-
-    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.6, 0]))[0], [1.0, 0, 0]) @ T_CAM_FROM_CLOUD
-    full = reg.register(IMAGE, K0, CLOUD, prior=wrong)
     assert full.pnp_iterations == reg.cfg.pnp.iterations
     assert full.pnp_seeding.startswith("prior disagrees")
-    np.testing.assert_array_equal(full.T_cam_from_cloud, plain.T_cam_from_cloud)
-    np.testing.assert_array_equal(full.inliers, plain.inliers)
+    for res in (seeded, full):
+        assert res.registered, res.reason
+        assert rotation_error_deg(res.T_cam_from_cloud[:3, :3], T_CAM_FROM_CLOUD[:3, :3]) < 0.2
+        assert translation_error(res.T_cam_from_cloud[:3, 3], T_CAM_FROM_CLOUD[:3, 3]) < 0.01
     with pytest.raises(ValueError, match="prior must be a finite rigid"):
         reg.register(IMAGE, K0, CLOUD, prior=np.full((4, 4), np.nan))
+
+
+def test_with_a_prior_the_network_sees_the_cloud_in_the_priors_camera_frame(monkeypatch):
+    """A map crop arrives in the map's frame (here 90 deg and metres away from the camera's,
+    as a z-up ROS map is); the model gets it in the prior's camera frame, the frame its
+    training fragments had, and the pose and points come back in the caller's frame."""
+    reg = Registrar.from_config(make_config("live", "M8"))
+    h, w = reg.cfg.image_size
+    sx, sy = w / W0, h / H0
+    K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K0
+    cam_from_map = make_transform(cv2.Rodrigues(np.array([np.pi / 2, 0, 0]))[0], [0.5, 1.2, 3.0])
+    map_cloud = transform_points(invert_transform(cam_from_map), transform_points(
+        T_CAM_FROM_CLOUD, CLOUD)).astype(np.float32)
+    truth = cam_from_map                              # T_cam_from_map of the image
+    prior = make_transform(cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))[0], [0.03, 0, 0]) @ truth
+    seen = []
+    pyramid = registrar_mod._timed_pyramid
+    monkeypatch.setattr(registrar_mod, "_timed_pyramid",
+                        lambda points, *a: seen.append(points) or pyramid(points, *a))
+    monkeypatch.setattr(reg.model, "match", _oracle_match(K_net, truth @ invert_transform(prior),
+                                                          (h, w)))
+    res = reg.register(IMAGE, K0, map_cloud, prior=prior)
+    np.testing.assert_allclose(seen[0], transform_points(prior, map_cloud), atol=1e-5)
+    assert np.abs(seen[0] - map_cloud).max() > 1.0          # not the map's frame
+    assert res.registered, res.reason
+    assert rotation_error_deg(res.T_cam_from_cloud[:3, :3], truth[:3, :3]) < 0.2
+    assert translation_error(res.T_cam_from_cloud[:3, 3], truth[:3, 3]) < 0.01
+    uv0, _ = project(K0, transform_points(truth, res.points))      # points in the map's frame
+    assert np.abs(res.pixels - uv0).max() < 0.05
 
 
 def test_image_cache_reuses_the_image_features_across_clouds(live_registrar, monkeypatch):
