@@ -147,6 +147,10 @@ class PnPConfig:
     # refitted, for each r in turn. Off by default (the paper's pipeline ends at PnP).
     guided: bool = False
     guided_radii: tuple[int, ...] = (16, 12, 8, 6, 4, 3, 2, 1)   # search radii, fine-map cells
+    # After PnP seeded by a prediction the matches agree with (map-mode tracking), only the
+    # last n radii: that pose starts within a few pixels, where the wide first rounds search
+    # what it does not need. 0 = all of them.
+    guided_seeded_rounds: int = 0
     guided_min_similarity: float = 0.5        # cosine a re-match needs to be used
     # Cells per window side, at most: a wider window is sampled every ceil(r / ((n-1)/2)) cells
     # (fine features vary smoothly, and the next, smaller radius searches densely); 0 = all.

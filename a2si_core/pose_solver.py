@@ -55,7 +55,8 @@ class PoseSolver:
         timings["pnp"] = 1000.0 * (time.perf_counter() - t0)
         if seeding.use_prior:
             # an agreeing prior is already a hypothesis independent of the patch matches
-            pnp = self._refined(pnp, outputs, K_net, pixels_net, points_m, timings)
+            pnp = self._refined(pnp, outputs, K_net, pixels_net, points_m, timings,
+                                rounds=self.cfg.pnp.guided_seeded_rounds)
         elif use == "hypothesis":
             hypotheses = [r.T_cam_from_cloud for r in (pnp,) if r.registered] + [prior]
             best = self._choose(hypotheses, outputs, K_net, timings)
@@ -67,20 +68,27 @@ class PoseSolver:
             pnp = self._refined(pnp, outputs, K_net, pixels_net, points_m, timings)
         return pnp, seeding, pixels_net, points_m, scores
 
-    def guided(self, T: np.ndarray, outputs, K_net: np.ndarray) -> np.ndarray:
-        """``T`` after guided re-matching (``a2si_core.guided``)."""
+    def guided(self, T: np.ndarray, outputs, K_net: np.ndarray, rounds: int = 0) -> np.ndarray:
+        """``T`` after guided re-matching (``a2si_core.guided``), over the last ``rounds``
+        radii of ``pnp.guided_radii`` (0: all)."""
+        cfg = self.cfg.pnp
+        if rounds < 0:
+            raise ValueError(f"pnp.guided_seeded_rounds must be >= 0, got {rounds}")
+        if 0 < rounds < len(cfg.guided_radii):
+            cfg = dataclasses.replace(cfg, guided_radii=cfg.guided_radii[-rounds:])
         T, _ = refine_pose_guided(T, outputs.img_feats_f, outputs.img_coords_f,
                                   outputs.pcd_feats_f, outputs.pcd_points_f, K_net,
-                                  self.cfg.image.fine_stride, self.cfg.pnp)
+                                  self.cfg.image.fine_stride, cfg)
         return T
 
     def _refined(self, pnp: PnPResult, outputs, K_net: np.ndarray, pixels_net: np.ndarray,
-                 points_m: np.ndarray, timings: dict[str, float]) -> PnPResult:
-        """PnP's pose after guided re-matching (when on and registered), held to PnP's rules."""
+                 points_m: np.ndarray, timings: dict[str, float], rounds: int = 0) -> PnPResult:
+        """PnP's pose after guided re-matching (when on and registered; ``rounds`` as in
+        ``guided``), held to PnP's rules."""
         if not (pnp.registered and self.cfg.pnp.guided):
             return pnp
         t0 = time.perf_counter()
-        T = self.guided(pnp.T_cam_from_cloud, outputs, K_net)
+        T = self.guided(pnp.T_cam_from_cloud, outputs, K_net, rounds)
         timings["guided"] = 1000.0 * (time.perf_counter() - t0)
         return guided_result(T, pixels_net, points_m, K_net, self.cfg)
 
