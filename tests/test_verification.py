@@ -6,6 +6,7 @@ import dataclasses
 import types
 
 import cv2
+import pytest
 import numpy as np
 import torch
 
@@ -202,6 +203,28 @@ def test_direct_prior_use_refines_the_prediction_without_pnp():
 
 
 def test_prior_use_is_checked():
-    import pytest
     with pytest.raises(ValueError, match="prior_use must be one of"):
         TrackingConfig(prior_use="always")
+
+
+def test_seeded_rounds_run_only_the_last_radii(monkeypatch):
+    """pnp.guided_seeded_rounds: after PnP seeded by an agreeing prior, guided re-matching runs
+    the last n radii of its schedule; a PnP from scratch runs all of them."""
+    import a2si_core.pose_solver as pose_solver
+    o = _scene()
+    radii = []
+    real = pose_solver.refine_pose_guided
+    monkeypatch.setattr(pose_solver, "refine_pose_guided",
+                        lambda T, *a: radii.append(a[-1].guided_radii) or real(T, *a))
+    cfg = _pnp_cfg(guided=True, guided_seeded_rounds=4)
+    reg = _solver(cfg)
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix, _ = project(K_NET, transform_points(T_TRUE, pts))
+    near = make_transform(cv2.Rodrigues(np.array([0.0, 0.002, 0.0]))[0], [0.005, 0, 0]) @ T_TRUE
+    pnp, seeding, *_ = reg.solve(o, K_NET, pix, pts, np.ones(len(pts)), near, False, {})
+    assert seeding.use_prior and pnp.registered and radii == [(4, 3, 2, 1)]
+    radii.clear()
+    reg.solve(o, K_NET, pix, pts, np.ones(len(pts)), None, False, {})
+    assert radii == [cfg.guided_radii]
+    with pytest.raises(ValueError, match="guided_seeded_rounds must be >= 0"):
+        reg.guided(T_TRUE, o, K_NET, rounds=-1)
