@@ -14,6 +14,10 @@ from a2si_core import frames
 from a2si_core.frames import OPTICAL_RPY
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
 
+# The choices of a switch parameter. YAML, and so ROS's -p name:=value, reads on/off (and
+# true/false, yes/no) as booleans: ``normalize_value`` takes those as "on"/"off".
+SWITCH = ("model", "on", "off")
+
 # name -> (default, description, range (lo, hi) or choices tuple or None, read_only)
 PARAMETERS: dict[str, tuple] = {
     "mode": ("fragment", "fragment (image+camera_info+local cloud) or map (latched map + prior)",
@@ -134,11 +138,11 @@ PARAMETERS: dict[str, tuple] = {
     "pnp_confidence": (0.0, "PnP RANSAC confidence; 0 = the model config's", (0.0, 1.0), True),
     "pnp_guided": ("model", "guided re-matching after PnP (more accurate on scenes unlike the "
                    "training data, costs CPU time): on, off, or model = the model config's",
-                   ("model", "on", "off"), True),
+                   SWITCH, True),
     "pnp_global_hypothesis": ("model", "a second pose from fine matches over the whole image, the "
                               "one the image features agree with best kept (registers more on "
                               "unseen views, costs CPU time; a2si_core/verification.py): on, "
-                              "off, or model = the model config's", ("model", "on", "off"), True),
+                              "off, or model = the model config's", SWITCH, True),
     "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
                         "(colour models use it, others ignore it)", None, True),
     "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
@@ -158,6 +162,14 @@ _DEVICE = re.compile(r"^(cpu|cuda(:\d+)?)$")
 def defaults() -> dict:
     """{name: default} of every parameter."""
     return {name: entry[0] for name, entry in PARAMETERS.items()}
+
+
+def normalize_value(name: str, value):
+    """``value`` as the table types it: a switch parameter given as a boolean (``off``,
+    ``false``, ... parsed by YAML) becomes "on" / "off"; every other value is returned as is."""
+    if PARAMETERS[name][2] == SWITCH and isinstance(value, bool):
+        return "on" if value else "off"
+    return value
 
 
 def check_value(name: str, value) -> str:

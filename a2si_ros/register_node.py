@@ -52,7 +52,8 @@ from sensor_msgs.msg import Image
 from a2si_core import localization
 from a2si_core.geometry import invert_transform
 from a2si_core.localizer import REGISTERED, REJECTED
-from a2si_core.node_params import PARAMETERS, check_value, cross_check, pnp_overrides
+from a2si_core.node_params import (PARAMETERS, SWITCH, check_value, cross_check, normalize_value,
+                                    pnp_overrides)
 from a2si_ros.conversions import (ConversionError, make_pose_stamped,
                                   make_pose_with_covariance, numpy_to_image, to_model_image)
 from a2si_ros.diagnostics import DiagnosticsMixin
@@ -79,6 +80,9 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
         d.type = ParameterType.PARAMETER_DOUBLE_ARRAY
     else:
         d.type = _S
+    if spec == SWITCH:
+        # on/off arrive as booleans (YAML): the node takes either type and normalises it
+        d.type, d.dynamic_typing = ParameterType.PARAMETER_NOT_SET, True
     if isinstance(spec, tuple) and not isinstance(default, str):
         lo, hi = spec
         if d.type == _I:
@@ -110,12 +114,12 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         self._inference_thread = inference_thread
         for name, (default, text, spec, ro) in PARAMETERS.items():
             self.declare_parameter(name, default, _descriptor(name, default, text, spec, ro))
-        for name in PARAMETERS:
-            problem = check_value(name, self.get_parameter(name).value)
+        self.p = {name: normalize_value(name, self.get_parameter(name).value)
+                  for name in PARAMETERS}
+        for name, value in self.p.items():
+            problem = check_value(name, value)
             if problem:
-                raise InvalidParameterValueException(name, self.get_parameter(name).value,
-                                                     problem)
-        self.p = {name: self.get_parameter(name).value for name in PARAMETERS}
+                raise InvalidParameterValueException(name, value, problem)
         name, problem = cross_check(self.p)
         if problem:
             raise InvalidParameterValueException(name, self.p[name], problem)
@@ -139,10 +143,11 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         new = dict(self.p)
         for prm in params:
             if prm.name in PARAMETERS:
-                problem = check_value(prm.name, prm.value)
+                value = normalize_value(prm.name, prm.value)
+                problem = check_value(prm.name, value)
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
-                new[prm.name] = prm.value
+                new[prm.name] = value
         _, problem = cross_check(new)
         if problem:
             return SetParametersResult(successful=False, reason=problem)

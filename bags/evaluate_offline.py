@@ -19,7 +19,7 @@ from tqdm import tqdm
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
-from a2si_core.node_params import cross_check, pnp_overrides
+from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import initial_prior, inspect_bag, read_frames, read_static_transforms
 
@@ -36,7 +36,8 @@ def node_parameters(node_args: list[str] | None) -> dict:
             name, value = args[i + 1].split(":=", 1)
             if name not in params:
                 raise ValueError(f"--node-arg: register_node has no parameter '{name}'")
-            value, (default, _, spec, _) = yaml.safe_load(value), PARAMETERS[name]
+            value = normalize_value(name, yaml.safe_load(value))
+            default, _, spec, _ = PARAMETERS[name]
             if isinstance(default, bool) != isinstance(value, bool) or not isinstance(
                     value, (type(default), int) if isinstance(default, float) else type(default)):
                 raise ValueError(f"--node-arg: {name} must be of type {type(default).__name__}, "
