@@ -143,10 +143,12 @@ class Localizer:
 
     def localize(self, image: np.ndarray, K: np.ndarray, stamp_ns: int,
                  cloud: np.ndarray | None = None, cloud_frame: str = "",
-                 cloud_colors: np.ndarray | None = None) -> Outcome:
+                 cloud_colors: np.ndarray | None = None,
+                 cloud_prior: np.ndarray | None = None) -> Outcome:
         """Register ``image`` (undistorted, the model's input) and judge the result. Fragment
-        mode registers against ``cloud``; map mode against the map around the prior, or by a
-        global search. Input the Registrar refuses raises its InputError."""
+        mode registers against ``cloud`` (with ``cloud_prior``, a (4,4) T_cam_from_cloud known
+        beforehand, e.g. from TF, as the registrar's prior); map mode against the map around
+        the prior, or by a global search. Input the Registrar refuses raises its InputError."""
         t0 = time.monotonic()
         if self.map_mode:
             res, cloud_frame, note = self._register_map(image, K, stamp_ns)
@@ -154,8 +156,8 @@ class Localizer:
                 self.on_failure()
                 return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
         else:
-            res = self.registrar.register(image, K, cloud, cloud_colors)
-            note = ""
+            res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior)
+            note = "" if cloud_prior is None else " (prior from TF)"
         seconds = time.monotonic() - t0
         if not res.registered:
             self.on_failure()

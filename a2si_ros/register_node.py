@@ -260,8 +260,10 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         image = self._prepare(frame)
         if image is None:
             return
+        prior = (None if self.map_mode else
+                 self._camera_from_cloud(frame.image_frame, frame.cloud_frame, frame.stamp_ns))
         out = self.localizer.localize(image, frame.K, frame.stamp_ns, frame.cloud,
-                                      frame.cloud_frame, frame.cloud_colors)
+                                      frame.cloud_frame, frame.cloud_colors, prior)
         if out.status == REGISTERED:
             self._publish_pose(frame, image, out.res, out.cloud_frame)
             self.counts["registered"] += 1

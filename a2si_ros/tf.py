@@ -118,6 +118,21 @@ class TfMixin:
         return frames.base_from_camera(p["base_from_camera_xyz_rpy"], p["camera_height"]), \
             "parameter"
 
+    def _camera_from_cloud(self, camera_frame: str, cloud_frame: str, stamp_ns: int
+                           ) -> np.ndarray | None:
+        """Fragment mode: T_camera_from_cloud when TF links the cloud's frame to the image's
+        (a sensor on the robot through the URDF, or a local map in odom through odometry, no
+        dynamic link older than ``max_tf_age``), else None. The registrar then works in the
+        camera's frame, the frame of every training cloud: a z-up sensor or odom frame is far
+        from anything the model saw."""
+        if not camera_frame or not cloud_frame or camera_frame == cloud_frame:
+            return None
+        try:
+            return self.tf_tree.lookup(camera_frame, cloud_frame, stamp_ns,
+                                       int(self.p["max_tf_age"] * 1e9))[0]
+        except TransformMissing:
+            return None
+
     def _base_pose(self, T_frame_from_cam: np.ndarray, cov: np.ndarray, camera_frame: str):
         """(T_frame_from_base, its covariance), or None (with a diagnostic) without extrinsic."""
         T_base_from_cam, source = self._extrinsic(camera_frame)

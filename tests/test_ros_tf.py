@@ -10,6 +10,7 @@ diagnostic and nothing is broadcast, and /initialpose goes through the TF extrin
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -269,6 +270,28 @@ def test_initialpose_goes_through_the_tf_extrinsic(make_node):
     m.raw("map", numpy_to_cloud(wall(3.0), "world", ns_to_stamp(m.now())))
     assert crop_after(m, rviz_initialpose(0.0, 0.0, 0.0, ns_to_stamp(m.now()))) is None
     assert m.node.localizer.prior is None and m.node.bad_inputs.get("prior") == 1
+
+
+def test_fragment_mode_registers_in_the_camera_frame_when_tf_links_the_cloud(make_node):
+    """A cloud in a frame TF links to the camera's (a z-up sensor frame on the robot, through
+    /tf_static) reaches the registrar with T_camera_from_cloud as its prior, so the model works
+    in the camera's frame; without that link there is no prior (the cloud's own frame)."""
+    n = make_node()
+    priors = []
+
+    def spy(image, K, points, colors=None, prior=None, **_):
+        priors.append(prior)
+        return SimpleNamespace(registered=False, reason="spy", num_inliers=0, inlier_ratio=0.0,
+                               timings_ms={}, pnp_iterations=0, pnp_seeding="spy")
+    n.node.registrar.register = spy
+    n.node._process(n.frame(n.now()))
+    assert priors == [None]                          # "world" and "cam" are not linked
+    T_cam_from_world = frames.xyz_rpy_to_matrix([0.1, 0.0, 0.2, -math.pi / 2, 0.0, -math.pi / 2])
+    msg = TFMessage(transforms=[matrix_to_transform(T_cam_from_world, "cam", "world",
+                                                    ns_to_stamp(0))])
+    n.node._on_tf(msg, True)
+    n.node._process(n.frame(n.now()))
+    np.testing.assert_allclose(priors[1], T_cam_from_world, atol=1e-9)
 
 
 from test_ros_inputs import make_node  # noqa: E402, F401  (fixture)
