@@ -40,6 +40,7 @@ from rclpy.qos import DurabilityPolicy  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField  # noqa: E402
 
+import a2si_core.pose_solver as pose_solver_mod  # noqa: E402
 import a2si_core.registrar as registrar_mod  # noqa: E402
 import a2si_ros.inputs as node_mod  # noqa: E402  (the input callbacks' module)
 from a2si_core import metrics  # noqa: E402
@@ -358,12 +359,12 @@ def test_guided_step_is_held_to_min_inliers(monkeypatch):
     sx, sy = w / W, h / H
     K_net = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K
     monkeypatch.setattr(reg.model, "match", _oracle(reg, np.eye(4), K_net))
-    monkeypatch.setattr(registrar_mod, "refine_pose_guided",
+    monkeypatch.setattr(pose_solver_mod, "refine_pose_guided",
                         lambda T, *a, **k: (make_transform(np.eye(3), [2.0, 0, 0]) @ T, 50))
     res = reg.register(IMAGE, K, CLOUD)
     assert not res.registered and np.array_equal(res.T_cam_from_cloud, np.eye(4))
     assert "after guided re-matching" in res.reason and res.num_inliers < cfg.pnp.min_inliers
-    monkeypatch.setattr(registrar_mod, "refine_pose_guided", lambda T, *a, **k: (T, 50))
+    monkeypatch.setattr(pose_solver_mod, "refine_pose_guided", lambda T, *a, **k: (T, 50))
     assert reg.register(IMAGE, K, CLOUD).registered           # the same pose kept: registered
 
 
