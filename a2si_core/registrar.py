@@ -185,8 +185,10 @@ class Registrar:
                 from ``points`` are removed here too. Used by ``point.use_color`` models only
                 (validated either way).
             prior: optional (4, 4) predicted ``T_cam_from_cloud`` (e.g. the motion model's):
-                seeds PnP when the matches agree with it (module docstring); None = full
-                RANSAC, the same result as without it.
+                the cloud is registered in this camera's frame (the frame of the model's
+                training clouds; the result is in the cloud's), and it seeds PnP when the
+                matches agree with it (module docstring); None = the cloud's own frame and
+                full RANSAC.
             global_hypothesis: run the second, whole-image hypothesis (module docstring) for
                 this call; None = ``cfg.pnp.global_hypothesis``. A search over many map crops
                 turns it off: each crop is already a hypothesis, and it would multiply the
