@@ -14,7 +14,7 @@ from a2si_core.data.prepare import PairDataset, prepare
 from a2si_core.data.readers import open_reader
 from a2si_core.data.supervision import gt_correspondences
 from a2si_core.data.training_mix import MixConfig, SceneMaps, TrainingMix
-from a2si_core.geometry import invert_transform
+from a2si_core.geometry import invert_transform, rotation_error_deg, transform_points
 from a2si_core.data.sources import open_frames
 from a2si_core.train.train import TrainConfig, main as train_main, mix_config
 
@@ -74,7 +74,9 @@ def test_novel_views_carry_their_ground_truth(source, tmp_path):
         assert s.image_index in poses
 
 
-def test_map_crops_are_in_the_map_frame(source, tmp_path):
+def test_map_crops_are_in_their_priors_camera_frame(source, tmp_path):
+    """As the node registers a crop: map points moved into the frame of the prior the crop was
+    cut at (near the camera, not the truth), with the GT pose from that frame."""
     mix = _mix(source, tmp_path, map_crops=1.0)
     _, seq, base = source
     poses = {f.index: f.T_world_from_cam for f in seq.frames}
@@ -83,9 +85,14 @@ def test_map_crops_are_in_the_map_frame(source, tmp_path):
         s, b = mix[i], base[i]
         assert s.name == b.name + "+map" and s.fragment_frames is None
         assert np.array_equal(s.image, b.image)               # the real image
-        assert np.allclose(s.T_cam_from_cloud, invert_transform(poses[b.image_index]))
-        dist, _ = cKDTree(seqmap.map_points).query(s.points)
-        assert dist.max() == 0.0                               # map points, not moved
+        T_prior_from_cam = invert_transform(s.T_cam_from_cloud)
+        dt = np.linalg.norm(T_prior_from_cam[:3, 3])
+        dr = rotation_error_deg(T_prior_from_cam[:3, :3], np.eye(3))
+        assert 0 < dt <= 0.1 + 1e-9 and dr <= 5.0 + 1e-6      # the crop's prior error
+        in_map = transform_points(poses[b.image_index] @ s.T_cam_from_cloud,
+                                  s.points.astype(np.float64))
+        dist, _ = cKDTree(seqmap.map_points).query(in_map)
+        assert dist.max() < 1e-5                               # map points, moved rigidly
         assert _gt_pairs(s) > 100 and s.overlap > 0.8
 
 

@@ -7,8 +7,8 @@ shows the model that distribution: a crop spans a whole room's depth, holds surf
 25-frame window saw, and its cloud frame is the map's, far from the camera. A ``MapCrop`` is
 made the same way, with ``frustum_mask`` itself, around a prior that is the GT pose moved by
 up to ``prior_max_translation`` / ``prior_max_rotation_deg`` (the node's prior is its last
-estimate, not the truth); the cloud stays in the map frame, so the pair's GT is
-``T_cam_from_cloud = inv(T_world_from_cam)``.
+estimate, not the truth). ``crop_map`` returns it in the map frame; the training mix then
+expresses it in the prior's camera frame, as the node registers a crop.
 
 Visibility (``remove_hidden``): points hidden at the prior pose behind a nearer surface are
 removed with a z-buffer at ``visibility_cell_px`` pixels per cell, each point a disc of

@@ -11,7 +11,8 @@ and, for every sample, draws from a generator seeded by (seed, stream, epoch, in
   the real image;
 - with probability ``map_crops`` the cloud becomes a **map crop**: the fused map at the map
   voxel size cut to the camera's frustum around a prior near the (real or novel) camera
-  (``a2si_core.data.map_crops``), in the map frame;
+  (``a2si_core.data.map_crops``), in that prior's camera frame, as the node registers a crop
+  (``Registrar.register(prior=...)``: the frame of every fragment, not the map's);
 - with ``photometric`` set, the image (real or rendered) is **photometrically augmented**.
 
 So a sample is one of: real image + fragment (the base pair), novel view + fragment, novel view
@@ -208,9 +209,11 @@ class TrainingMix:
                 cut = crop_map(seqmap.map_points, invert_transform(T_world_from_cam), s.K,
                                image.shape[:2], rng, self.cfg.crop, self.cfg.map_voxel_size)
                 if cut is not None:
-                    points, fragment_frames = cut.points, None
+                    # the node's input: the crop in its prior's camera frame
+                    prior = cut.T_cam_from_map_prior
+                    points, fragment_frames = transform_points(prior, cut.points), None
                     colors = seqmap.map_colors[cut.indices]
-                    T_cam_from_cloud = invert_transform(T_world_from_cam)
+                    T_cam_from_cloud = invert_transform(T_world_from_cam) @ invert_transform(prior)
                     name += "+map"
             if name != s.name:
                 overlap = cloud_overlap(depth, s.K, T_cam_from_cloud, cKDTree(points))
