@@ -3,8 +3,8 @@
 In map mode the node registers each image against the part of a fused map that lies in the
 camera frustum of a prior pose (``a2si_core.localization.frustum_mask`` with the node's
 ``crop_depth_min`` / ``crop_depth_max`` / ``crop_margin``). Training on fragments alone never
-shows the model that distribution: a crop spans a whole room's depth, holds surfaces no single
-25-frame window saw, and its cloud frame is the map's, far from the camera. A ``MapCrop`` is
+shows the model that distribution: a crop spans a whole room's depth and holds surfaces no
+single 25-frame window saw. A ``MapCrop`` is
 made the same way, with ``frustum_mask`` itself, around a prior that is the GT pose moved by
 up to ``prior_max_translation`` / ``prior_max_rotation_deg`` (the node's prior is its last
 estimate, not the truth). ``crop_map`` returns it in the map frame; the training mix then
