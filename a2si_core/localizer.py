@@ -188,11 +188,16 @@ class Localizer:
             ref = self.accepted
         if ref is None or ref[2] != cloud_frame:
             return ""
-        if (stamp_ns - ref[0]) * 1e-9 > p["jump_timeout"]:
+        gap = (stamp_ns - ref[0]) * 1e-9
+        if gap > p["jump_timeout"]:
             return ""
         dt, dr = localization.pose_jump(ref[1], res.T_cam_from_cloud)
         if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
             return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
+        reach = p["max_speed"] * abs(gap) + p["jump_noise"]
+        if p["max_speed"] > 0 and dt > reach:
+            return (f"implausible jump of {dt:.2f} m in {gap:.2f} s > max_speed {p['max_speed']} "
+                    f"m/s x time + jump_noise {p['jump_noise']} m")
         if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
             return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
         return ""

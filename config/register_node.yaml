@@ -122,6 +122,11 @@ register_node:
     max_translation_jump: 1.0
     # Degrees the camera may turn between accepted poses (within jump_timeout); 0 = off.
     max_rotation_jump: 45.0
+    # m/s: the camera may also move at most max_speed x (time between the poses) + jump_noise
+    # between accepted poses (a wrong pose 0.1 s after a good one is refused); 0 = off.
+    max_speed: 0.0
+    # Metres a pose estimate may be off by itself, allowed on top of max_speed x time.
+    jump_noise: 0.2
     # An accepted pose older than this (s, by image stamp) no longer constrains jumps.
     jump_timeout: 2.0
     # ---------------------------------------------------------------- map mode
