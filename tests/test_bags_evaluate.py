@@ -174,6 +174,23 @@ def test_offline_gate_is_the_nodes():
     assert got[6].startswith("rejected: implausible jump")
 
 
+def test_the_speed_gate_scales_with_the_time_between_poses():
+    """max_speed: a 0.5 m step 0.1 s after an accepted pose is refused (2 m/s x 0.1 s + 0.2 m
+    = 0.4 m), the same step 0.5 s later (1.2 m allowed) is not; max_speed 0 keeps 1 m."""
+    s = 10**9
+    results = [_result(20), _result(20, 0.5), _result(20, 0.5)]
+    loc = Localizer(_Registrar(*results), evaluate.node_parameters(
+        ["-p", "max_speed:=2.0", "-p", "jump_noise:=0.2"]), map_mode=False)
+    cloud = np.zeros((100, 3), np.float32)
+    got = [loc.localize(IMAGE, K, t, cloud, "f").message for t in (0, s // 10, s // 2)]
+    assert got[0] == got[2] == "registered with 20 inliers"
+    assert got[1] == ("rejected: implausible jump of 0.50 m in 0.10 s > max_speed 2.0 m/s x "
+                      "time + jump_noise 0.2 m")
+    off = Localizer(_Registrar(*results), evaluate.node_parameters([]), map_mode=False)
+    assert [off.localize(IMAGE, K, t, cloud, "f").status for t in (0, s // 10)] == [
+        "registered", "registered"]
+
+
 def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     """Map mode offline is the node's Localizer: the first image searches the map globally
     (no prior), every later one registers once against the crop at the tracker's prediction
