@@ -169,11 +169,15 @@ def test_map_crops_carry_the_map_colours(wall_root, tmp_path):
     maps = SceneMaps(wall_root, open_reader("7scenes", wall_root).sequences(), cfg, tmp_path)
     s = TrainingMix(base, maps, cfg)[0]
     assert s.name.endswith("+map") and s.colors.shape == s.points.shape
-    # map frame = world: the crop's colours are the wall's where its points are (a point of
-    # the 2.5 cm map averages 1.5 cm voxels: pixels up to 4 cm away)
-    inside = _inside_blocks(s.points.astype(np.float64), VOXEL + 0.015)
+    # the crop is in its prior's camera frame; back in the world (= map) frame its colours are
+    # the wall's where its points are (a point of the 2.5 cm map averages 1.5 cm voxels:
+    # pixels up to 4 cm away)
+    (seq,) = open_reader("7scenes", wall_root).sequences()
+    T_world_from_cam = next(f.T_world_from_cam for f in seq.frames if f.index == s.image_index)
+    world = transform_points(T_world_from_cam @ s.T_cam_from_cloud, s.points.astype(np.float64))
+    inside = _inside_blocks(world, VOXEL + 0.015)
     assert inside.mean() > 0.3
-    assert np.array_equal(s.colors[inside], _wall_texture(s.points[inside, 0], s.points[inside, 1]))
+    assert np.array_equal(s.colors[inside], _wall_texture(world[inside, 0], world[inside, 1]))
 
 
 def test_augmentation_keeps_colours_with_their_points():
