@@ -194,7 +194,11 @@ def run_real_case(case: dict) -> dict:
         """Frame i's cloud (cropped from the map in map mode) registered: the crop is timed too,
         as the node does it per frame."""
         cloud, T_gt, crop_ms = cloud_of(i)
-        return reg.register(data["images"][i], data["K"][i], cloud), cloud, T_gt, crop_ms
+        # map mode: the crop's prior (here the truth) goes with it, as the node passes its
+        # prediction, so the crop is registered in the camera's frame
+        prior = None if world_map is None else T_gt
+        return (reg.register(data["images"][i], data["K"][i], cloud, prior=prior), cloud, T_gt,
+                crop_ms)
 
     runs, _, cpu = timed_calls(crop_and_register, len(names), case["warmup"], case["repeats"])
     totals, stages, sizes, records = [], [], [], []
