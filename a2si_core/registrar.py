@@ -28,20 +28,12 @@ the cloud's bulk (``localization.far_outliers``) are dropped and counted, as NaN
 ``min_inliers`` holds after every pose step: a guided re-matching that leaves fewer inliers
 unregisters the pair rather than reporting a pose its correspondences do not support.
 
-Two hypotheses (``pnp.global_hypothesis``, ``a2si_core.verification``): besides PnP over the
-coarse-to-fine matches, PnP over fine points matched against the whole image; after guided
-re-matching the pose whose projection agrees best with the fine image features is kept, and
-the result's correspondences are both sets. Skipped when a prior seeded PnP.
-
-PnP seeding (map-mode tracking): ``register(..., prior=T)`` counts the correspondences that
-reproject within ``tracking.agree_reprojection_px`` at the predicted pose
-(``tracking.prior_agreement``); when enough agree (``tracking.pnp_seeding``, thresholds in
-``Registrar.tracking``) PnP runs ``tracking.seeded_iterations`` RANSAC iterations with the prior
-as the hypothesis to beat, otherwise the configuration's full RANSAC, exactly as without a
-prior. ``res.pnp_iterations`` / ``res.pnp_seeding`` say which ran. ``tracking.prior_use``
-says what a prior the matches disagree with does besides: nothing ("seed"), compete with
-PnP's pose instead of the whole-image hypothesis ("hypothesis"), or, tried before PnP, start
-guided re-matching, its result kept when the matches agree with it ("direct").
+The pose steps after the network (PnP, its seeding by a prior, the second hypothesis,
+guided re-matching and the choice between hypotheses) are ``a2si_core.pose_solver``'s; the
+settings are ``cfg.pnp`` and ``Registrar.tracking``, read on every call, and
+``res.pnp_iterations`` / ``res.pnp_seeding`` say how PnP ran. With ``register(..., prior=T)``
+(map-mode tracking) the cloud is registered in T's camera frame, the frame every training
+cloud had, and the pose and points are mapped back to the cloud's frame.
 """
 from __future__ import annotations
 
