@@ -203,9 +203,10 @@ class Localizer:
         return ""
 
     def _register_map(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
-        """Register against the crop at the tracker's prediction, or search the map globally
-        (no trusted pose: the first image, LOST after ``max_rejections``, a relocalization
-        request). Returns (result or None, map frame, note)."""
+        """Register against the crop at the tracker's prediction; while LOST (after
+        ``max_rejections``), for ``recovery_frames`` frames, against the crop at an earlier
+        accepted pose; else search the map globally (the first image, a relocalization
+        request, the recovery spent). Returns (result or None, map frame, note)."""
         with self.lock:
             pts, map_frame, index = self.map_points, self.map_frame, self.map_index
             colors = self.map_colors
@@ -222,10 +223,18 @@ class Localizer:
             tracker.seed(stamp_s, external)
             self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
         prior = tracker.prior(stamp_s)
+        source = "topic" if external is not None else "motion model"
         if prior is None:
             self.seed_uncertainty = None    # LOST or searching: the seed no longer applies
+            anchor = tracker.recovery_anchor(unlimited=not p["global_search"])
+            if anchor is not None:          # LOST: back to where it was before the search
+                prior = anchor[1]
+                source = (f"recovery {tracker.recovery_tries + 1}, the pose accepted "
+                          f"{stamp_s - anchor[0]:.2f} s before")
+                with self.lock:
+                    self.accepted = None   # a re-initialisation, as the search is: the last
+                    # accepted pose may be the wrong one that lost the track
         if prior is not None:
-            source = "topic" if external is not None else "motion model"
             margin = p["crop_margin"]
             if self.seed_uncertainty is not None:
                 extrinsic = self.seed_extrinsic
@@ -246,6 +255,9 @@ class Localizer:
                 widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
                 return res, map_frame, (f" (prior from {source}, crop of {n} points{widened}; PnP "
                                         f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
+            if tracker.state is not TrackingState.TRACKING:   # a recovery anchor's crop
+                return None, "", (f"recovery crop has {n} points < min_cloud_points "
+                                  f"{p['min_cloud_points']} ({source})")
             if not p["global_search"]:
                 return None, "", (f"prior frustum crop has {n} points < min_cloud_points "
                                   f"{p['min_cloud_points']}")

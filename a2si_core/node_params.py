@@ -128,8 +128,11 @@ PARAMETERS: dict[str, tuple] = {
     "global_max_crops": (50, "global search: at most this many crops (most populated)",
                          (1, 100_000), False),
     "max_rejections": (5, "map mode: consecutive frames without an accepted pose while "
-                       "TRACKING before the node is LOST and searches the map globally",
+                       "TRACKING before the node is LOST (recovery, then the global search)",
                        (1, 1_000_000), False),
+    "recovery_frames": (10, "map mode, LOST: frames registered around the last accepted poses "
+                        "(in turn) before the global search; 0 = search at once; without the "
+                        "global search the recovery goes on", (0, 1_000_000), False),
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
@@ -207,6 +210,7 @@ def tracking_config(values: dict) -> TrackingConfig:
     # seeded_iterations 0 (no seeding) is honoured by not passing the prior; the config
     # itself needs >= 1
     return TrackingConfig(max_rejections=values["max_rejections"],
+                          recovery_frames=values["recovery_frames"],
                           seeded_iterations=max(values["pnp_seeded_iterations"], 1),
                           prior_use=values["prior_use"])
 

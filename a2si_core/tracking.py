@@ -9,6 +9,7 @@ the TRACKING / LOST / SEARCHING state machine and the PnP seeding decision.
     ... register ...
     tracker.on_accepted(stamp_s, T)        # -> TRACKING
     tracker.on_rejected()                  # N consecutive ones while TRACKING -> LOST
+    tracker.recovery_anchor()              # LOST: an earlier accepted pose to register around
     tracker.relocalize()                   # the ~/relocalize service: -> SEARCHING
     tracker.seed(stamp_s, T)               # an external prior (initialpose): -> TRACKING
     pnp, how = seeded_pnp(pixels, points, K, pnp_cfg, prior, cfg)   # PnP, seeded if it agrees
@@ -82,6 +83,18 @@ class TrackingConfig:
     # re-matching starts from it without PnP, kept when the matches agree with the refined
     # pose by the thresholds above, else the frame runs as with "seed".
     prior_use: Literal["seed", "hypothesis", "direct"] = "seed"
+    # Recovery: frames after LOST (by rejections) that are registered around an earlier
+    # accepted pose (an "anchor", no velocity) before the global search; one anchor per
+    # frame, in turn. 0 = straight to the global search. With the global search off the
+    # recovery goes on until a pose is accepted. Why: a tracker is mostly lost near where it
+    # last was, and in a map whose frame is not a camera frame the global search may not find
+    # the camera at all (docs/experiments.md, 2026-12-24).
+    recovery_frames: int = 10
+    # Anchors: the newest accepted pose, then the newest at least ``recovery_spacing_s`` older
+    # than the anchor before, up to this many: when tracking was lost after it followed one
+    # wrong pose, the poses before that one are the right ones to return to.
+    recovery_anchors: int = 3
+    recovery_spacing_s: float = 0.5
 
     def __post_init__(self) -> None:
         if self.max_rejections < 1:
@@ -100,6 +113,12 @@ class TrackingConfig:
             raise ValueError(f"seeded_iterations must be >= 1, got {self.seeded_iterations}")
         if self.prior_use not in PRIOR_USES:
             raise ValueError(f"prior_use must be one of {PRIOR_USES}, got {self.prior_use!r}")
+        if self.recovery_frames < 0:
+            raise ValueError(f"recovery_frames must be >= 0, got {self.recovery_frames}")
+        if self.recovery_anchors < 1:
+            raise ValueError(f"recovery_anchors must be >= 1, got {self.recovery_anchors}")
+        if not self.recovery_spacing_s >= 0:
+            raise ValueError(f"recovery_spacing_s must be >= 0, got {self.recovery_spacing_s}")
 
 
 # ---------------------------------------------------------------------------- SE(3) maths
@@ -217,12 +236,14 @@ class TrackingState(str, enum.Enum):
 
 
 class Tracker:
-    """Motion model plus TRACKING / LOST / SEARCHING.
+    """Motion model plus TRACKING / LOST / SEARCHING, and the anchors recovery starts from.
 
     Transitions: an accepted pose -> TRACKING (from any state); ``max_rejections`` consecutive
     rejections while TRACKING -> LOST (the motion model is reset: its prior led to them);
     ``begin_search`` LOST -> SEARCHING; ``relocalize`` (forced) -> SEARCHING from any state;
     ``seed`` (an external prior) -> TRACKING without the old velocity.
+    While LOST, ``recovery_anchor`` offers earlier accepted poses to register around for
+    ``cfg.recovery_frames`` frames (each rejection counts one) before the global search.
     Rejections while LOST or SEARCHING keep the state (the search goes on with the next frame).
     The first state is LOST: without any pose the first frame needs a global search.
     """
@@ -232,6 +253,10 @@ class Tracker:
         self.motion = ConstantVelocityModel(self.cfg.max_velocity_gap_s)
         self.state = TrackingState.LOST
         self.consecutive_rejections = 0
+        self.recovery_tries = 0
+        # (stamp s, T_cam_from_map) of the accepted poses, oldest first; kept while LOST (they
+        # are the anchors), dropped by ``relocalize``, ``seed`` and a restarted clock
+        self.history: list[tuple[float, np.ndarray]] = []
 
     @property
     def wants_global_search(self) -> bool:
@@ -244,6 +269,28 @@ class Tracker:
             return None
         return self.motion.predict(stamp_s)
 
+    def anchors(self) -> list[tuple[float, np.ndarray]]:
+        """Recovery anchors, newest first (``TrackingConfig.recovery_anchors``)."""
+        out: list[tuple[float, np.ndarray]] = []
+        for stamp, T in reversed(self.history):
+            if len(out) == self.cfg.recovery_anchors:
+                break
+            if not out or out[-1][0] - stamp >= self.cfg.recovery_spacing_s:
+                out.append((stamp, T))
+        return out
+
+    def recovery_anchor(self, unlimited: bool = False) -> tuple[float, np.ndarray] | None:
+        """While LOST: (stamp, T_cam_from_map) of the accepted pose to register this frame
+        around, the anchors in turn; None when not LOST, without anchors, or once
+        ``recovery_frames`` frames were rejected (never, with ``unlimited``: the caller has no
+        global search to fall back to)."""
+        if self.state is not TrackingState.LOST or self.cfg.recovery_frames == 0:
+            return None
+        anchors = self.anchors()
+        if not anchors or (self.recovery_tries >= self.cfg.recovery_frames and not unlimited):
+            return None
+        return anchors[self.recovery_tries % len(anchors)]
+
     def on_accepted(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
         """An accepted pose -> TRACKING. A pose not newer than the last one (the stream's clock
         restarted, or a seed applied at this very image's stamp) restarts the motion model:
@@ -252,17 +299,29 @@ class Tracker:
         if last is not None and float(stamp_s) <= last:
             self.motion.reset()
         self.motion.update(stamp_s, T_cam_from_map)
+        if self.history and float(stamp_s) <= self.history[-1][0]:
+            self.history.clear()
+        self.history.append((float(stamp_s), np.array(T_cam_from_map, dtype=np.float64)))
+        # enough to find every anchor: spacing x anchors back, at most 100 poses
+        horizon = self.cfg.recovery_spacing_s * self.cfg.recovery_anchors
+        while len(self.history) > 100 or (len(self.history) > self.cfg.recovery_anchors
+                                          and self.history[-1][0] - self.history[0][0] > horizon):
+            self.history.pop(0)
         self.state = TrackingState.TRACKING
         self.consecutive_rejections = 0
+        self.recovery_tries = 0
         return self.state
 
     def on_rejected(self) -> TrackingState:
         """A frame got no accepted pose (not registered, or rejected by the node's checks)."""
         self.consecutive_rejections += 1
+        if self.state is TrackingState.LOST:
+            self.recovery_tries += 1
         if (self.state is TrackingState.TRACKING
                 and self.consecutive_rejections >= self.cfg.max_rejections):
             self.state = TrackingState.LOST
             self.motion.reset()
+            self.recovery_tries = 0
         return self.state
 
     def begin_search(self) -> TrackingState:
@@ -275,16 +334,19 @@ class Tracker:
 
     def seed(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
         """An external prior (e.g. RViz's initialpose): a re-initialisation, so the velocity
-        of the poses before it is dropped, and tracking starts from it."""
+        and the anchors of the poses before it are dropped, and tracking starts from it."""
         self.motion.reset()
+        self.history.clear()
         return self.on_accepted(stamp_s, T_cam_from_map)
 
     def relocalize(self) -> TrackingState:
-        """Forced relocalization (the ``~/relocalize`` service): drop the motion model and
-        search globally from the next frame on."""
+        """Forced relocalization (the ``~/relocalize`` service): drop the motion model and the
+        anchors, and search globally from the next frame on."""
         self.motion.reset()
+        self.history.clear()
         self.state = TrackingState.SEARCHING
         self.consecutive_rejections = 0
+        self.recovery_tries = 0
         return self.state
 
 

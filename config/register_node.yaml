@@ -147,9 +147,13 @@ register_node:
     # whatever the map's extent (a stray far point adds one candidate, not a grid).
     global_max_crops: 50
     # ---------------------------------------------------------------- tracking (map mode)
-    # Consecutive images without an accepted pose while TRACKING before the node is LOST and
-    # runs the global search by itself (SEARCHING); ~/relocalize (std_srvs/Trigger) forces it.
+    # Consecutive images without an accepted pose while TRACKING before the node is LOST;
+    # ~/relocalize (std_srvs/Trigger) forces the global search (SEARCHING) at once.
     max_rejections: 5
+    # LOST: this many images are registered around the last accepted poses (in turn; the
+    # newest, then ones >= 0.5 s older) before the node runs the global search by itself
+    # (SEARCHING). 0 = search at once. With global_search off the recovery goes on.
+    recovery_frames: 10
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100
