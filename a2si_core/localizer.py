@@ -223,48 +223,34 @@ class Localizer:
             tracker.seed(stamp_s, external)
             self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
         prior = tracker.prior(stamp_s)
-        source = "topic" if external is not None else "motion model"
+        lost_note = "no prior pose and global_search is off"
         if prior is None:
             self.seed_uncertainty = None    # LOST or searching: the seed no longer applies
-            anchor = tracker.recovery_anchor(unlimited=not p["global_search"])
-            if anchor is not None:          # LOST: back to where it was before the search
-                prior = anchor[1]
-                source = (f"recovery {tracker.recovery_tries + 1}, the pose accepted "
-                          f"{stamp_s - anchor[0]:.2f} s before")
+        else:
+            source = "topic" if external is not None else "motion model"
+            idx, margin = self._crop(prior, K, image.shape, index)
+            if len(idx) >= p["min_cloud_points"]:
+                return self._register_crop(image, K, pts, colors, idx, prior, map_frame,
+                                           source, margin)
+            # the prediction sees (almost) none of the map: LOST now, not after N frames
+            lost_note = (f"prior frustum crop has {len(idx)} points < min_cloud_points "
+                         f"{p['min_cloud_points']}")
+            tracker.lose()
+            self.seed_uncertainty = None
+        # LOST: back to where it was, before the search (this image's anchor first; an anchor
+        # whose crop sees none of the map costs only the crop)
+        for stamp, anchor in tracker.recovery_anchors(unlimited=not p["global_search"]):
+            idx, _ = self._crop(anchor, K, image.shape, index, widen=False)
+            if len(idx) >= p["min_cloud_points"]:
                 with self.lock:
                     self.accepted = None   # a re-initialisation, as the search is: the last
                     # accepted pose may be the wrong one that lost the track
-        if prior is not None:
-            margin = p["crop_margin"]
-            if self.seed_uncertainty is not None:
-                extrinsic = self.seed_extrinsic
-                if extrinsic is None:
-                    extrinsic = frames.base_from_camera(p["base_from_camera_xyz_rpy"],
-                                                        p["camera_height"])
-                margin = frames.prior_crop_margin(
-                    self.seed_uncertainty, extrinsic, float(K[0, 0]), image.shape[1],
-                    0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
-            idx = index.crop(prior, K, image.shape[:2], p["crop_depth_min"],
-                             p["crop_depth_max"], margin)
-            n = len(idx)
-            if n >= p["min_cloud_points"]:
-                seed = prior if p["pnp_seeded_iterations"] > 0 else None
-                res = self.registrar.register(image, K, pts[idx],
-                                              None if colors is None else colors[idx],
-                                              prior=seed)
-                widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
-                return res, map_frame, (f" (prior from {source}, crop of {n} points{widened}; PnP "
-                                        f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
-            if tracker.state is not TrackingState.TRACKING:   # a recovery anchor's crop
-                return None, "", (f"recovery crop has {n} points < min_cloud_points "
-                                  f"{p['min_cloud_points']} ({source})")
-            if not p["global_search"]:
-                return None, "", (f"prior frustum crop has {n} points < min_cloud_points "
-                                  f"{p['min_cloud_points']}")
-            # the prediction sees (almost) none of the map: search now, not after N frames
-            tracker.relocalize()
-        elif not p["global_search"]:
-            return None, "", "no prior pose and global_search is off"
+                source = (f"recovery {tracker.recovery_tries + 1}, the pose accepted "
+                          f"{stamp_s - stamp:.2f} s before")
+                return self._register_crop(image, K, pts, colors, idx, anchor, map_frame,
+                                           source, p["crop_margin"])
+        if not p["global_search"]:
+            return None, "", lost_note
         if tracker.state is TrackingState.LOST:
             tracker.begin_search()
         with self.lock:
@@ -294,3 +280,32 @@ class Localizer:
             return None, "", f"global search: none of {out.num_tried} map crops registered"
         return out.result, map_frame, (f" (global search, best of {out.num_tried} crops, "
                                        f"{out.seconds:.1f} s)")
+
+    def _crop(self, prior: np.ndarray, K: np.ndarray, shape: tuple, index,
+              widen: bool = True) -> tuple[np.ndarray, float]:
+        """(map point indices in the frustum at ``prior``, the margin used): ``crop_margin``,
+        widened around an /initialpose seed by its uncertainty (``widen``) until a pose is
+        accepted."""
+        p = self.p
+        margin = p["crop_margin"]
+        if widen and self.seed_uncertainty is not None:
+            extrinsic = self.seed_extrinsic
+            if extrinsic is None:
+                extrinsic = frames.base_from_camera(p["base_from_camera_xyz_rpy"],
+                                                    p["camera_height"])
+            margin = frames.prior_crop_margin(
+                self.seed_uncertainty, extrinsic, float(K[0, 0]), shape[1],
+                0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
+        idx = index.crop(prior, K, shape[:2], p["crop_depth_min"], p["crop_depth_max"], margin)
+        return idx, margin
+
+    def _register_crop(self, image, K, pts, colors, idx, prior, map_frame, source, margin):
+        """Register ``image`` against the crop ``pts[idx]`` at ``prior`` (in its camera frame,
+        and seeding PnP, unless pnp_seeded_iterations is 0)."""
+        p = self.p
+        seed = prior if p["pnp_seeded_iterations"] > 0 else None
+        res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
+                                      prior=seed)
+        widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
+        return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
+                                f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

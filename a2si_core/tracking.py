@@ -9,7 +9,7 @@ the TRACKING / LOST / SEARCHING state machine and the PnP seeding decision.
     ... register ...
     tracker.on_accepted(stamp_s, T)        # -> TRACKING
     tracker.on_rejected()                  # N consecutive ones while TRACKING -> LOST
-    tracker.recovery_anchor()              # LOST: an earlier accepted pose to register around
+    tracker.recovery_anchors()             # LOST: earlier accepted poses to register around
     tracker.relocalize()                   # the ~/relocalize service: -> SEARCHING
     tracker.seed(stamp_s, T)               # an external prior (initialpose): -> TRACKING
     pnp, how = seeded_pnp(pixels, points, K, pnp_cfg, prior, cfg)   # PnP, seeded if it agrees
@@ -242,7 +242,7 @@ class Tracker:
     rejections while TRACKING -> LOST (the motion model is reset: its prior led to them);
     ``begin_search`` LOST -> SEARCHING; ``relocalize`` (forced) -> SEARCHING from any state;
     ``seed`` (an external prior) -> TRACKING without the old velocity.
-    While LOST, ``recovery_anchor`` offers earlier accepted poses to register around for
+    While LOST, ``recovery_anchors`` offers earlier accepted poses to register around for
     ``cfg.recovery_frames`` frames (each rejection counts one) before the global search.
     Rejections while LOST or SEARCHING keep the state (the search goes on with the next frame).
     The first state is LOST: without any pose the first frame needs a global search.
@@ -279,17 +279,19 @@ class Tracker:
                 out.append((stamp, T))
         return out
 
-    def recovery_anchor(self, unlimited: bool = False) -> tuple[float, np.ndarray] | None:
-        """While LOST: (stamp, T_cam_from_map) of the accepted pose to register this frame
-        around, the anchors in turn; None when not LOST, without anchors, or once
-        ``recovery_frames`` frames were rejected (never, with ``unlimited``: the caller has no
-        global search to fall back to)."""
+    def recovery_anchors(self, unlimited: bool = False) -> list[tuple[float, np.ndarray]]:
+        """While LOST: the (stamp, T_cam_from_map) anchors to register this image around,
+        this image's turn first (one anchor per image, in turn; the others follow for a
+        caller that finds the first one's crop empty); [] when not LOST, without anchors, or
+        once ``recovery_frames`` images were rejected (never, with ``unlimited``: the caller
+        has no global search to fall back to)."""
         if self.state is not TrackingState.LOST or self.cfg.recovery_frames == 0:
-            return None
+            return []
         anchors = self.anchors()
         if not anchors or (self.recovery_tries >= self.cfg.recovery_frames and not unlimited):
-            return None
-        return anchors[self.recovery_tries % len(anchors)]
+            return []
+        k = self.recovery_tries % len(anchors)
+        return anchors[k:] + anchors[:k]
 
     def on_accepted(self, stamp_s: float, T_cam_from_map: np.ndarray) -> TrackingState:
         """An accepted pose -> TRACKING. A pose not newer than the last one (the stream's clock
@@ -319,6 +321,13 @@ class Tracker:
             self.recovery_tries += 1
         if (self.state is TrackingState.TRACKING
                 and self.consecutive_rejections >= self.cfg.max_rejections):
+            self.lose()
+        return self.state
+
+    def lose(self) -> TrackingState:
+        """TRACKING -> LOST now (``max_rejections`` reached, or a prediction that sees none of
+        the map): the motion model is reset, its prior led here; the anchors stay."""
+        if self.state is TrackingState.TRACKING:
             self.state = TrackingState.LOST
             self.motion.reset()
             self.recovery_tries = 0

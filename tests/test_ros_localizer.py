@@ -95,3 +95,57 @@ def test_the_global_search_runs_without_the_second_hypothesis():
     loc.set_prior(np.eye(4))
     loc.localize(IMAGE, K, 2 * SECOND)
     assert reg.hypothesis_flags[searched:] == [None]
+
+
+def test_lost_map_mode_recovers_around_the_last_accepted_pose_before_the_search():
+    """LOST after max_rejections: recovery_frames images are registered at the crop of the
+    last accepted pose (given as the prior), then the global search; a recovered pose tracks
+    again. Without the global search the recovery goes on."""
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    for search in (True, False):
+        p = {**defaults(), "mode": "map", "global_search": search, "global_max_crops": 1,
+             "max_rejections": 1, "recovery_frames": 2}
+        reg = Registrar(result(0.0), *[result(0.0, inliers=1)] * 4, result(0.1))
+        loc = Localizer(reg, p, map_mode=True)
+        loc.set_map(wall, None, "map")
+        loc.set_prior(np.eye(4))
+        assert loc.localize(IMAGE, K, SECOND).status == REGISTERED
+        assert loc.localize(IMAGE, K, 2 * SECOND).status == REJECTED     # -> LOST
+        assert loc.tracker.state.value == "LOST"
+        for n in (1, 2):
+            out = loc.localize(IMAGE, K, (2 + n) * SECOND)
+            assert out.status == REJECTED and f"recovery {n}, the pose accepted" in out.message
+            points, prior = reg.calls[-1]
+            assert np.allclose(prior, np.eye(4)) and np.allclose(points[:, 2], 3.0)
+            assert loc.tracker.state.value == "LOST"
+        out = loc.localize(IMAGE, K, 5 * SECOND)
+        if search:                                    # spent: the global search, as before
+            assert out.status == REJECTED and "global search" in out.message
+            assert loc.tracker.state.value == "SEARCHING"
+        else:                                         # nothing else to do: it goes on
+            assert "recovery 3, the pose accepted 4.00 s before" in out.message
+        out = loc.localize(IMAGE, K, 6 * SECOND)
+        assert out.status == REGISTERED and loc.tracker.state.value == "TRACKING"
+
+
+def test_a_prediction_that_sees_none_of_the_map_recovers_at_an_anchor_that_sees_it():
+    """The predicted crop is empty (the camera turned away from the wall): LOST at once, and
+    in the same image the recovery skips the anchors whose crops are empty too."""
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    p = {**defaults(), "mode": "map", "global_search": True, "max_rotation_jump": 0.0}
+    turned = result(0.0)
+    turned.T_cam_from_cloud = make_transform(np.diag([-1.0, 1.0, -1.0]), [0.0, 0.0, 0.0])
+    reg = Registrar(result(0.0), turned, result(0.0))
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, None, "map")
+    loc.set_prior(np.eye(4))
+    assert loc.localize(IMAGE, K, SECOND).status == REGISTERED         # facing the wall
+    # turned away, 1.5 s later: too long a gap for a velocity, the prediction stays turned
+    assert loc.localize(IMAGE, K, 5 * SECOND // 2).status == REGISTERED
+    out = loc.localize(IMAGE, K, 3 * SECOND)
+    assert out.status == REGISTERED, out.message
+    assert "recovery 1, the pose accepted 2.00 s before" in out.message
+    assert np.allclose(reg.calls[-1][1], np.eye(4))                    # the anchor that sees it
+    assert loc.tracker.state.value == "TRACKING"

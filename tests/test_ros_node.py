@@ -239,12 +239,13 @@ def test_map_mode_global_search_without_prior(ros):
 
 def test_map_mode_lost_after_max_rejections_searches_and_relocalize_forces_a_search(ros):
     """Every pose is rejected (min_inliers out of reach): TRACKING from the prior for
-    max_rejections frames, then LOST and the global search by itself (SEARCHING); a new prior
+    max_rejections frames, then LOST, recovery_frames images around the last accepted pose,
+    and the global search by itself (SEARCHING); a new prior
     tracks again and ~/relocalize forces the search; state and count are in /diagnostics."""
     from std_srvs.srv import Trigger
     scene = make_scene(frames=MAP_FRAMES, max_points=6000)
     h = Harness(ros, {"mode": "map", "min_inliers": 1_000_000, "max_rejections": 2,
-                      "global_crop_size": 3.0, "global_stride": 3.0, "global_max_crops": 1},
+                      "recovery_frames": 1, "global_crop_size": 3.0, "global_stride": 3.0, "global_max_crops": 1},
                 map_mode=True)
     h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
     prior = make_pose_stamped(invert_transform(scene.T_cam_from_cloud), WORLD, h.c.now_stamp())
@@ -265,7 +266,8 @@ def test_map_mode_lost_after_max_rejections_searches_and_relocalize_forces_a_sea
     publish_prior()
     assert step("TRACKING", "prior from topic") == 1
     assert step("LOST", "prior from motion model") == 2                  # max_rejections
-    assert step("SEARCHING", "global search") >= 3                        # by itself
+    assert step("LOST", "recovery 1, the pose accepted") == 3            # recovery_frames
+    assert step("SEARCHING", "global search") >= 4                        # by itself
     publish_prior()
     assert step("TRACKING", "prior from topic") == 1                      # a prior re-seeds
     client = h.c.node.create_client(Trigger, "/register_node/relocalize")

@@ -171,3 +171,57 @@ def test_seeded_pnp_runs_fewer_ransac_iterations_only_with_an_agreeing_prior(mon
     # a seed that beats what RANSAC finds is kept: with one iteration RANSAC alone is a gamble
     one = seeded_pnp(pixels, points, K, pnp_cfg, near, TrackingConfig(seeded_iterations=1))[0]
     assert one.registered and rotation_error_deg(one.T_cam_from_cloud[:3, :3], T[:3, :3]) < 0.5
+
+
+def test_recovery_anchors_are_spaced_accepted_poses_in_turn_then_the_search():
+    cfg = TrackingConfig(max_rejections=2, recovery_frames=4, recovery_anchors=3,
+                         recovery_spacing_s=0.5)
+    tracker = Tracker(cfg)
+    assert tracker.recovery_anchors() == []                            # no pose yet: search
+    for t in np.arange(0.0, 2.05, 0.1):                                # 10 Hz for 2 s
+        tracker.on_accepted(t, pose_at(t))
+    assert tracker.recovery_anchors() == []                            # TRACKING: no recovery
+    # newest, then the newest >= 0.5 s older than the one before, three at most
+    stamps = [s for s, _ in tracker.anchors()]
+    np.testing.assert_allclose(stamps, [2.0, 1.5, 1.0], atol=1e-9)
+    assert len(tracker.history) <= 20                                  # not every pose kept
+    tracker.on_rejected()
+    assert tracker.on_rejected() is TrackingState.LOST
+    got = []
+    for _ in range(4):                                                 # recovery_frames
+        order = tracker.recovery_anchors()
+        assert len(order) == 3
+        stamp, T = order[0]
+        got.append(stamp)
+        np.testing.assert_allclose(T, pose_at(stamp), atol=1e-12)
+        assert tracker.on_rejected() is TrackingState.LOST
+    np.testing.assert_allclose(got, [2.0, 1.5, 1.0, 2.0], atol=1e-9)   # one per image, in turn
+    assert tracker.recovery_anchors() == []                            # spent: the search
+    assert tracker.recovery_anchors(unlimited=True)[0][0] == pytest.approx(1.5)  # no search
+    # an accepted pose ends the recovery and restarts its count
+    tracker.on_accepted(3.0, pose_at(3.0))
+    tracker.on_rejected(), tracker.on_rejected()
+    assert tracker.recovery_anchors()[0][0] == pytest.approx(3.0)
+    # a prediction that sees none of the map loses the track at once, the anchors kept
+    tracker.on_accepted(3.1, pose_at(3.1))
+    assert tracker.lose() is TrackingState.LOST and not tracker.motion.has_pose
+    assert tracker.recovery_anchors()[0][0] == pytest.approx(3.1)
+
+
+def test_recovery_forgets_its_anchors_on_relocalize_and_seed_and_is_off_at_zero():
+    tracker = Tracker(TrackingConfig(max_rejections=1))
+    tracker.on_accepted(0.0, pose_at(0.0))
+    tracker.relocalize()                                               # the pose was wrong
+    assert tracker.anchors() == [] and tracker.recovery_anchors() == []
+    tracker.on_accepted(1.0, pose_at(1.0))
+    tracker.seed(2.0, pose_at(2.0))                                    # a re-initialisation
+    assert [s for s, _ in tracker.anchors()] == [2.0]
+    tracker.on_accepted(1.5, pose_at(1.5))                             # the clock went back
+    assert [s for s, _ in tracker.anchors()] == [1.5]
+    off = Tracker(TrackingConfig(max_rejections=1, recovery_frames=0))
+    off.on_accepted(0.0, pose_at(0.0))
+    assert off.on_rejected() is TrackingState.LOST and off.recovery_anchors() == []
+    with pytest.raises(ValueError, match="recovery_frames"):
+        TrackingConfig(recovery_frames=-1)
+    with pytest.raises(ValueError, match="recovery_anchors"):
+        TrackingConfig(recovery_anchors=0)
