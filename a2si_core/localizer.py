@@ -22,7 +22,8 @@ from typing import Callable
 import numpy as np
 
 from a2si_core import frames, localization
-from a2si_core.node_params import tracking_config
+from a2si_core.node_params import pose_filter_config, tracking_config
+from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import ImageCache
 from a2si_core.tracking import Tracker, TrackingState
 
@@ -34,12 +35,15 @@ class Outcome:
     """The answer for one image. ``status`` is REGISTERED (``res`` accepted, in
     ``cloud_frame``), NOT_REGISTERED (``res`` may be None: nothing was registered) or
     REJECTED (registered, but refused by the gate); ``message`` says why, as the node's
-    diagnostic does; ``seconds`` is the registration time."""
+    diagnostic does; ``seconds`` is the registration time. ``T_cam_from_cloud`` is the pose to
+    publish when REGISTERED: ``res``'s, smoothed in map mode when pose smoothing is on
+    (a2si_core.pose_filter; ``res`` keeps the registered one)."""
     status: str
     message: str
     res: object = None
     cloud_frame: str = ""
     seconds: float = 0.0
+    T_cam_from_cloud: np.ndarray | None = None
 
 
 class Localizer:
@@ -73,6 +77,8 @@ class Localizer:
         self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
         self.tracker = Tracker(tracking_config(self.p))
         self.registrar.tracking = self.tracker.cfg
+        # map mode: smooths the published poses; the tracker keeps the registered ones
+        self.smoother = PoseFilter(pose_filter_config(self.p))
         self.relocalize_requested = False
 
     # ------------------------------------------------------------------ inputs
@@ -83,6 +89,7 @@ class Localizer:
             self.map_crops = None
         self.p = dict(new)
         self.tracker.cfg = self.registrar.tracking = tracking_config(new)
+        self.smoother.cfg = pose_filter_config(new)
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -168,12 +175,17 @@ class Localizer:
             self.on_failure()
             return Outcome(REJECTED, f"rejected: {reject}{note}", res, cloud_frame, seconds)
         with self.lock:
+            reinitialised = self.accepted is None
             self.accepted = (stamp_ns, res.T_cam_from_cloud, cloud_frame)
+        T_out = res.T_cam_from_cloud
         if self.map_mode:
             self.tracker.on_accepted(stamp_ns * 1e-9, res.T_cam_from_cloud)
             self.seed_uncertainty = None    # the accepted pose, not the seed, is the prior now
+            if reinitialised:               # a seed, recovery or search: nothing to blend with
+                self.smoother.reset()
+            T_out = self.smoother.update(stamp_ns * 1e-9, res.T_cam_from_cloud)
         return Outcome(REGISTERED, f"registered with {res.num_inliers} inliers{note}", res,
-                       cloud_frame, seconds)
+                       cloud_frame, seconds, T_out)
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
         """The acceptance gate: '' when ``res`` is acceptable, else why not (too few inliers,

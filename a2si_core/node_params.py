@@ -12,6 +12,7 @@ import re
 
 from a2si_core import frames
 from a2si_core.frames import OPTICAL_RPY
+from a2si_core.pose_filter import PoseFilterConfig
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
 
 # The choices of a switch parameter. YAML, and so ROS's -p name:=value, reads on/off (and
@@ -133,6 +134,12 @@ PARAMETERS: dict[str, tuple] = {
     "recovery_frames": (10, "map mode, LOST: frames registered around the last accepted poses "
                         "(in turn) before the global search; 0 = search at once; without the "
                         "global search the recovery goes on", (0, 1_000_000), False),
+    "smoothing_position_sigma": (0.0, "map mode: noise (m) of one registered camera position for "
+                                 "smoothing the published poses (a2si_core/pose_filter.py); 0 = "
+                                 "publish each pose as registered", (0.0, 10.0), False),
+    "smoothing_acceleration_sigma": (2.0, "map mode: the camera's acceleration (m/s^2, one sigma) "
+                                     "the smoothing allows for; larger follows faster, smooths "
+                                     "less", (0.001, 1000.0), False),
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
@@ -213,6 +220,12 @@ def tracking_config(values: dict) -> TrackingConfig:
                           recovery_frames=values["recovery_frames"],
                           seeded_iterations=max(values["pnp_seeded_iterations"], 1),
                           prior_use=values["prior_use"])
+
+
+def pose_filter_config(values: dict) -> PoseFilterConfig:
+    """The map-mode pose smoothing's configuration from the parameters."""
+    return PoseFilterConfig(position_sigma_m=values["smoothing_position_sigma"],
+                            acceleration_sigma=values["smoothing_acceleration_sigma"])
 
 
 def pnp_overrides(values: dict) -> dict:

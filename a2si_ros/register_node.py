@@ -265,7 +265,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         out = self.localizer.localize(image, frame.K, frame.stamp_ns, frame.cloud,
                                       frame.cloud_frame, frame.cloud_colors, prior)
         if out.status == REGISTERED:
-            self._publish_pose(frame, image, out.res, out.cloud_frame)
+            self._publish_pose(frame, image, out.res, out.T_cam_from_cloud, out.cloud_frame)
             self.counts["registered"] += 1
             self.rates["pose"].tick()
             self._outcome(frame, DiagnosticStatus.OK, out.message, out.res, out.seconds)
@@ -274,17 +274,20 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         self._outcome(frame, DiagnosticStatus.WARN, out.message, out.res, out.seconds)
 
     # ------------------------------------------------------------------ publishing
-    def _publish_pose(self, frame: Frame, image: np.ndarray, res, cloud_frame: str) -> None:
-        """The accepted pose, with its covariance: the camera's (or with ``pose_of: base``
-        the base's) in the cloud's frame; with ``publish_tf`` the transform on /tf."""
+    def _publish_pose(self, frame: Frame, image: np.ndarray, res, T_cam_from_cloud: np.ndarray,
+                      cloud_frame: str) -> None:
+        """The accepted pose ``T_cam_from_cloud`` (the localizer's: smoothed or as ``res``
+        registered it), with the covariance of ``res``'s inliers at it: the camera's (or with
+        ``pose_of: base`` the base's) in the cloud's frame; with ``publish_tf`` the transform
+        on /tf."""
         p = self.p
         if self.pub_pose is None:          # released by a lifecycle cleanup meanwhile
             return
         frame_id = p["frame_id"] or cloud_frame
-        T_cloud_from_cam = invert_transform(res.T_cam_from_cloud)
+        T_cloud_from_cam = invert_transform(T_cam_from_cloud)
         inl = np.asarray(res.inliers, bool)
         try:
-            cov = localization.pnp_pose_covariance(res.T_cam_from_cloud, frame.K,
+            cov = localization.pnp_pose_covariance(T_cam_from_cloud, frame.K,
                                                    res.pixels[inl], res.points[inl],
                                                    p["covariance_min_pixel_sigma"])
         except ValueError:

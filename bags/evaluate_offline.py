@@ -96,7 +96,7 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         latency = (time.perf_counter() - start) * 1e3
         ok = out.status == REGISTERED
         inliers = int(out.res.num_inliers) if out.res is not None else 0
-        records.append(frame_record(i, f, t0, out.res.T_cam_from_cloud if ok else None,
+        records.append(frame_record(i, f, t0, out.T_cam_from_cloud if ok else None,
                                     "registered" if ok else "failed", latency, inliers,
                                     "" if ok else out.message,
                                     map_from_cloud(static, f.cloud_frame)))

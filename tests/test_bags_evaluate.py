@@ -196,7 +196,7 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     (no prior), every later one registers once against the crop at the tracker's prediction
     (the constant-velocity model over the accepted poses), which seeds PnP; the reasons are
     the node's messages and the node's pnp_* parameters reach the registrar."""
-    from a2si_core.tracking import ConstantVelocityModel
+    from a2si_core.motion_model import ConstantVelocityModel
     from bags.replay import read_frames
     frames = list(read_frames(tiny_map_bag))
     assert len(frames) == 5 and frames[0].cloud_frame == "map"

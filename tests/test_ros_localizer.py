@@ -149,3 +149,25 @@ def test_a_prediction_that_sees_none_of_the_map_recovers_at_an_anchor_that_sees_
     assert "recovery 1, the pose accepted 2.00 s before" in out.message
     assert np.allclose(reg.calls[-1][1], np.eye(4))                    # the anchor that sees it
     assert loc.tracker.state.value == "TRACKING"
+
+
+def test_map_mode_publishes_smoothed_poses_and_tracks_the_registered_ones():
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    p = {**defaults(), "mode": "map", "global_search": False, "smoothing_position_sigma": 0.05}
+    xs = [0.0, 0.01, 0.02, 0.05, 0.04]                        # a noisy camera moving along x
+    reg = Registrar(*[result(x) for x in xs])
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, None, "map")
+    loc.set_prior(np.eye(4))
+    outs = [loc.localize(IMAGE, K, SECOND + i * SECOND // 10) for i in range(len(xs))]
+    assert all(o.status == REGISTERED for o in outs)
+    for o, x in zip(outs[:2], xs):                             # the seed's first two: as is
+        assert np.allclose(o.T_cam_from_cloud[0, 3], x)
+    assert not np.isclose(outs[3].T_cam_from_cloud[0, 3], 0.05)   # blended with the prediction
+    assert np.isclose(outs[3].res.T_cam_from_cloud[0, 3], 0.05)   # the result keeps its own
+    assert np.isclose(loc.tracker.history[-1][1][0, 3], 0.04)     # the tracker, the registered
+    loc.set_prior(np.eye(4))                                      # a re-initialisation
+    reg.results.append(result(0.3))
+    out = loc.localize(IMAGE, K, 2 * SECOND)
+    assert np.isclose(out.T_cam_from_cloud[0, 3], 0.3)            # restarted: as registered

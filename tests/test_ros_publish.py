@@ -81,7 +81,8 @@ def test_pose_is_camera_in_cloud_frame_with_covariance(node_and_client):
     node, got, spin_until = node_and_client
     R = make_transform(np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]]), [0.3, -0.2, 1.5])
     res = _result(R)
-    node._publish_pose(_frame(5_000_000_123), np.zeros((120, 160, 3), np.uint8), res, "world")
+    node._publish_pose(_frame(5_000_000_123), np.zeros((120, 160, 3), np.uint8), res, R,
+                       "world")
     assert spin_until(lambda: got["pose"] and got["cov"] and got["match"])
     pose = got["pose"][0]
     assert pose.header.frame_id == "world"
@@ -98,7 +99,7 @@ def test_body_convention_rotates_axes(node_and_client):
     node, got, spin_until = node_and_client
     node.set_parameters([Parameter("pose_convention", value="body")])
     T = make_transform(np.eye(3), [0, 0, 2.0])
-    node._publish_pose(_frame(1), np.zeros((120, 160, 3), np.uint8), _result(T), "world")
+    node._publish_pose(_frame(1), np.zeros((120, 160, 3), np.uint8), _result(T), T, "world")
     assert spin_until(lambda: got["pose"])
     T_world_from_body = pose_to_matrix(got["pose"][0].pose)
     assert np.allclose(T_world_from_body, invert_transform(T) @ T_OPTICAL_FROM_BODY, atol=1e-9)

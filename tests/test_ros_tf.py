@@ -172,7 +172,7 @@ def _accept(node, spin_until, frame_id="cam"):
     frame = _frame(STAMP_NS)
     frame.image_frame = frame.info_frame = frame_id
     node._publish_pose(frame, np.zeros((120, 160, 3), np.uint8), _result(T_CAM_FROM_WORLD),
-                       "world")
+                       T_CAM_FROM_WORLD, "world")
 
 
 def _broadcast(got, child):

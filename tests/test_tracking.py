@@ -4,8 +4,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from a2si_core.geometry import invert_transform, make_transform
-from a2si_core.tracking import (ConstantVelocityModel, PnPSeeding, Tracker, TrackingConfig,
-                                TrackingState, pnp_seeding, prior_agreement, se3_exp, se3_log)
+from a2si_core.motion_model import ConstantVelocityModel, se3_exp, se3_log
+from a2si_core.tracking import (PnPSeeding, Tracker, TrackingConfig, TrackingState, pnp_seeding,
+                                prior_agreement)
 
 # A screw motion: 0.9 rad/s about a tilted axis while moving 0.6 m/s forward and sideways in
 # the camera's own axes; a constant body twist, i.e. the motion the model assumes.
