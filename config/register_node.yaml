@@ -155,9 +155,11 @@ register_node:
     # (SEARCHING). 0 = search at once. With global_search off the recovery goes on.
     recovery_frames: 10
     # Smoothing of the published poses (a2si_core/pose_filter.py, an alpha-beta filter on
-    # SE(3)): the noise (m) of one registered position, 0 = publish each pose as registered;
-    # and the camera's acceleration (m/s^2) it allows for. The tracker uses the raw poses.
+    # SE(3)): the noise (m) of one registered position; 0 = publish each pose as registered.
+    # The tracker uses the registered poses either way.
     smoothing_position_sigma: 0.0
+    # The camera's acceleration (m/s^2, one sigma) the smoothing allows for: larger follows
+    # turns and stops sooner and smooths less.
     smoothing_acceleration_sigma: 2.0
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
