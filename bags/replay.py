@@ -222,6 +222,7 @@ class BagFrame:
     cloud_frame: str
     T_cam_from_cloud_gt: np.ndarray | None   # None where the bag has no ground truth here
     colors: np.ndarray | None = None     # (N,3) uint8 RGB of ``points``; None: none in the bag
+    image_frame: str = ""                # the image's header frame_id (the camera's TF frame)
 
 
 def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFrame]:
@@ -237,12 +238,12 @@ def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFr
     gts: dict[int, tuple[str, np.ndarray]] = {}
 
     def flush():
-        for stamp, img, K_, pts, rgb, frame in pending:
+        for stamp, img, K_, pts, rgb, frame, img_frame in pending:
             gt = gts.get(stamp)
             T = None
             if gt is not None and gt[0] == frame:
                 T = invert_transform(gt[1])
-            yield BagFrame(stamp, img, K_, pts, frame, T, rgb)
+            yield BagFrame(stamp, img, K_, pts, frame, T, rgb, img_frame)
         pending.clear()
         gts.clear()
 
@@ -263,7 +264,8 @@ def read_frames(path: str | Path, info: BagInfo | None = None) -> Iterator[BagFr
             if K is None or cloud is None:
                 warnings.warn(f"image at {stamp} ns has no camera_info or cloud before it; skipped")
                 continue
-            pending.append((stamp, decode_image(msg), K, cloud, colors, cloud_frame))
+            pending.append((stamp, decode_image(msg), K, cloud, colors, cloud_frame,
+                            msg.header.frame_id))
     yield from flush()
 
 

@@ -11,9 +11,11 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from a2si_core.checkpoint import save_checkpoint
 from a2si_core.config import make_config
+from a2si_core.geometry import make_transform
 from a2si_core.localizer import Localizer
 from a2si_core.registrar import Registrar
 from bags import evaluate
@@ -246,3 +248,32 @@ def test_trajectory_view_keeps_the_path_visible():
     d_est, d_shown = est[1] - gt[1], shown[1] - gt[1]               # in the estimate's direction
     assert abs(d_est[0] * d_shown[1] - d_est[1] * d_shown[0]) < 1e-9 and d_shown @ d_est > 0
     assert np.isnan(shown[2]).all()
+
+
+def test_offline_fragment_mode_takes_the_camera_prior_from_tf_static(tiny_bag, monkeypatch):
+    """As the node: where /tf_static links the image's frame to the fragment's, that
+    T_camera_from_cloud is the registrar's prior; where it does not (the converter's bags),
+    none is."""
+    from a2si_core.tf_tree import TransformTree
+    from bags import evaluate_offline
+    from bags.replay import read_frames, read_static_transforms
+    frames = list(read_frames(tiny_bag))
+    assert frames[0].image_frame == "camera_color_optical_frame"
+    reg = _Registrar(_result(50))
+    monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
+    evaluate.evaluate_offline(tiny_bag, progress=False)
+    assert len(reg.priors) == len(frames) and all(p is None for p in reg.priors)
+    static = read_static_transforms(tiny_bag)
+    T_map_from_body = make_transform(Rotation.from_euler("y", 0.3).as_matrix(), [0.5, 0.0, 1.0])
+    linked = {**static, ("map", "camera_link"): T_map_from_body}
+    monkeypatch.setattr(evaluate_offline, "read_static_transforms", lambda _bag: linked)
+    reg = _Registrar(_result(50))
+    monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
+    evaluate.evaluate_offline(tiny_bag, progress=False)
+    tree = TransformTree()
+    for (parent, child), T in linked.items():
+        tree.set(parent, child, T, 0, static=True)
+    for f, prior in zip(frames, reg.priors):
+        want = tree.lookup(f.image_frame, f.cloud_frame)[0]
+        np.testing.assert_allclose(prior, want, atol=1e-12)
+
