@@ -9,7 +9,7 @@ from a2si_core.registrar import DEFAULT_CHECKPOINT
 
 ROW_KEYS = ("model", "input", "mode", "total_ms", "total_p90_ms", "cpu_ms", "stages_ms",
             "peak_rss_mb", "threads", "blas_threads", "cloud_points", "map_points",
-            "map_build_ms", "search_grid_ms", "search_grid_crops", "registered", "rr",
+            "map_build_ms", "search_grid_ms", "search_grid_crops", "map_index_ms", "registered", "rr",
             "settings", "loadavg")
 
 

@@ -16,16 +16,19 @@ redkitchen, one image per 25-frame window, ``--image-stride``):
   ``a2si_core.data.fragments.fuse_fragment`` (what ``a2si-bag-convert`` publishes);
 - ``map`` mode: one map fused from ``--map-frames`` (default all stored frames, 25-frame
   windows merged at 2.5 cm, as ``a2si-bag-convert --clouds map`` builds it), each image
-  registered against ``localization.frustum_mask``'s crop at the ground-truth pose as the
-  prior, with the node's crop settings (``NODE_MAP``);
+  registered against the node's crop at the ground-truth pose as the prior (the per-map
+  ``localization.MapIndex``, built once per map, then ``MapIndex.crop`` per image), with the
+  node's crop settings (``NODE_MAP``);
 - map sizes (``--map-points``, default 0 = the fused map itself, 1 M, 5 M, 20 M): the real
   map enlarged synthetically by tiling translated copies of it side by side,
   ``2 x crop_depth_max`` apart, so that the crop (and so the registration input) is the real
   map's whatever the size and only what scales with the map shows: map build, the
-  global-search grid (``search_grid.occupied_grid_crops``), the per-frame crop, memory.
+  global-search grid (``search_grid.occupied_grid_crops``), the map index, the per-frame
+  crop, memory.
 
 ``--blas-threads N ...`` runs every case once per value with numpy's BLAS / OpenMP pools
-capped at N threads (0: the libraries' default, as the node runs today; what the default
+capped at N threads (0: the libraries' default; a2si_core caps OpenBLAS at one thread unless
+OPENBLAS_NUM_THREADS is set; what the default
 pool costs on an oversubscribed CPU is in docs/model.md).
 
 Every case runs in its own subprocess (``peak_rss_mb`` is the case's own, map included). A
@@ -48,7 +51,7 @@ JSON, real input: {"results": [{model, input, mode, map_points, map_source, fram
 total_ms (median per frame: crop + registration), total_p90_ms, cpu_ms (median process CPU
 time per frame, all threads: closer to the work than wall time), stages_ms {stage: median wall ms,
 with "crop" in map mode}, cloud_points (median registered cloud), map_build_ms,
-search_grid_ms, search_grid_crops, map_mb, peak_rss_mb, threads (torch), blas_threads (the
+search_grid_ms, search_grid_crops, map_index_ms (building the MapIndex once), map_mb, peak_rss_mb, threads (torch), blas_threads (the
 OPENBLAS_NUM_THREADS cap, 0 = none), device, registered, rr (share with
 RMSE < 10 cm over the registered cloud), rte_median_m, rre_median_deg, checkpoint, settings,
 loadavg [1, 5, 15 min] at the case's start}], "map": {frames, points, build_ms}, "env": {...,

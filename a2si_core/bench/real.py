@@ -146,7 +146,7 @@ def _median_or_none(values: list[float]) -> float | None:
 def run_real_case(case: dict) -> dict:
     """One real-input case in this process (a fresh subprocess of ``main``): ``mode``
     "fragment" or "map" (``map_points`` 0 = the fused real map, else ``tile_map``'s size)."""
-    from a2si_core.localization import frustum_mask
+    from a2si_core.localization import MapIndex
     from a2si_core.metrics import evaluate_pair
     from a2si_core.search_grid import occupied_grid_crops
 
@@ -158,7 +158,8 @@ def run_real_case(case: dict) -> dict:
     names = [str(n) for n in data["names"]]
     row = {"model": case["model"], "input": "real", "mode": case["mode"],
            "map_points": None, "map_source": None, "map_build_ms": None,
-           "search_grid_ms": None, "search_grid_crops": None, "map_mb": None}
+           "search_grid_ms": None, "search_grid_crops": None, "map_index_ms": None,
+           "map_mb": None}
     world_map = None
     if case["mode"] == "map":
         world_map = np.load(work / "map.npy")
@@ -175,6 +176,10 @@ def run_real_case(case: dict) -> dict:
         row["search_grid_ms"] = 1000.0 * (time.perf_counter() - t0)
         row["search_grid_crops"] = len(crops)
         del crops
+        # the node's per-map cell index, built once when the map arrives (Localizer.set_map)
+        t0 = time.perf_counter()
+        index = MapIndex(world_map)
+        row["map_index_ms"] = 1000.0 * (time.perf_counter() - t0)
         row.update(map_points=int(len(world_map)), map_mb=world_map.nbytes / 2 ** 20)
 
     def cloud_of(i: int) -> tuple[np.ndarray, np.ndarray, float]:
@@ -184,10 +189,10 @@ def run_real_case(case: dict) -> dict:
             return data["fragments"][o[i]:o[i + 1]], data["T_cam_from_fragment"][i], 0.0
         t0 = time.perf_counter()
         T = data["T_cam_from_world"][i]
-        mask = frustum_mask(world_map, T, data["K"][i], data["images"][i].shape[:2],
-                            NODE_MAP["crop_depth_min"], NODE_MAP["crop_depth_max"],
-                            NODE_MAP["crop_margin"])
-        cloud = world_map[mask]
+        idx = index.crop(T, data["K"][i], data["images"][i].shape[:2],
+                         NODE_MAP["crop_depth_min"], NODE_MAP["crop_depth_max"],
+                         NODE_MAP["crop_margin"])
+        cloud = world_map[idx]
         return cloud, T, 1000.0 * (time.perf_counter() - t0)
 
     def crop_and_register(i: int):
@@ -257,7 +262,8 @@ def _real_table(rows: list[dict]) -> str:
 
 def _map_table(rows: list[dict]) -> str:
     head = (f"{'model':7} {'blas':>4} {'map pts':>11} {'map MB':>7} {'build s':>8} "
-            f"{'grid s':>7} {'crops':>5} {'crop ms':>8} {'frame ms':>9} {'RSS MB':>7}")
+            f"{'grid s':>7} {'crops':>5} {'index s':>7} {'crop ms':>8} {'frame ms':>9} "
+            f"{'RSS MB':>7}")
     lines = [head, "-" * len(head)]
     for r in rows:
         if r["mode"] != "map":
@@ -267,6 +273,7 @@ def _map_table(rows: list[dict]) -> str:
             f"{r['model']:7} {r['blas_threads'] or 'def':>4} {r['map_points']:>11,} "
             f"{r['map_mb']:>7.0f} {build:>8} "
             f"{r['search_grid_ms'] / 1000:>7.2f} {r['search_grid_crops']:>5} "
+            f"{r['map_index_ms'] / 1000:>7.2f} "
             f"{r['stages_ms']['crop']:>8.0f} {r['total_ms']:>9.0f} {r['peak_rss_mb']:>7.0f}")
     return "\n".join(lines)
 
