@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import Executor, Future
 
 import cv2
 import numpy as np
@@ -31,8 +32,14 @@ from a2si_core.verification import dense_agreement, global_matches
 class PoseSolver:
     """The pose steps after matching, with one model config and one tracking config."""
 
-    def __init__(self, cfg: ModelConfig, tracking: TrackingConfig):
+    def __init__(self, cfg: ModelConfig, tracking: TrackingConfig,
+                 pool: Executor | None = None):
+        """``pool``: where the first of two hypotheses is refined while this thread computes
+        (and refines) the second; they do not depend on each other, and numpy, scipy's solver
+        core and torch release the GIL, so on two cores the second costs little wall time.
+        None: one after the other (the same poses)."""
         self.cfg, self.tracking = cfg, tracking
+        self._pool = pool or _Inline()
 
     def solve(self, outputs, K_net: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray,
               scores: np.ndarray, prior: np.ndarray | None, global_hypothesis: bool,
@@ -117,8 +124,17 @@ class PoseSolver:
         cfg = self.cfg.pnp
         t0 = time.perf_counter()
         if cfg.guided:
-            hypotheses = [self.guided(T, outputs, K_net) for T in hypotheses]
+            first = self._pool.submit(self.guided, hypotheses[0], outputs, K_net)
+            rest = [self.guided(T, outputs, K_net) for T in hypotheses[1:]]
+            hypotheses = [first.result()] + rest
         timings["guided"] = 1000.0 * (time.perf_counter() - t0)
+        return self._pick(hypotheses, outputs, K_net, timings)
+
+    def _pick(self, hypotheses: list[np.ndarray], outputs, K_net: np.ndarray,
+              timings: dict[str, float]) -> np.ndarray:
+        """The (refined) hypothesis the fine image features agree with best; the first of
+        equals."""
+        cfg = self.cfg.pnp
         t1 = time.perf_counter()
         agreement = [dense_agreement(T, outputs.img_feats_f, outputs.pcd_feats_f,
                                      outputs.pcd_points_f, K_net, self.cfg.image.fine_stride, cfg)
@@ -135,6 +151,10 @@ class PoseSolver:
         kept. The correspondences become both sets (the result's pixels, points, scores and
         inliers cover them), and the kept pose must have ``min_inliers`` among them."""
         cfg = self.cfg.pnp
+        # PnP's pose is refined on the worker while the global matches and their pose are
+        # computed here (the two do not depend on each other)
+        first = (self._pool.submit(self.guided, pnp.T_cam_from_cloud, outputs, K_net)
+                 if pnp.registered and cfg.guided else None)
         t0 = time.perf_counter()
         g_pixels, g_points, g_scores = global_matches(
             outputs.img_feats_f, outputs.img_coords_f, outputs.pcd_feats_f, outputs.pcd_points_f,
@@ -145,12 +165,20 @@ class PoseSolver:
         pixels_all = np.concatenate([pixels_net, g_pixels])
         points_all = np.concatenate([points_m, g_points])
         scores_all = np.concatenate([scores, g_scores])
-        hypotheses = [r.T_cam_from_cloud for r in (pnp, g_pnp) if r.registered]
+        t1 = time.perf_counter()
+        hypotheses = []
+        if pnp.registered:
+            hypotheses.append(first.result() if first is not None else pnp.T_cam_from_cloud)
+        if g_pnp.registered:
+            hypotheses.append(self.guided(g_pnp.T_cam_from_cloud, outputs, K_net)
+                              if cfg.guided else g_pnp.T_cam_from_cloud)
+        # wall time once the global pose is known (PnP's refinement overlapped "global")
+        timings["guided"] = 1000.0 * (time.perf_counter() - t1)
         if not hypotheses:
             none = np.zeros(len(pixels_all), bool)
             return (PnPResult(False, np.eye(4), none, pnp.reason + "; global matches: " +
                               g_pnp.reason), pixels_all, points_all, scores_all)
-        best = self._choose(hypotheses, outputs, K_net, timings)
+        best = self._pick(hypotheses, outputs, K_net, timings)
         return (guided_result(best, pixels_all, points_all, K_net, self.cfg), pixels_all,
                 points_all, scores_all)
 
@@ -171,3 +199,16 @@ def guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, K
         return PnPResult(False, np.eye(4), inliers, f"too few PnP inliers after {step}: "
                                                     f"{n} < {cfg.pnp.min_inliers}")
     return PnPResult(True, T, inliers, "")
+
+
+class _Inline(Executor):
+    """An executor that runs each call at once, in the caller's thread."""
+
+    def submit(self, fn, /, *args, **kwargs) -> Future:
+        """``fn(*args, **kwargs)`` now; its result (or exception) in a done future."""
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:   # delivered by future.result(), as a pool would
+            future.set_exception(exc)
+        return future

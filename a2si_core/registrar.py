@@ -123,6 +123,9 @@ class Registrar:
         self.tracking = TrackingConfig()
         # numpy/scipy release the GIL: the pyramid really runs beside the image backbone.
         self._pyramid_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-pyramid")
+        # refines one of two pose hypotheses beside the other (pose_solver.PoseSolver)
+        self._hypothesis_pool = ThreadPoolExecutor(max_workers=1,
+                                                   thread_name_prefix="a2si-hypothesis")
 
     @property
     def min_image_size(self) -> tuple[int, int]:
@@ -268,7 +271,8 @@ class Registrar:
         if global_hypothesis is None:
             global_hypothesis = self.cfg.pnp.global_hypothesis
         # the pose is the same at the network's resolution: only K is scaled
-        pnp, seeding, pixels_net, points_m, scores = PoseSolver(self.cfg, self.tracking).solve(
+        solver = PoseSolver(self.cfg, self.tracking, self._hypothesis_pool)
+        pnp, seeding, pixels_net, points_m, scores = solver.solve(
             outputs, inputs.K, pixels_net, points_m, scores, prior, global_hypothesis, timings)
         T_cam_from_cloud = pnp.T_cam_from_cloud
         if to_prior is not None:

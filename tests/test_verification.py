@@ -228,3 +228,31 @@ def test_seeded_rounds_run_only_the_last_radii(monkeypatch):
     assert radii == [cfg.guided_radii]
     with pytest.raises(ValueError, match="guided_seeded_rounds must be >= 0"):
         reg.guided(T_TRUE, o, K_NET, rounds=-1)
+
+
+def test_refining_the_two_hypotheses_side_by_side_gives_the_same_pose():
+    """With guided re-matching on, PnP's hypothesis is refined on a worker thread while the
+    global one is computed and refined: the result is the one-after-the-other result, bit for
+    bit, and a worker's exception reaches the caller."""
+    from concurrent.futures import ThreadPoolExecutor
+    from a2si_core.pnp import solve_pnp
+    from a2si_core.pose_solver import PoseSolver
+    o = _scene()
+    cfg = _pnp_cfg(global_hypothesis=True, global_points=800, guided=True)
+    wrong = make_transform(cv2.Rodrigues(np.array([0.0, 0.4, 0.0]))[0], [0.5, 0.0, 0.0]) @ T_TRUE
+    pts = o.pcd_points_f.double().numpy()[:300]
+    pix, _ = project(K_NET, transform_points(wrong, pts))
+    patch = solve_pnp(pix, pts, K_NET, cfg)
+    inline = _solver(cfg)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        threaded = PoseSolver(inline.cfg, inline.tracking, pool)
+        a = inline.with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})[0]
+        b = threaded.with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})[0]
+        assert a.registered and np.array_equal(a.T_cam_from_cloud, b.T_cam_from_cloud)
+        assert np.array_equal(a.inliers, b.inliers)
+
+        def broken(*_args, **_kw):
+            raise RuntimeError("worker failed")
+        threaded.guided = broken
+        with pytest.raises(RuntimeError, match="worker failed"):
+            threaded.with_global_hypothesis(patch, o, K_NET, pix, pts, np.ones(len(pts)), {})
