@@ -104,7 +104,7 @@ PARAMETERS: dict[str, tuple] = {
                          False),
     "min_cloud_points": (50, "clouds/crops with fewer finite points are rejected",
                          (1, 1 << 28), False),
-    "min_inliers": (15, "fewer PnP inliers: rejected (diagnostic only)", (0, 1_000_000), False),
+    "min_inliers": (20, "fewer PnP inliers: rejected (diagnostic only)", (0, 1_000_000), False),
     "min_inlier_ratio": (0.0, "lower inlier ratio: rejected", (0.0, 1.0), False),
     "max_translation_jump": (1.0, "metres the camera may move between accepted poses within "
                              "jump_timeout; 0 disables", (0.0, 1000.0), False),

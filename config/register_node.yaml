@@ -114,8 +114,10 @@ register_node:
     # Clouds, maps and map crops with fewer finite points are rejected.
     min_cloud_points: 50
     # ---------------------------------------------------------------- acceptance
-    # Fewer PnP inliers: rejected, only a diagnostic is published.
-    min_inliers: 15
+    # Fewer PnP inliers: rejected, only a diagnostic is published. 20 since 2026-12-24 (15
+    # before): over 14 unseen rooms in map mode, 26 % fewer poses > 0.5 m off, no fewer
+    # within 10 cm (docs/experiments.md).
+    min_inliers: 20
     # Lower inlier ratio (inliers / correspondences): rejected, [0, 1].
     min_inlier_ratio: 0.0
     # Metres the camera may move between accepted poses (within jump_timeout); 0 = off.

@@ -49,7 +49,7 @@ def test_fragment_outcomes_and_the_jump_gate():
     jump = loc.localize(IMAGE, K, 1 * SECOND + SECOND // 2, cloud, "world")
     assert jump.status == REJECTED and "implausible jump of 5.00 m" in jump.message
     few = loc.localize(IMAGE, K, 2 * SECOND, cloud, "world")
-    assert few.status == REJECTED and "3 inliers < min_inliers 15" in few.message
+    assert few.status == REJECTED and "3 inliers < min_inliers 20" in few.message
     miss = loc.localize(IMAGE, K, 3 * SECOND, cloud, "world")
     assert miss.status == NOT_REGISTERED and miss.message == "not registered: too few matches"
     # past jump_timeout (2 s) the old pose no longer constrains: accepted
