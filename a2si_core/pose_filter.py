@@ -34,7 +34,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_are
 
 from a2si_core.geometry import invert_transform
-from a2si_core.motion_model import se3_exp, se3_log
+from a2si_core.motion_model import check_pose, se3_exp, se3_log
 
 
 @dataclass(frozen=True)
@@ -108,9 +108,7 @@ class PoseFilter:
     def update(self, stamp_s: float, T_cam_from_map: np.ndarray) -> np.ndarray:
         """Filter one accepted pose; returns the (4,4) ``T_cam_from_map`` to publish (the input
         itself when smoothing is off or the filter restarts)."""
-        T_cam_from_map = np.asarray(T_cam_from_map, dtype=np.float64)
-        if T_cam_from_map.shape != (4, 4) or not np.isfinite(T_cam_from_map).all():
-            raise ValueError(f"pose must be a finite (4,4) transform, got {T_cam_from_map.shape}")
+        T_cam_from_map = check_pose(T_cam_from_map)
         stamp_s = float(stamp_s)
         if not self.cfg.enabled:
             return T_cam_from_map
