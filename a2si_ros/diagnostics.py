@@ -64,7 +64,7 @@ class DiagnosticsMixin:
         """A terminal line for a problem, at most one per ``log_throttle`` seconds for each
         kind of it, so a pip install without ``ros2 topic echo /diagnostics`` still says what
         goes wrong without flooding. The kind is ``kind`` plus the message with its numbers
-        and its parenthesised details blanked ("9 inliers < min_inliers 15" and "12 inliers
+        and its parenthesised details blanked ("9 inliers < min_inliers 20" and "12 inliers
         < ..." are one reason); the next line says how many were held back."""
         key = kind + ": " + re.sub(r"\d+(\.\d+)?", "#", message.split(" (", 1)[0])
         now = time.monotonic()
