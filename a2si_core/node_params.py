@@ -110,7 +110,7 @@ PARAMETERS: dict[str, tuple] = {
                              "jump_timeout; 0 disables", (0.0, 1000.0), False),
     "max_rotation_jump": (45.0, "degrees the camera may turn between accepted poses within "
                           "jump_timeout; 0 disables", (0.0, 180.0), False),
-    "max_speed": (0.0, "m/s: besides max_translation_jump, the camera may move at most "
+    "max_speed": (1.0, "m/s: besides max_translation_jump, the camera may move at most "
                   "max_speed x (time between the poses) + jump_noise between accepted poses; "
                   "0 disables", (0.0, 1000.0), False),
     "jump_noise": (0.2, "metres a pose estimate may be off by itself, allowed on top of "

@@ -125,8 +125,10 @@ register_node:
     # Degrees the camera may turn between accepted poses (within jump_timeout); 0 = off.
     max_rotation_jump: 45.0
     # m/s: the camera may also move at most max_speed x (time between the poses) + jump_noise
-    # between accepted poses (a wrong pose 0.1 s after a good one is refused); 0 = off.
-    max_speed: 0.0
+    # between accepted poses (a wrong pose 0.1 s after a good one is refused); 0 = off. 1 m/s
+    # since 2026-12-24 (map mode: half the poses > 0.5 m off gone, docs/experiments.md): a
+    # hand-held camera or an indoor robot; raise it for a faster platform.
+    max_speed: 1.0
     # Metres a pose estimate may be off by itself, allowed on top of max_speed x time.
     jump_noise: 0.2
     # An accepted pose older than this (s, by image stamp) no longer constrains jumps.

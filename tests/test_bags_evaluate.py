@@ -178,7 +178,8 @@ def test_offline_gate_is_the_nodes():
 
 def test_the_speed_gate_scales_with_the_time_between_poses():
     """max_speed: a 0.5 m step 0.1 s after an accepted pose is refused (2 m/s x 0.1 s + 0.2 m
-    = 0.4 m), the same step 0.5 s later (1.2 m allowed) is not; max_speed 0 keeps 1 m."""
+    = 0.4 m), the same step 0.5 s later (1.2 m allowed) is not; max_speed 0 keeps
+    max_translation_jump's 1 m."""
     s = 10**9
     results = [_result(20), _result(20, 0.5), _result(20, 0.5)]
     loc = Localizer(_Registrar(*results), evaluate.node_parameters(
@@ -188,7 +189,8 @@ def test_the_speed_gate_scales_with_the_time_between_poses():
     assert got[0] == got[2] == "registered with 20 inliers"
     assert got[1] == ("rejected: implausible jump of 0.50 m in 0.10 s > max_speed 2.0 m/s x "
                       "time + jump_noise 0.2 m")
-    off = Localizer(_Registrar(*results), evaluate.node_parameters([]), map_mode=False)
+    off = Localizer(_Registrar(*results), evaluate.node_parameters(["-p", "max_speed:=0.0"]),
+                    map_mode=False)
     assert [off.localize(IMAGE, K, t, cloud, "f").status for t in (0, s // 10)] == [
         "registered", "registered"]
 
