@@ -38,6 +38,7 @@ from a2si_core.pnp import PnPResult, reprojection_errors, solve_pnp
 
 PRIOR_USES = ("seed", "hypothesis", "direct")    # TrackingConfig.prior_use
 
+
 @dataclass(frozen=True)
 class TrackingConfig:
     """Tracking, relocalization and PnP seeding settings (one comment per field)."""
