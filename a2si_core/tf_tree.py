@@ -112,3 +112,16 @@ class TransformTree:
         T_root_from_source = to_root(up_s)
         T_root_from_target = to_root(up_t)
         return invert_transform(T_root_from_target) @ T_root_from_source, oldest
+
+    def camera_from_cloud(self, camera_frame: str, cloud_frame: str, stamp_ns: int | None = None,
+                          max_age_ns: int | None = None) -> np.ndarray | None:
+        """Fragment mode's prior: T_camera_from_cloud when the tree links two different,
+        named frames (``lookup``'s age rule), else None (nothing to register in but the
+        cloud's own frame). The node asks it of its TF buffer, the offline evaluator of the
+        bag's /tf_static."""
+        if not camera_frame or not cloud_frame or camera_frame == cloud_frame:
+            return None
+        try:
+            return self.lookup(camera_frame, cloud_frame, stamp_ns, max_age_ns)[0]
+        except TransformMissing:
+            return None

@@ -125,13 +125,8 @@ class TfMixin:
         dynamic link older than ``max_tf_age``), else None. The registrar then works in the
         camera's frame, the frame of every training cloud: a z-up sensor or odom frame is far
         from anything the model saw."""
-        if not camera_frame or not cloud_frame or camera_frame == cloud_frame:
-            return None
-        try:
-            return self.tf_tree.lookup(camera_frame, cloud_frame, stamp_ns,
-                                       int(self.p["max_tf_age"] * 1e9))[0]
-        except TransformMissing:
-            return None
+        return self.tf_tree.camera_from_cloud(camera_frame, cloud_frame, stamp_ns,
+                                              int(self.p["max_tf_age"] * 1e9))
 
     def _base_pose(self, T_frame_from_cam: np.ndarray, cov: np.ndarray, camera_frame: str):
         """(T_frame_from_base, its covariance), or None (with a diagnostic) without extrinsic."""

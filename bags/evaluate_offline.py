@@ -5,9 +5,9 @@ Every image goes through ``a2si_core.localizer.Localizer``, the ROS-free per-ima
 node itself runs, with the node's parameters (``node_parameters``): its acceptance gate, and in
 map mode its map index and crops, tracker (the constant-velocity prior, PnP seeded from it,
 LOST after ``max_rejections``, the recovery, the global search), smoothing and messages; in
-fragment mode the camera <- cloud prior where the bag's /tf_static links the two frames. Offline and live therefore
-count the same frames as registered and give the same reasons; only timing (live drops
-frames when busy, offline never) separates them.
+fragment mode the camera <- cloud prior where the bag's /tf_static links the two frames.
+Offline and live therefore count the same frames as registered and give the same reasons;
+only timing (live drops frames when busy, offline never) separates them.
 """
 from __future__ import annotations
 
@@ -16,14 +16,13 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
 from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
-from a2si_core.tf_tree import TransformMissing, TransformTree
+from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import initial_prior, inspect_bag, read_frames, read_static_transforms
 
@@ -58,17 +57,6 @@ def node_parameters(node_args: list[str] | None) -> dict:
     return params
 
 
-def camera_from_cloud(tree: TransformTree, f) -> np.ndarray | None:
-    """T_camera_from_cloud of a fragment-mode frame when the bag's static TF links the image's
-    frame to the cloud's, else None (as the node's lookup gives)."""
-    if not f.image_frame or not f.cloud_frame or f.image_frame == f.cloud_frame:
-        return None
-    try:
-        return tree.lookup(f.image_frame, f.cloud_frame)[0]
-    except TransformMissing:
-        return None
-
-
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
                      progress: bool = True, node_args: list[str] | None = None,
                      initial_pose: bool = False) -> list[FrameRecord]:
@@ -89,7 +77,7 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
                                                                    **pnp_overrides(params)))
     localizer = Localizer(reg, params, map_mode)
     # fragment mode: the node registers in the camera's frame when TF links it to the cloud's
-    # (TfMixin._camera_from_cloud); offline the bag's /tf_static gives that link (a dynamic
+    # (TransformTree.camera_from_cloud over its TF buffer); offline the bag's /tf_static gives that link (a dynamic
     # /tf link, odometry, is not replayed here: such a frame registers as without a prior)
     tree = TransformTree()
     for (parent, child), T in static.items():
@@ -114,7 +102,7 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         start = time.perf_counter()
         try:
             out = localizer.localize(f.image, f.K, f.stamp_ns, f.points, f.cloud_frame, colors,
-                                     None if map_mode else camera_from_cloud(tree, f))
+                                     None if map_mode else tree.camera_from_cloud(f.image_frame, f.cloud_frame))
         except InputError as exc:     # the node reports such a pair and carries on
             localizer.on_failure()
             out = Outcome(NOT_REGISTERED, f"pair: refused by the registrar: {exc}")

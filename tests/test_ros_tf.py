@@ -43,6 +43,11 @@ def test_tree_chains_through_the_common_ancestor():
     assert tree.lookup("base_link", "cam")[1] == -1       # static only
     with pytest.raises(TransformMissing, match="'elsewhere'"):
         tree.lookup("map", "elsewhere")
+    # fragment mode's prior: the linked transform, or None (unlinked, unnamed or one frame)
+    assert np.allclose(tree.camera_from_cloud("cam", "odom"), invert_transform(B @ C))
+    assert tree.camera_from_cloud("cam", "elsewhere") is None
+    assert tree.camera_from_cloud("", "odom") is None and tree.camera_from_cloud("cam", "cam") is None
+    assert tree.camera_from_cloud("cam", "odom", stamp_ns=10**9, max_age_ns=10) is None  # stale
 
 
 def test_static_transforms_stay_and_old_dynamic_ones_are_refused():
