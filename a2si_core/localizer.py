@@ -21,8 +21,9 @@ from typing import Callable
 
 import numpy as np
 
-from a2si_core import frames, localization
-from a2si_core.node_params import pose_filter_config, tracking_config
+from a2si_core import flow_tracking, frames, localization
+from a2si_core.flow_tracking import FlowTracker
+from a2si_core.node_params import flow_config, pose_filter_config, tracking_config
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import ImageCache
 from a2si_core.tracking import Tracker, TrackingState
@@ -80,6 +81,11 @@ class Localizer:
         # map mode: smooths the published poses; the tracker keeps the registered ones
         self.smoother = PoseFilter(pose_filter_config(self.p))
         self.relocalize_requested = False
+        # map mode: map points followed by optical flow after a registration
+        # (a2si_core.flow_tracking); ``flow_stale`` (under the lock): a map, prior,
+        # relocalization or restart came in since the tracks were made
+        self.flow = FlowTracker(flow_config(self.p))
+        self.flow_stale = False
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -90,6 +96,7 @@ class Localizer:
         self.p = dict(new)
         self.tracker.cfg = self.registrar.tracking = tracking_config(new)
         self.smoother.cfg = pose_filter_config(new)
+        self.flow.cfg = flow_config(new)
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -107,6 +114,7 @@ class Localizer:
             if not same:
                 self.map_crops = None
             self.accepted = None
+            self.flow_stale = True
         return ("same content as the current map, index kept" if same else
                 f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s")
 
@@ -121,11 +129,13 @@ class Localizer:
             self.prior_uncertainty = uncertainty
             self.prior_extrinsic = T_base_from_camera
             self.accepted = None  # an external prior is a re-initialisation, not a jump
+            self.flow_stale = True
 
     def request_relocalize(self) -> None:
         """Forget the pose; search the map globally from the next image."""
         with self.lock:
             self.relocalize_requested = True
+            self.flow_stale = True
             self.prior = None       # the request overrides a prior not yet applied
             self.prior_uncertainty = None
 
@@ -136,6 +146,7 @@ class Localizer:
         with self.lock:
             self.accepted = None
             self.relocalize_requested = self.map_mode
+            self.flow_stale = True
 
     def has_prior(self) -> bool:
         """A prior is pending or the tracker follows a pose (reported in the diagnostics)."""
@@ -154,17 +165,33 @@ class Localizer:
                  cloud_prior: np.ndarray | None = None) -> Outcome:
         """Register ``image`` (undistorted, the model's input) and judge the result. Fragment
         mode registers against ``cloud`` (with ``cloud_prior``, a (4,4) T_cam_from_cloud known
-        beforehand, e.g. from TF, as the registrar's prior); map mode against the map around
-        the prior, or by a global search. Input the Registrar refuses raises its InputError."""
+        beforehand, e.g. from TF, as the registrar's prior); map mode follows the map points of
+        the last accepted pose by optical flow (``flow_tracking``), and when that gives no
+        pose registers against the map around the prior, or by a global search. Input the
+        Registrar refuses raises its InputError."""
         t0 = time.monotonic()
-        if self.map_mode:
-            res, cloud_frame, note = self._register_map(image, K, stamp_ns)
-            if res is None:
-                self.on_failure()
-                return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
-        else:
+        if not self.map_mode:
             res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior)
             note = "" if cloud_prior is None else " (prior from TF)"
+            return self._judge(stamp_ns, res, cloud_frame, note, t0)
+        flow_res, gray = self._flow_step(image, K, stamp_ns)
+        if flow_res is not None and not self.rejection(stamp_ns, flow_res, self.map_frame):
+            return self._flow_pose(image, gray, K, stamp_ns, flow_res, t0)
+        # no flow pose: the network registers the image and (re-)anchors the flow's tracks
+        res, cloud_frame, note = self._register_map(image, K, stamp_ns)
+        if res is None:
+            self.on_failure()
+            return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
+        outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
+        if outcome.status == REGISTERED and self.flow.cfg.enabled:
+            self.flow.reset()
+            self._anchor_flow(gray, image.shape, K, res.T_cam_from_cloud,
+                              res.points[res.inliers])
+        return outcome
+
+    def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
+        """The Outcome of a registration (or a flow pose): refused, rejected by the gate, or
+        accepted (the tracker, the smoother and the jump reference then follow it)."""
         seconds = time.monotonic() - t0
         if not res.registered:
             self.on_failure()
@@ -186,6 +213,43 @@ class Localizer:
             T_out = self.smoother.update(stamp_ns * 1e-9, res.T_cam_from_cloud)
         return Outcome(REGISTERED, f"registered with {res.num_inliers} inliers{note}", res,
                        cloud_frame, seconds, T_out)
+
+    def _flow_step(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
+        """(the optical flow's pose of this image or None, the image in grey or None): None
+        without flow tracking, while not TRACKING, and when a map, prior, relocalization or
+        restart arrived since the last image (the tracks belong to what came before)."""
+        if not self.flow.cfg.enabled:
+            return None, None
+        gray = flow_tracking.to_gray(image)
+        with self.lock:
+            stale = (self.flow_stale or self.prior is not None or self.relocalize_requested
+                     or self.accepted is None)
+            self.flow_stale = False
+        if stale or self.tracker.state is not TrackingState.TRACKING:
+            self.flow.reset()
+            return None, gray
+        return self.flow.track(gray, K, self.tracker.prior(stamp_ns * 1e-9)), gray
+
+    def _flow_pose(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, stamp_ns: int,
+                   flow_res, t0: float) -> Outcome:
+        """Accept the flow's pose; new tracks at it when they run low (``min_tracks``)."""
+        outcome = self._judge(stamp_ns, flow_res, self.map_frame,
+                              f" ({flow_res.pnp_seeding})", t0)
+        if len(self.flow.points) < self.flow.cfg.min_tracks:
+            self._anchor_flow(gray, image.shape, K, flow_res.T_cam_from_cloud, None)
+        return outcome
+
+    def _anchor_flow(self, gray: np.ndarray, shape: tuple, K: np.ndarray, T: np.ndarray,
+                     points: np.ndarray | None) -> None:
+        """Anchor flow tracks at an accepted pose ``T`` of ``gray``: ``points`` (a
+        registration's inliers; None at a flow pose), the tracks ``T`` agrees with, and map
+        points at image corners."""
+        with self.lock:
+            pts, index = self.map_points, self.map_index
+        if pts is None:
+            return
+        idx, _ = self._crop(T, K, shape, index, widen=False)
+        self.flow.anchor(gray, K, T, np.zeros((0, 3)) if points is None else points, pts[idx])
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
         """The acceptance gate: '' when ``res`` is acceptable, else why not (too few inliers,

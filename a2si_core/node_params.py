@@ -11,6 +11,7 @@ from __future__ import annotations
 import re
 
 from a2si_core import frames
+from a2si_core.flow_tracking import FlowConfig
 from a2si_core.frames import OPTICAL_RPY
 from a2si_core.pose_filter import PoseFilterConfig
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
@@ -140,6 +141,10 @@ PARAMETERS: dict[str, tuple] = {
     "smoothing_acceleration_sigma": (2.0, "map mode: the camera's acceleration (m/s^2, one sigma) "
                                      "the smoothing allows for; larger follows faster, smooths "
                                      "less", (0.001, 1000.0), False),
+    "flow_tracking": (False, "map mode: after an accepted pose, follow its map points into the "
+                      "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
+                      "instead of ~0.5 s); the network registers an image only when the flow "
+                      "gives no pose", None, False),
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
@@ -220,6 +225,11 @@ def tracking_config(values: dict) -> TrackingConfig:
                           recovery_frames=values["recovery_frames"],
                           seeded_iterations=max(values["pnp_seeded_iterations"], 1),
                           prior_use=values["prior_use"])
+
+
+def flow_config(values: dict) -> FlowConfig:
+    """The map-mode optical-flow tracking's configuration from the parameters."""
+    return FlowConfig(enabled=values["flow_tracking"])
 
 
 def pose_filter_config(values: dict) -> PoseFilterConfig:

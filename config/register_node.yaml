@@ -165,6 +165,10 @@ register_node:
     # The camera's acceleration (m/s^2, one sigma) the smoothing allows for: larger follows
     # turns and stops sooner and smooths less.
     smoothing_acceleration_sigma: 2.0
+    # After an accepted pose, follow its map points into the next images by optical flow
+    # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
+    # an image only when the flow gives no pose (the first, or its tracks lost).
+    flow_tracking: false
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100

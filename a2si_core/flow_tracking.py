@@ -1,0 +1,278 @@
+"""Map-mode tracking between network registrations: map points followed by optical flow.
+
+Why: one registration by the network costs ~0.5 s on a 2-core CPU, a camera delivers an image
+every 33-100 ms. Once a pose is accepted, the map points it sees are known in 3-D (the map's)
+and in 2-D (where the pose projects them); pyramidal Lucas-Kanade follows those pixels into
+the next image in a few milliseconds, and PnP over the followed 2-D / fixed 3-D pairs is the
+next pose. No depth image is used and the 3-D side is the map's. When the tracks run low,
+new ones are anchored at the flow's own pose; when the flow gives no pose (too few tracks
+followed, or too few PnP inliers), the network registers the image and anchors the tracks
+anew. A pose is therefore as good as the registration that anchored its tracks: on the
+tune rooms the flow held a good anchor's accuracy (1-5 cm) for hundreds of images, and
+kept a bad one's error as well (docs/experiments.md, 2026-12-24 third session).
+
+    flow = FlowTracker(FlowConfig(enabled=True))
+    res = flow.track(gray, K, prior)          # RegistrationResult of the flow's PnP, or None
+    flow.anchor(gray, K, T, points, crop)     # after an accepted pose of this image
+
+Tracks are (pixel in the last image, map point). ``anchor`` adds, at an accepted pose, the
+points it is given (a registration's inliers) and map points at image corners, each at the
+pixel the pose projects it to, and keeps the tracks already followed into this image that the
+pose agrees with. Poses are ``T_cam_from_map``; pixels are in the image's own coordinates and
+``K`` (not the network's).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from a2si_core.config import PnPConfig
+from a2si_core.geometry import project, transform_points
+from a2si_core.pnp import reprojection_errors, solve_pnp
+from a2si_core.registrar import RegistrationResult
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Optical-flow tracking settings (one comment per field); pixels are the camera image's."""
+    # Follow the map points between registrations; False = every image is registered by
+    # the network.
+    enabled: bool = False
+    # PnP inliers the flow's pose needs; fewer -> the image is registered by the network.
+    min_inliers: int = 20
+    # Reprojection threshold of the flow's PnP and of the agreement test in ``anchor`` (px).
+    # Lucas-Kanade is sub-pixel; 3 px leaves room for the map's voxelised points.
+    reprojection_px: float = 3.0
+    # RANSAC iterations of the flow's PnP (seeded with the prediction: a check, not a search).
+    iterations: int = 100
+    # Lucas-Kanade window side (px) and pyramid levels: at 10 Hz a hand-held or robot camera
+    # turning moves the image by tens of pixels between images, which four levels (x8) of a
+    # 31 px window follow (on the tune rooms three levels of 21 px lost half the tracks).
+    window: int = 31
+    levels: int = 4
+    # A track whose backward flow returns farther than this from where it started is dropped
+    # (occluded, or on a surface too plain to follow).
+    max_forward_backward_px: float = 1.0
+    # Map points added at image corners (Shi-Tomasi) by each anchor, besides the registration's
+    # inliers: corners are what Lucas-Kanade follows best; 0 = the inliers alone.
+    corners: int = 300
+    # Fewer tracks than this after a flow pose: the flow anchors new ones at that pose (map
+    # points at corners), so it does not run out as the view moves on.
+    min_tracks: int = 100
+    # Most tracks kept (the oldest go first).
+    max_tracks: int = 1000
+    # A point is visible when it is within this many metres of the nearest depth projected
+    # into its block of ``visibility_block`` px (a coarse z-buffer): a map crop also holds
+    # surfaces the camera cannot see.
+    visibility_margin: float = 0.1
+    visibility_block: int = 8
+
+    def __post_init__(self) -> None:
+        if self.corners < 0:
+            raise ValueError(f"flow corners must be >= 0, got {self.corners}")
+        for name in ("min_inliers", "iterations", "levels", "max_tracks", "visibility_block",
+                     "min_tracks"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"flow {name} must be >= 1, got {getattr(self, name)}")
+        if self.window < 3 or self.window % 2 == 0:
+            raise ValueError(f"flow window must be an odd number >= 3, got {self.window}")
+        for name in ("reprojection_px", "max_forward_backward_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"flow {name} must be > 0, got {getattr(self, name)}")
+        if self.visibility_margin < 0:
+            raise ValueError(f"flow visibility_margin must be >= 0, got {self.visibility_margin}")
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 of an HxW or HxWx3 RGB uint8 image (what the Registrar accepts)."""
+    if image.ndim == 2:
+        return np.ascontiguousarray(image)
+    return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+
+
+class FlowTracker:
+    """Tracks of map points through the images, and the pose PnP gives over them."""
+
+    def __init__(self, cfg: FlowConfig | None = None):
+        self.cfg = cfg or FlowConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        """No tracks: the next pose must come from a registration (``anchor``)."""
+        self.gray: np.ndarray | None = None
+        self.pixels = np.zeros((0, 2), np.float32)     # (T, 2) in ``gray``
+        self.points = np.zeros((0, 3), np.float64)     # (T, 3) map frame
+        self.born = np.zeros(0, np.int64)              # anchor count at which each was added
+        self.anchors = 0
+
+    @property
+    def active(self) -> bool:
+        """Whether there are tracks to follow into the next image."""
+        return self.gray is not None and len(self.points) >= self.cfg.min_inliers
+
+    def track(self, gray: np.ndarray, K: np.ndarray, prior: np.ndarray | None):
+        """Follow the tracks into ``gray`` and solve PnP over them.
+
+        Args:
+            gray: (H, W) uint8, the next image (the size of the last one).
+            K: (3, 3) its intrinsics.
+            prior: (4, 4) predicted ``T_cam_from_map`` seeding the PnP, or None.
+        Returns:
+            a registered ``RegistrationResult`` (pixels / points: the followed tracks; inliers:
+            PnP's), or None when the flow cannot give a pose (too few tracks followed, or too
+            few PnP inliers): the caller registers the image instead. Either way the tracks
+            now live in ``gray``: the outliers are dropped, and with None all of them.
+        """
+        t0 = time.perf_counter()
+        if not self.active:
+            return None
+        if gray.shape != self.gray.shape:
+            self.reset()     # another camera size: the old pixels mean nothing in it
+            return None
+        cfg = self.cfg
+        lk = dict(winSize=(cfg.window, cfg.window), maxLevel=cfg.levels - 1,
+                  criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        prev = self.pixels.reshape(-1, 1, 2)
+        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
+        nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
+        height, width = gray.shape
+        good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
+        good &= np.linalg.norm(back - self.pixels, axis=1) <= cfg.max_forward_backward_px
+        good &= (nxt[:, 0] >= 0) & (nxt[:, 0] <= width - 1) & (nxt[:, 1] >= 0) & \
+                (nxt[:, 1] <= height - 1)
+        self._keep(good, nxt)
+        self.gray = gray
+        pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
+                            min_inliers=cfg.min_inliers, refine="cauchy",
+                            refine_scale=cfg.reprojection_px)
+        pixels = self.pixels.astype(np.float64)
+        pnp = solve_pnp(pixels, self.points, K, pnp_cfg, seed=prior)
+        ms = 1000.0 * (time.perf_counter() - t0)
+        if not pnp.registered:
+            self.reset()
+            return None
+        res = RegistrationResult(
+            registered=True, T_cam_from_cloud=pnp.T_cam_from_cloud, pixels=pixels,
+            points=self.points.copy(), scores=np.ones(len(pixels)), inliers=pnp.inliers,
+            num_inliers=pnp.num_inliers, inlier_ratio=pnp.num_inliers / len(pixels),
+            timings_ms={"flow": ms, "total": ms}, pnp_iterations=cfg.iterations,
+            pnp_seeding=f"optical flow: {pnp.num_inliers} of {len(pixels)} tracks")
+        self._keep(pnp.inliers, self.pixels)
+        return res
+
+    def anchor(self, gray: np.ndarray, K: np.ndarray, T_cam_from_map: np.ndarray,
+               points: np.ndarray, crop: np.ndarray | None = None) -> int:
+        """Re-anchor the tracks at an accepted pose of ``gray``; returns the track count.
+
+        Args:
+            gray: (H, W) uint8, the image the pose was accepted for.
+            K: (3, 3) its intrinsics.
+            T_cam_from_map: (4, 4) the accepted pose.
+            points: (M, 3) map points the pose's registration matched (its inliers).
+            crop: optional (N, 3) map points in view (for ``cfg.corners``, and the z-buffer
+                that decides which points are visible); None = ``points`` alone.
+        """
+        cfg = self.cfg
+        T = np.asarray(T_cam_from_map, np.float64)
+        if self.gray is not None and self.gray.shape == gray.shape and len(self.points):
+            # tracks followed into this image (by ``track``) that the accepted pose agrees with
+            rvec = cv2.Rodrigues(T[:3, :3])[0]
+            agree = reprojection_errors(self.pixels.astype(np.float64), self.points, K, rvec,
+                                        T[:3, 3]) < cfg.reprojection_px
+            self._keep(agree, self.pixels)
+        else:
+            self.reset()
+        self.anchors += 1
+        depth_points = np.asarray(points if crop is None else crop, np.float64).reshape(-1, 3)
+        zbuffer = _ZBuffer(T, K, gray.shape, depth_points, cfg)
+        new = [np.asarray(points, np.float64).reshape(-1, 3)]
+        if cfg.corners and crop is not None and len(crop):
+            new.append(zbuffer.points_at(_corners(gray, self.pixels, cfg)))
+        new_points = np.concatenate(new)
+        uv, visible = zbuffer.visible(new_points)
+        self.pixels = np.concatenate([self.pixels, uv[visible].astype(np.float32)])
+        self.points = np.concatenate([self.points, new_points[visible]])
+        self.born = np.concatenate([self.born, np.full(int(visible.sum()), self.anchors)])
+        if len(self.points) > cfg.max_tracks:     # the oldest go first
+            order = np.argsort(-self.born, kind="stable")[:cfg.max_tracks]
+            keep = np.zeros(len(self.points), bool)
+            keep[order] = True
+            self._keep(keep, self.pixels)
+        self.gray = gray
+        return len(self.points)
+
+    def _keep(self, mask: np.ndarray, pixels: np.ndarray) -> None:
+        self.pixels = np.asarray(pixels, np.float32)[mask]
+        self.points, self.born = self.points[mask], self.born[mask]
+
+
+class _ZBuffer:
+    """The nearest depth per block of pixels of a point set seen at one pose."""
+
+    def __init__(self, T: np.ndarray, K: np.ndarray, shape: tuple, points: np.ndarray,
+                 cfg: FlowConfig):
+        self.T, self.K, self.cfg = T, K, cfg
+        self.height, self.width = shape[:2]
+        self.blocks_x = -(-self.width // cfg.visibility_block)
+        blocks_y = -(-self.height // cfg.visibility_block)
+        self.nearest = np.full(self.blocks_x * blocks_y, np.inf)
+        uv, z, inside = self._project(points)
+        np.minimum.at(self.nearest, self._block(uv[inside]), z[inside])
+
+    def _project(self, points: np.ndarray):
+        uv, z = project(self.K, transform_points(self.T, points))
+        inside = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] <= self.width - 1) & \
+                 (uv[:, 1] >= 0) & (uv[:, 1] <= self.height - 1)
+        return uv, z, inside
+
+    def _block(self, uv: np.ndarray) -> np.ndarray:
+        b = self.cfg.visibility_block
+        return (uv[:, 1] // b).astype(np.int64) * self.blocks_x + (uv[:, 0] // b).astype(np.int64)
+
+    def visible(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((M, 2) pixels, (M,) bool: in the image and not behind the nearest surface)."""
+        uv, z, inside = self._project(points)
+        ok = inside.copy()
+        ids = self._block(uv[inside])
+        ok[inside] = z[inside] <= self.nearest[ids] + self.cfg.visibility_margin
+        return uv, ok
+
+    def points_at(self, pixels: np.ndarray) -> np.ndarray:
+        """(K, 3) map-frame points on the rays of ``pixels`` at their block's nearest depth,
+        for the pixels whose 3 x 3 blocks around hold a surface (finite depths spreading
+        less than ``_SMOOTH`` of it): at an occluding edge the nearest depth may be the other
+        surface's, and a corner there is followed on one surface while placed on the other."""
+        if not len(pixels):
+            return np.zeros((0, 3))
+        b = self.cfg.visibility_block
+        grid = self.nearest.reshape(-1, self.blocks_x)
+        padded = np.pad(grid, 1, constant_values=np.inf)
+        row, col = (pixels[:, 1] // b).astype(np.int64), (pixels[:, 0] // b).astype(np.int64)
+        around = np.stack([padded[row + dy, col + dx] for dy in range(3) for dx in range(3)])
+        depth = grid[row, col]
+        finite = np.isfinite(around)
+        spread = (np.where(finite, around, -np.inf).max(0) - np.where(finite, around, np.inf).min(0))
+        ok = np.isfinite(depth) & (finite.sum(0) >= 5) & (spread < _SMOOTH * depth)
+        rays = np.c_[pixels[ok], np.ones(int(ok.sum()))] @ np.linalg.inv(self.K).T
+        cam = rays * depth[ok, None]
+        R, t = self.T[:3, :3], self.T[:3, 3]
+        return (cam - t) @ R                     # camera -> map: R^T (x - t)
+
+
+# A corner's 3 x 3 blocks must hold depths within this share of its own (a slanted floor at
+# 2 m seen 30 deg from grazing spans ~7 %; an occluding edge usually far more).
+_SMOOTH = 0.1
+
+
+def _corners(gray: np.ndarray, existing: np.ndarray, cfg: FlowConfig) -> np.ndarray:
+    """(K, 2) Shi-Tomasi corners of ``gray`` at least a window from every existing track."""
+    mask = np.full(gray.shape, 255, np.uint8)
+    for u, v in np.asarray(existing, np.float64):
+        cv2.circle(mask, (int(round(u)), int(round(v))), cfg.window // 2, 0, -1)
+    found = cv2.goodFeaturesToTrack(gray, maxCorners=cfg.corners, qualityLevel=0.01,
+                                    minDistance=cfg.window // 2, mask=mask)
+    return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(np.float64)
