@@ -1,0 +1,162 @@
+"""Map points followed by optical flow (a2si_core.flow_tracking) and the Localizer's use of it:
+a textured plane seen from two known poses (the second image is the first warped by the
+plane's homography), so the pose the flow gives can be checked against the truth."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from a2si_core.flow_tracking import FlowConfig, FlowTracker, to_gray
+from a2si_core.geometry import invert_transform, make_transform
+from a2si_core.localizer import REGISTERED, Localizer
+from a2si_core.node_params import defaults
+
+K = np.array([[300.0, 0.0, 160.0], [0.0, 300.0, 120.0], [0.0, 0.0, 1.0]])
+SHAPE = (240, 320)
+DEPTH = 2.0                       # the plane z = 2 m of the map (= the first camera's) frame
+SECOND = 10**9
+
+
+def _texture() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    noise = rng.uniform(0, 255, (SHAPE[0] // 4, SHAPE[1] // 4)).astype(np.float32)
+    big = cv2.resize(noise, SHAPE[::-1], interpolation=cv2.INTER_CUBIC)
+    return np.clip(cv2.GaussianBlur(big, (0, 0), 1.5), 0, 255).astype(np.uint8)
+
+
+def _pose(angle_deg: float, t) -> np.ndarray:
+    R = cv2.Rodrigues(np.array([0.0, np.deg2rad(angle_deg), 0.0]))[0]
+    return make_transform(R, np.asarray(t, float))
+
+
+def _view(first: np.ndarray, T_cam_from_map: np.ndarray) -> np.ndarray:
+    """The plane seen from ``T_cam_from_map``, rendered from the first (identity) view."""
+    R, t = T_cam_from_map[:3, :3], T_cam_from_map[:3, 3]
+    H = K @ (R + np.outer(t, [0.0, 0.0, 1.0 / DEPTH])) @ np.linalg.inv(K)
+    return cv2.warpPerspective(first, H, SHAPE[::-1], flags=cv2.INTER_CUBIC,
+                               borderMode=cv2.BORDER_REFLECT)
+
+
+def _plane_points(step: float = 0.01) -> np.ndarray:
+    g = np.arange(-1.5, 1.5 + 1e-9, step)
+    x, y = np.meshgrid(g, g)
+    return np.column_stack([x.ravel(), y.ravel(), np.full(x.size, DEPTH)])
+
+
+def _errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    d = invert_transform(T_true) @ T
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(invert_transform(T)[:3, 3] - invert_transform(T_true)[:3, 3])), \
+        float(angle)
+
+
+def test_the_flow_follows_a_known_motion():
+    first = _texture()
+    points = _plane_points()
+    flow = FlowTracker(FlowConfig(enabled=True))
+    assert flow.anchor(first, K, np.eye(4), np.zeros((0, 3)), points) > 100
+    # tracks start where the pose projects their points
+    uv = flow.points[:, :2] / flow.points[:, 2:] * K[0, 0] + K[:2, 2]
+    assert np.abs(uv - flow.pixels).max() < 1e-3
+    for step in range(1, 4):
+        T_true = _pose(1.0 * step, [0.03 * step, -0.01 * step, 0.02 * step])
+        res = flow.track(_view(first, T_true), K, None)
+        assert res is not None and res.registered and res.num_inliers >= 100
+        position, angle = _errors(res.T_cam_from_cloud, T_true)
+        assert position < 0.01 and angle < 0.3, (step, position, angle)
+        assert "optical flow" in res.pnp_seeding and res.timings_ms["flow"] > 0
+
+
+def test_no_pose_without_tracks_or_texture():
+    first = _texture()
+    flow = FlowTracker(FlowConfig(enabled=True))
+    assert flow.track(first, K, None) is None                       # nothing anchored yet
+    flow.anchor(first, K, np.eye(4), np.zeros((0, 3)), _plane_points())
+    assert flow.active
+    assert flow.track(np.full(SHAPE, 128, np.uint8), K, None) is None   # nothing to follow
+    assert not flow.active and len(flow.points) == 0
+    flow.anchor(first, K, np.eye(4), np.zeros((0, 3)), _plane_points())
+    assert flow.track(np.zeros((100, 100), np.uint8), K, None) is None  # another size
+
+
+def test_an_anchor_keeps_only_the_tracks_its_pose_agrees_with():
+    first = _texture()
+    points = _plane_points()
+    flow = FlowTracker(FlowConfig(enabled=True, corners=0))
+    # the registration's inliers only (no corners): points on a coarse grid
+    inliers = points[::997]
+    n = flow.anchor(first, K, np.eye(4), inliers, points)
+    assert 0 < n <= len(inliers)
+    # re-anchored at a pose 20 cm away, none of the old tracks agree: only the new ones stay
+    far = _pose(0.0, [0.2, 0.0, 0.0])
+    kept = flow.anchor(first, K, far, inliers[:5], points)
+    assert kept <= 5 and np.all(flow.born == flow.anchors)
+
+
+def test_occluded_points_are_not_tracked():
+    first = _texture()
+    near = _plane_points(0.02)
+    behind = near.copy()
+    behind[:, 2] += 1.0                     # a second surface 1 m behind the first
+    flow = FlowTracker(FlowConfig(enabled=True, corners=0))
+    flow.anchor(first, K, np.eye(4), np.concatenate([near[::50], behind[::50]]),
+                np.concatenate([near, behind]))
+    assert len(flow.points) and np.allclose(flow.points[:, 2], DEPTH)
+
+
+@pytest.mark.parametrize("field, value", [("window", 20), ("levels", 0), ("corners", -1),
+                                          ("reprojection_px", 0.0), ("min_tracks", 0)])
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        FlowConfig(**{field: value})
+
+
+def test_to_gray_takes_rgb_and_gray():
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    rgb[..., 0] = 255
+    assert to_gray(rgb).shape == (4, 5) and to_gray(rgb)[0, 0] == 76
+    assert to_gray(rgb[..., 0]).shape == (4, 5)
+
+
+class _Registrar:
+    """Registers every image at the queued pose, with the map points given as its inliers."""
+
+    def __init__(self, *poses):
+        self.poses, self.calls, self.tracking = list(poses), 0, None
+
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
+        self.calls += 1
+        pts = np.asarray(points, np.float64)[::200]
+        return SimpleNamespace(registered=True, reason="", T_cam_from_cloud=self.poses.pop(0),
+                               points=pts, inliers=np.ones(len(pts), bool), num_inliers=len(pts),
+                               inlier_ratio=1.0, pnp_iterations=10, pnp_seeding="no prior")
+
+
+def test_the_localizer_registers_once_then_follows_the_flow():
+    first = _texture()
+    reg = _Registrar(np.eye(4), np.eye(4))
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True}
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(_plane_points().astype(np.float32), None, "map")
+    loc.set_prior(np.eye(4))
+    out = loc.localize(np.dstack([first] * 3), K, SECOND)
+    assert out.status == REGISTERED and reg.calls == 1 and loc.flow.active
+    for step in range(1, 4):
+        T_true = _pose(1.0 * step, [0.03 * step, 0.0, 0.0])
+        out = loc.localize(np.dstack([_view(first, T_true)] * 3), K, SECOND + step * SECOND // 10)
+        assert out.status == REGISTERED and "optical flow" in out.message, out.message
+        position, angle = _errors(out.T_cam_from_cloud, T_true)
+        assert position < 0.01 and angle < 0.3
+    assert reg.calls == 1 and loc.tracker.state.value == "TRACKING"
+    # a blank image: the flow has no pose, the network registers it (and anchors anew)
+    out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + 5 * SECOND // 10)
+    assert reg.calls == 2 and "optical flow" not in out.message
+    # a new prior is a re-initialisation: the tracks made before it are not followed
+    loc.set_prior(np.eye(4))
+    reg.poses.append(np.eye(4))
+    loc.localize(np.dstack([first] * 3), K, 2 * SECOND)
+    assert reg.calls == 3
