@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 
 from a2si_core.config import PnPConfig
-from a2si_core.geometry import project, transform_points
+from a2si_core.geometry import invert_transform, make_transform, project, transform_points
 from a2si_core.pnp import reprojection_errors, solve_pnp
 from a2si_core.registrar import RegistrationResult
 
@@ -41,6 +41,16 @@ class FlowConfig:
     # Follow the map points between registrations; False = every image is registered by
     # the network.
     enabled: bool = False
+    # While the flow gives poses, one image in this many is also registered by the network,
+    # and the anchor's error is estimated from those registrations (``AnchorCorrection``);
+    # 0 = never (the flow keeps the error of the registration that anchored it).
+    check_interval: int = 10
+    # Registrations the correction is estimated from (the newest; the anchoring one counts).
+    correction_samples: int = 10
+    # Registrations whose cameras lie within this distance (m) of each other agree; the
+    # correction needs this many that agree (the anchor counts as one).
+    correction_radius: float = 0.1
+    correction_support: int = 2
     # PnP inliers the flow's pose needs; fewer -> the image is registered by the network.
     min_inliers: int = 20
     # Reprojection threshold of the flow's PnP and of the agreement test in ``anchor`` (px).
@@ -71,10 +81,13 @@ class FlowConfig:
     visibility_block: int = 8
 
     def __post_init__(self) -> None:
-        if self.corners < 0:
-            raise ValueError(f"flow corners must be >= 0, got {self.corners}")
+        for name in ("corners", "check_interval"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"flow {name} must be >= 0, got {getattr(self, name)}")
+        if not self.correction_radius > 0:
+            raise ValueError(f"flow correction_radius must be > 0, got {self.correction_radius}")
         for name in ("min_inliers", "iterations", "levels", "max_tracks", "visibility_block",
-                     "min_tracks"):
+                     "min_tracks", "correction_samples", "correction_support"):
             if getattr(self, name) < 1:
                 raise ValueError(f"flow {name} must be >= 1, got {getattr(self, name)}")
         if self.window < 3 or self.window % 2 == 0:
@@ -208,6 +221,52 @@ class FlowTracker:
     def _keep(self, mask: np.ndarray, pixels: np.ndarray) -> None:
         self.pixels = np.asarray(pixels, np.float32)[mask]
         self.points, self.born = self.points[mask], self.born[mask]
+
+
+class AnchorCorrection:
+    """The error of the flow's anchor, estimated robustly from later registrations.
+
+    The flow's pose ``T_flow`` keeps the error of the registration that anchored its tracks:
+    the tracks were placed where that pose projects the map points, so what the flow follows
+    is the map moved by that error, ``T_true ~ T_flow @ D`` with one map-frame transform D.
+    Each registration of a flow-posed image is a sample ``D_k = inv(T_flow) @ T_reg``; the
+    anchoring registration itself is the sample identity. A sample's support is the number
+    of samples (itself included) whose corrected camera lies within ``correction_radius`` of
+    its own at the current flow pose; the estimate is the average of the best-supported
+    sample's neighbours (the anchor's on a tie, the newest estimate while none has
+    ``correction_support``), so a single registration, right or wrong, never moves the pose.
+    """
+
+    def __init__(self, cfg: FlowConfig):
+        self.cfg = cfg
+        self.reset()
+
+    def reset(self) -> None:
+        """A new anchor: its registration is the only sample."""
+        self.samples: list[np.ndarray] = [np.eye(4)]
+        self.current = np.eye(4)
+
+    def add(self, T_flow: np.ndarray, T_registered: np.ndarray) -> None:
+        """A registration ``T_registered`` of an image the flow posed at ``T_flow``."""
+        self.samples.append(invert_transform(T_flow) @ T_registered)
+        del self.samples[:-self.cfg.correction_samples]
+
+    def estimate(self, T_flow: np.ndarray) -> tuple[np.ndarray, int]:
+        """(D (4, 4), the support it has; 0 = no sample has enough, D is the last estimate)
+        at the flow pose ``T_flow``."""
+        poses = np.stack([T_flow @ D for D in self.samples])              # (S, 4, 4)
+        centres = -np.einsum("sji,sj->si", poses[:, :3, :3], poses[:, :3, 3])   # -R^T t
+        near = np.linalg.norm(centres[:, None] - centres[None], axis=2) <= self.cfg.correction_radius
+        best = int(np.argmax(near.sum(1)))         # the first of equals: the oldest
+        if near[best].sum() < self.cfg.correction_support:
+            return self.current, 0
+        # the average of its neighbours: rotation by the chordal mean (SVD of the summed
+        # rotations), camera centre by the mean
+        U, _, Vt = np.linalg.svd(poses[near[best], :3, :3].sum(0))
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        mean = make_transform(R, -R @ centres[near[best]].mean(0))
+        self.current = invert_transform(T_flow) @ mean
+        return self.current, int(near[best].sum())
 
 
 class _ZBuffer:

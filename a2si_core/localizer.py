@@ -22,7 +22,8 @@ from typing import Callable
 import numpy as np
 
 from a2si_core import flow_tracking, frames, localization
-from a2si_core.flow_tracking import FlowTracker
+from a2si_core.flow_tracking import AnchorCorrection, FlowTracker
+from a2si_core.geometry import invert_transform
 from a2si_core.node_params import flow_config, pose_filter_config, tracking_config
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import ImageCache
@@ -86,6 +87,11 @@ class Localizer:
         # relocalization or restart came in since the tracks were made
         self.flow = FlowTracker(flow_config(self.p))
         self.flow_stale = False
+        # the anchor's estimated error (flow_tracking.AnchorCorrection): published poses are
+        # the flow's @ flow_correction; ``flow_images`` counts them since the last check
+        self.correction = AnchorCorrection(self.flow.cfg)
+        self.flow_correction = np.eye(4)
+        self.flow_images = 0
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -96,7 +102,7 @@ class Localizer:
         self.p = dict(new)
         self.tracker.cfg = self.registrar.tracking = tracking_config(new)
         self.smoother.cfg = pose_filter_config(new)
-        self.flow.cfg = flow_config(new)
+        self.flow.cfg = self.correction.cfg = flow_config(new)
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -174,9 +180,9 @@ class Localizer:
             res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior)
             note = "" if cloud_prior is None else " (prior from TF)"
             return self._judge(stamp_ns, res, cloud_frame, note, t0)
-        flow_res, gray = self._flow_step(image, K, stamp_ns)
+        flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
         if flow_res is not None and not self.rejection(stamp_ns, flow_res, self.map_frame):
-            return self._flow_pose(image, gray, K, stamp_ns, flow_res, t0)
+            return self._flow_pose(image, gray, K, stamp_ns, flow_res, T_flow, t0)
         # no flow pose: the network registers the image and (re-)anchors the flow's tracks
         res, cloud_frame, note = self._register_map(image, K, stamp_ns)
         if res is None:
@@ -184,7 +190,7 @@ class Localizer:
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
-            self.flow.reset()
+            self._reset_flow()
             self._anchor_flow(gray, image.shape, K, res.T_cam_from_cloud,
                               res.points[res.inliers])
         return outcome
@@ -215,29 +221,79 @@ class Localizer:
                        cloud_frame, seconds, T_out)
 
     def _flow_step(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
-        """(the optical flow's pose of this image or None, the image in grey or None): None
-        without flow tracking, while not TRACKING, and when a map, prior, relocalization or
-        restart arrived since the last image (the tracks belong to what came before)."""
+        """(the optical flow's pose of this image, corrected by the anchor's estimated error,
+        or None; the image in grey or None; the flow's own pose or None): None without flow
+        tracking, while not TRACKING, and when a map, prior, relocalization or restart
+        arrived since the last image (the tracks belong to what came before)."""
         if not self.flow.cfg.enabled:
-            return None, None
+            return None, None, None
         gray = flow_tracking.to_gray(image)
         with self.lock:
             stale = (self.flow_stale or self.prior is not None or self.relocalize_requested
                      or self.accepted is None)
             self.flow_stale = False
         if stale or self.tracker.state is not TrackingState.TRACKING:
-            self.flow.reset()
-            return None, gray
-        return self.flow.track(gray, K, self.tracker.prior(stamp_ns * 1e-9)), gray
+            self._reset_flow()
+            return None, gray, None
+        # the tracker follows the corrected poses; the flow's PnP works in its own frame
+        prior = self.tracker.prior(stamp_ns * 1e-9)
+        correction = self.flow_correction
+        res = self.flow.track(gray, K, None if prior is None else
+                              prior @ invert_transform(correction))
+        if res is None:
+            return None, gray, None
+        T_flow = res.T_cam_from_cloud
+        res.T_cam_from_cloud = T_flow @ correction
+        return res, gray, T_flow
+
+    def _reset_flow(self) -> None:
+        self.flow.reset()
+        self.correction.reset()
+        self.flow_correction = np.eye(4)
+        self.flow_images = 0
 
     def _flow_pose(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, stamp_ns: int,
-                   flow_res, t0: float) -> Outcome:
-        """Accept the flow's pose; new tracks at it when they run low (``min_tracks``)."""
-        outcome = self._judge(stamp_ns, flow_res, self.map_frame,
-                              f" ({flow_res.pnp_seeding})", t0)
-        if len(self.flow.points) < self.flow.cfg.min_tracks:
-            self._anchor_flow(gray, image.shape, K, flow_res.T_cam_from_cloud, None)
+                   res, T_flow: np.ndarray, t0: float) -> Outcome:
+        """Accept the flow's pose (every ``check_interval``-th image after a registration that
+        updates the anchor's correction); new tracks at it when they run low
+        (``min_tracks``)."""
+        cfg = self.flow.cfg
+        note = f" ({res.pnp_seeding})"
+        self.flow_images += 1
+        if cfg.check_interval and self.flow_images >= cfg.check_interval:
+            self.flow_images = 0
+            note += self._check_flow(image, K, T_flow, res.T_cam_from_cloud)
+            res.T_cam_from_cloud = T_flow @ self.flow_correction
+        outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
+        if len(self.flow.points) < cfg.min_tracks:
+            self._anchor_flow(gray, image.shape, K, T_flow, None)
         return outcome
+
+    def _check_flow(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
+                    T_pose: np.ndarray) -> str:
+        """Register ``image`` around its corrected flow pose ``T_pose`` and re-estimate the
+        anchor's correction with it; returns the note for the outcome's message."""
+        with self.lock:
+            pts, colors, index = self.map_points, self.map_colors, self.map_index
+        idx, _ = self._crop(T_pose, K, image.shape, index, widen=False)
+        if len(idx) < self.p["min_cloud_points"]:
+            return "; check: the crop is empty"
+        reg = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
+                                      prior=T_pose)
+        if not reg.registered or reg.num_inliers < self.p["min_inliers"]:
+            return "; check: not registered"
+        self.correction.add(T_flow, reg.T_cam_from_cloud)
+        before = T_flow @ self.flow_correction
+        self.flow_correction, used = self.correction.estimate(T_flow)
+        moved, _ = localization.pose_jump(before, T_flow @ self.flow_correction)
+        if moved > self.p["jump_noise"]:
+            with self.lock:     # a correction the registrations agree on is no jump
+                self.accepted = None
+        if not used:
+            return (f"; check: registered, no {self.flow.cfg.correction_support} of "
+                    f"{len(self.correction.samples)} registrations agree")
+        return (f"; check: registered, the correction from {used} of "
+                f"{len(self.correction.samples)} registrations moved the pose {moved:.2f} m")
 
     def _anchor_flow(self, gray: np.ndarray, shape: tuple, K: np.ndarray, T: np.ndarray,
                      points: np.ndarray | None) -> None:

@@ -145,6 +145,14 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
+    "flow_check_interval": (10, "map mode, optical flow: one image in this many is also "
+                            "registered, and the flow's anchor is corrected by the registrations "
+                            "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",
+                            (0, 1_000_000), False),
+    "flow_correction_radius": (0.1, "m: check registrations whose cameras lie this close agree",
+                               (0.001, 100.0), False),
+    "flow_correction_support": (2, "agreeing registrations (the anchor's counts) the flow's "
+                                "correction needs", (1, 1000), False),
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
@@ -229,7 +237,10 @@ def tracking_config(values: dict) -> TrackingConfig:
 
 def flow_config(values: dict) -> FlowConfig:
     """The map-mode optical-flow tracking's configuration from the parameters."""
-    return FlowConfig(enabled=values["flow_tracking"])
+    return FlowConfig(enabled=values["flow_tracking"],
+                      check_interval=values["flow_check_interval"],
+                      correction_radius=values["flow_correction_radius"],
+                      correction_support=values["flow_correction_support"])
 
 
 def pose_filter_config(values: dict) -> PoseFilterConfig:

@@ -169,6 +169,14 @@ register_node:
     # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
     # an image only when the flow gives no pose (the first, or its tracks lost).
     flow_tracking: false
+    # Optical flow: one image in this many is also registered by the network; the flow keeps
+    # the error of the registration that anchored it, and the registrations that agree with
+    # each other correct it (one alone never moves the pose). 0 = never.
+    flow_check_interval: 10
+    # Check registrations whose cameras lie within this many metres of each other agree ...
+    flow_correction_radius: 0.1
+    # ... and the correction needs this many that agree (the anchor counts as one).
+    flow_correction_support: 2
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100
