@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -25,6 +26,7 @@ from a2si_core import flow_tracking, frames, localization
 from a2si_core.flow_tracking import AnchorCorrection, FlowTracker
 from a2si_core.geometry import invert_transform
 from a2si_core.node_params import flow_config, pose_filter_config, tracking_config
+from a2si_core.pose_solver import InlineExecutor
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import ImageCache
 from a2si_core.tracking import Tracker, TrackingState
@@ -53,7 +55,12 @@ class Localizer:
     names of a2si_core.node_params)."""
 
     def __init__(self, registrar, params: dict, map_mode: bool,
-                 log: Callable[[str], None] | None = None):
+                 log: Callable[[str], None] | None = None, background_checks: bool = False):
+        """``background_checks``: the optical flow's check registrations run on a worker
+        thread while the next images are tracked (the node: a check costs a registration,
+        ~0.5 s, which would hold up the camera's images); False = in the image's own call, so
+        an offline run does not depend on timing (the corrections are the same, applied a few
+        images sooner)."""
         self.registrar = registrar
         self.p = dict(params)
         self.map_mode = map_mode
@@ -92,6 +99,12 @@ class Localizer:
         self.correction = AnchorCorrection(self.flow.cfg)
         self.flow_correction = np.eye(4)
         self.flow_images = 0
+        # a check in flight: (future of the registration, T_flow of its image, the anchor it
+        # belongs to); ``flow_anchor`` counts the anchors by registration
+        self._check_pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-check")
+                            if background_checks else InlineExecutor())
+        self._check_job: tuple | None = None
+        self.flow_anchor = 0
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -184,6 +197,8 @@ class Localizer:
         if flow_res is not None and not self.rejection(stamp_ns, flow_res, self.map_frame):
             return self._flow_pose(image, gray, K, stamp_ns, flow_res, T_flow, t0)
         # no flow pose: the network registers the image and (re-)anchors the flow's tracks
+        # (a check still in flight finishes first: the registrar is not reentrant)
+        self._collect_check(wait=True)
         res, cloud_frame, note = self._register_map(image, K, stamp_ns)
         if res is None:
             self.on_failure()
@@ -229,8 +244,7 @@ class Localizer:
             return None, None, None
         gray = flow_tracking.to_gray(image)
         with self.lock:
-            stale = (self.flow_stale or self.prior is not None or self.relocalize_requested
-                     or self.accepted is None)
+            stale = self.flow_stale or self.prior is not None or self.relocalize_requested
             self.flow_stale = False
         if stale or self.tracker.state is not TrackingState.TRACKING:
             self._reset_flow()
@@ -251,6 +265,7 @@ class Localizer:
         self.correction.reset()
         self.flow_correction = np.eye(4)
         self.flow_images = 0
+        self.flow_anchor += 1      # a check still in flight belongs to the old tracks
 
     def _flow_pose(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, stamp_ns: int,
                    res, T_flow: np.ndarray, t0: float) -> Outcome:
@@ -258,28 +273,48 @@ class Localizer:
         updates the anchor's correction); new tracks at it when they run low
         (``min_tracks``)."""
         cfg = self.flow.cfg
-        note = f" ({res.pnp_seeding})"
+        note = f" ({res.pnp_seeding})" + self._collect_check()
         self.flow_images += 1
-        if cfg.check_interval and self.flow_images >= cfg.check_interval:
+        if (cfg.check_interval and self.flow_images >= cfg.check_interval
+                and self._check_job is None):
             self.flow_images = 0
-            note += self._check_flow(image, K, T_flow, res.T_cam_from_cloud)
-            res.T_cam_from_cloud = T_flow @ self.flow_correction
+            note += self._start_check(image, K, T_flow, res.T_cam_from_cloud)
+            note += self._collect_check()     # finished already without the worker
+        res.T_cam_from_cloud = T_flow @ self.flow_correction
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
         if len(self.flow.points) < cfg.min_tracks:
             self._anchor_flow(gray, image.shape, K, T_flow, None)
         return outcome
 
-    def _check_flow(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
-                    T_pose: np.ndarray) -> str:
-        """Register ``image`` around its corrected flow pose ``T_pose`` and re-estimate the
-        anchor's correction with it; returns the note for the outcome's message."""
+    def _start_check(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
+                     T_pose: np.ndarray) -> str:
+        """Register ``image`` around its corrected flow pose ``T_pose`` (on the check worker,
+        or now without one); ``_collect_check`` takes the result. Returns a note when there
+        is nothing to register."""
         with self.lock:
             pts, colors, index = self.map_points, self.map_colors, self.map_index
         idx, _ = self._crop(T_pose, K, image.shape, index, widen=False)
         if len(idx) < self.p["min_cloud_points"]:
             return "; check: the crop is empty"
-        reg = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=T_pose)
+        args = (image, K, pts[idx], None if colors is None else colors[idx])
+        future = self._check_pool.submit(self.registrar.register, *args, prior=T_pose)
+        self._check_job = (future, T_flow, self.flow_anchor)
+        return ""
+
+    def _collect_check(self, wait: bool = False) -> str:
+        """Take a finished check (``wait``: wait for one in flight) and re-estimate the
+        anchor's correction with it; returns the note for the outcome's message."""
+        job = self._check_job
+        if job is None or not (wait or job[0].done()):
+            return ""
+        self._check_job = None
+        future, T_flow, anchor = job
+        try:
+            reg = future.result()
+        except ValueError as exc:         # the registrar refused the crop (InputError)
+            return f"; check: refused: {exc}"
+        if anchor != self.flow_anchor:
+            return ""                     # the tracks it checked are gone
         if not reg.registered or reg.num_inliers < self.p["min_inliers"]:
             return "; check: not registered"
         self.correction.add(T_flow, reg.T_cam_from_cloud)

@@ -39,7 +39,7 @@ class PoseSolver:
         core and torch release the GIL, so on two cores the second costs little wall time.
         None: one after the other (the same poses)."""
         self.cfg, self.tracking = cfg, tracking
-        self._pool = pool or _Inline()
+        self._pool = pool or InlineExecutor()
 
     def solve(self, outputs, K_net: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray,
               scores: np.ndarray, prior: np.ndarray | None, global_hypothesis: bool,
@@ -201,7 +201,7 @@ def guided_result(T: np.ndarray, pixels_net: np.ndarray, points_m: np.ndarray, K
     return PnPResult(True, T, inliers, "")
 
 
-class _Inline(Executor):
+class InlineExecutor(Executor):
     """An executor that runs each call at once, in the caller's thread."""
 
     def submit(self, fn, /, *args, **kwargs) -> Future:

@@ -81,7 +81,8 @@ class LifecycleMixin:
         self.latest_info: tuple | None = None
         self.camera_frame = ""     # the latest image's frame_id
         # map, prior, tracker and acceptance gate: the ROS-free per-image policy
-        self.localizer = Localizer(self.registrar, p, self.map_mode, log=self.get_logger().info)
+        self.localizer = Localizer(self.registrar, p, self.map_mode, log=self.get_logger().info,
+                                   background_checks=True)
         # log key -> (monotonic time of its last line, lines suppressed since): see _log_event
         self._log_last: dict[str, tuple[float, int]] = {}
         # inference runs on its own thread, outside the executor (a2si_ros.inference_worker)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from a2si_core.flow_tracking import FlowConfig, FlowTracker, to_gray
+from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker, to_gray
 from a2si_core.geometry import invert_transform, make_transform
 from a2si_core.localizer import REGISTERED, Localizer
 from a2si_core.node_params import defaults
@@ -160,3 +160,70 @@ def test_the_localizer_registers_once_then_follows_the_flow():
     reg.poses.append(np.eye(4))
     loc.localize(np.dstack([first] * 3), K, 2 * SECOND)
     assert reg.calls == 3
+
+
+def _shift(x: float) -> np.ndarray:
+    return make_transform(np.eye(3), [x, 0.0, 0.0])
+
+
+def test_one_registration_alone_never_moves_the_correction():
+    corr = AnchorCorrection(FlowConfig(correction_radius=0.1, correction_support=2))
+    T_flow = _pose(10.0, [0.2, 0.1, 0.5])
+    assert np.allclose(corr.estimate(T_flow)[0], np.eye(4))
+    corr.add(T_flow, T_flow @ _shift(0.5))                  # one registration 0.5 m away
+    D, support = corr.estimate(T_flow)
+    assert support == 0 and np.allclose(D, np.eye(4))
+    corr.add(T_flow, T_flow @ _shift(0.52))                 # a second that agrees with it
+    D, support = corr.estimate(T_flow)
+    assert support == 2 and np.allclose(D[:3, 3], [0.51, 0.0, 0.0], atol=1e-9)
+    corr.add(T_flow, T_flow @ _shift(-2.0))                 # an outlier changes nothing
+    assert np.allclose(corr.estimate(T_flow)[0], D)
+
+
+def test_a_registration_that_agrees_with_the_anchor_averages_with_it():
+    corr = AnchorCorrection(FlowConfig(correction_radius=0.1, correction_support=2))
+    corr.add(np.eye(4), _shift(0.04))
+    D, support = corr.estimate(np.eye(4))
+    assert support == 2 and np.allclose(D[:3, 3], [0.02, 0.0, 0.0])
+    corr = AnchorCorrection(FlowConfig(correction_samples=3))
+    for x in (0.5, 0.5, 0.5):
+        corr.add(np.eye(4), _shift(x))
+    assert len(corr.samples) == 3                           # the anchor's sample aged out
+
+
+class _Checks(_Registrar):
+    """The first call anchors at a pose 30 cm off; every check registers at the truth."""
+
+    def __init__(self, truth):
+        super().__init__(_shift(0.3))
+        self.truth, self.priors = truth, []
+
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
+        self.priors.append(prior)
+        if self.calls:
+            self.poses.append(self.truth[0])
+        return super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_checks_correct_a_wrong_anchor(background):
+    first = _texture()
+    truth = [np.eye(4)]
+    reg = _Checks(truth)
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
+         "flow_check_interval": 2, "max_speed": 0.0, "max_translation_jump": 0.0}
+    loc = Localizer(reg, p, map_mode=True, background_checks=background)
+    loc.set_map(_plane_points().astype(np.float32), None, "map")
+    loc.set_prior(np.eye(4))
+    errors = []
+    for step in range(12):
+        truth[0] = _pose(0.2 * step, [0.01 * step, 0.0, 0.0])
+        if background and loc._check_job is not None:
+            loc._check_job[0].result()          # let the worker finish, as time would
+        out = loc.localize(np.dstack([_view(first, truth[0])] * 3), K, SECOND + step * SECOND // 10)
+        assert out.status == REGISTERED, out.message
+        errors.append(_errors(out.T_cam_from_cloud, truth[0])[0])
+    assert errors[0] > 0.25 and errors[1] > 0.25          # the anchor's error, kept by the flow
+    assert max(errors[-3:]) < 0.02, errors                 # two checks agreed: corrected
+    assert reg.calls >= 3 and loc.flow.active
