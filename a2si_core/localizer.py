@@ -16,17 +16,14 @@ from __future__ import annotations
 
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from a2si_core import flow_tracking, frames, localization
-from a2si_core.flow_tracking import AnchorCorrection, FlowTracker
-from a2si_core.geometry import invert_transform
+from a2si_core import acceptance, flow_tracking, frames, localization
+from a2si_core.map_flow import MapFlow
 from a2si_core.node_params import flow_config, pose_filter_config, tracking_config
-from a2si_core.pose_solver import InlineExecutor
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import ImageCache
 from a2si_core.tracking import Tracker, TrackingState
@@ -57,10 +54,7 @@ class Localizer:
     def __init__(self, registrar, params: dict, map_mode: bool,
                  log: Callable[[str], None] | None = None, background_checks: bool = False):
         """``background_checks``: the optical flow's check registrations run on a worker
-        thread while the next images are tracked (the node: a check costs a registration,
-        ~0.5 s, which would hold up the camera's images); False = in the image's own call, so
-        an offline run does not depend on timing (the corrections are the same, applied a few
-        images sooner)."""
+        thread (``MapFlow``; the node), else in the image's own call (offline)."""
         self.registrar = registrar
         self.p = dict(params)
         self.map_mode = map_mode
@@ -89,22 +83,11 @@ class Localizer:
         # map mode: smooths the published poses; the tracker keeps the registered ones
         self.smoother = PoseFilter(pose_filter_config(self.p))
         self.relocalize_requested = False
-        # map mode: map points followed by optical flow after a registration
-        # (a2si_core.flow_tracking); ``flow_stale`` (under the lock): a map, prior,
+        # map mode: map points followed by optical flow after a registration, and its
+        # checks (a2si_core.map_flow); ``flow_stale`` (under the lock): a map, prior,
         # relocalization or restart came in since the tracks were made
-        self.flow = FlowTracker(flow_config(self.p))
+        self.flow = MapFlow(registrar, flow_config(self.p), background_checks)
         self.flow_stale = False
-        # the anchor's estimated error (flow_tracking.AnchorCorrection): published poses are
-        # the flow's @ flow_correction; ``flow_images`` counts them since the last check
-        self.correction = AnchorCorrection(self.flow.cfg)
-        self.flow_correction = np.eye(4)
-        self.flow_images = 0
-        # a check in flight: (future of the registration, T_flow of its image, the anchor it
-        # belongs to); ``flow_anchor`` counts the anchors by registration
-        self._check_pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-check")
-                            if background_checks else InlineExecutor())
-        self._check_job: tuple | None = None
-        self.flow_anchor = 0
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -115,7 +98,7 @@ class Localizer:
         self.p = dict(new)
         self.tracker.cfg = self.registrar.tracking = tracking_config(new)
         self.smoother.cfg = pose_filter_config(new)
-        self.flow.cfg = self.correction.cfg = flow_config(new)
+        self.flow.cfg = flow_config(new)
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -205,9 +188,8 @@ class Localizer:
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
-            self._reset_flow()
-            self._anchor_flow(gray, image.shape, K, res.T_cam_from_cloud,
-                              res.points[res.inliers])
+            self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
+                             self._crop_points(res.T_cam_from_cloud, K, image.shape))
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -236,10 +218,10 @@ class Localizer:
                        cloud_frame, seconds, T_out)
 
     def _flow_step(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
-        """(the optical flow's pose of this image, corrected by the anchor's estimated error,
-        or None; the image in grey or None; the flow's own pose or None): None without flow
-        tracking, while not TRACKING, and when a map, prior, relocalization or restart
-        arrived since the last image (the tracks belong to what came before)."""
+        """(the flow's result for this image, with the corrected pose, or None; the image in
+        grey or None; the flow's own pose or None): None without flow tracking, while not
+        TRACKING, and when a map, prior, relocalization or restart arrived since the last
+        image (the tracks belong to what came before)."""
         if not self.flow.cfg.enabled:
             return None, None, None
         gray = flow_tracking.to_gray(image)
@@ -247,127 +229,54 @@ class Localizer:
             stale = self.flow_stale or self.prior is not None or self.relocalize_requested
             self.flow_stale = False
         if stale or self.tracker.state is not TrackingState.TRACKING:
-            self._reset_flow()
+            self.flow.reset()
             return None, gray, None
-        # the tracker follows the corrected poses; the flow's PnP works in its own frame
-        prior = self.tracker.prior(stamp_ns * 1e-9)
-        correction = self.flow_correction
-        res = self.flow.track(gray, K, None if prior is None else
-                              prior @ invert_transform(correction))
-        if res is None:
-            return None, gray, None
-        T_flow = res.T_cam_from_cloud
-        res.T_cam_from_cloud = T_flow @ correction
+        res, T_flow = self.flow.track(gray, K, self.tracker.prior(stamp_ns * 1e-9))
         return res, gray, T_flow
-
-    def _reset_flow(self) -> None:
-        self.flow.reset()
-        self.correction.reset()
-        self.flow_correction = np.eye(4)
-        self.flow_images = 0
-        self.flow_anchor += 1      # a check still in flight belongs to the old tracks
 
     def _flow_pose(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, stamp_ns: int,
                    res, T_flow: np.ndarray, t0: float) -> Outcome:
-        """Accept the flow's pose (every ``check_interval``-th image after a registration that
-        updates the anchor's correction); new tracks at it when they run low
-        (``min_tracks``)."""
-        cfg = self.flow.cfg
+        """Accept the flow's pose, with the correction of the checks that finished (every
+        ``flow_check_interval``-th image starts one); new tracks when they run low."""
         note = f" ({res.pnp_seeding})" + self._collect_check()
-        self.flow_images += 1
-        if (cfg.check_interval and self.flow_images >= cfg.check_interval
-                and self._check_job is None):
-            self.flow_images = 0
-            note += self._start_check(image, K, T_flow, res.T_cam_from_cloud)
-            note += self._collect_check()     # finished already without the worker
-        res.T_cam_from_cloud = T_flow @ self.flow_correction
+        if self.flow.check_due():
+            with self.lock:
+                pts, colors, index = self.map_points, self.map_colors, self.map_index
+            idx, _ = self._crop(res.T_cam_from_cloud, K, image.shape, index, widen=False)
+            if len(idx) >= self.p["min_cloud_points"]:
+                self.flow.start_check(image, K, T_flow, res.T_cam_from_cloud, pts[idx],
+                                      None if colors is None else colors[idx])
+                note += self._collect_check()     # finished already without the worker
+        res.T_cam_from_cloud = T_flow @ self.flow.D
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
-        if len(self.flow.points) < cfg.min_tracks:
-            self._anchor_flow(gray, image.shape, K, T_flow, None)
+        if self.flow.needs_tracks:
+            self.flow.add_tracks(gray, K, T_flow, self._crop_points(T_flow, K, image.shape))
         return outcome
 
-    def _start_check(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
-                     T_pose: np.ndarray) -> str:
-        """Register ``image`` around its corrected flow pose ``T_pose`` (on the check worker,
-        or now without one); ``_collect_check`` takes the result. Returns a note when there
-        is nothing to register."""
-        with self.lock:
-            pts, colors, index = self.map_points, self.map_colors, self.map_index
-        idx, _ = self._crop(T_pose, K, image.shape, index, widen=False)
-        if len(idx) < self.p["min_cloud_points"]:
-            return "; check: the crop is empty"
-        args = (image, K, pts[idx], None if colors is None else colors[idx])
-        future = self._check_pool.submit(self.registrar.register, *args, prior=T_pose)
-        self._check_job = (future, T_flow, self.flow_anchor)
-        return ""
-
     def _collect_check(self, wait: bool = False) -> str:
-        """Take a finished check (``wait``: wait for one in flight) and re-estimate the
-        anchor's correction with it; returns the note for the outcome's message."""
-        job = self._check_job
-        if job is None or not (wait or job[0].done()):
-            return ""
-        self._check_job = None
-        future, T_flow, anchor = job
-        try:
-            reg = future.result()
-        except ValueError as exc:         # the registrar refused the crop (InputError)
-            return f"; check: refused: {exc}"
-        if anchor != self.flow_anchor:
-            return ""                     # the tracks it checked are gone
-        if not reg.registered or reg.num_inliers < self.p["min_inliers"]:
-            return "; check: not registered"
-        self.correction.add(T_flow, reg.T_cam_from_cloud)
-        before = T_flow @ self.flow_correction
-        self.flow_correction, used = self.correction.estimate(T_flow)
-        moved, _ = localization.pose_jump(before, T_flow @ self.flow_correction)
+        """A finished check into the flow's correction (``MapFlow.collect``); a correction
+        that moves the pose more than ``jump_noise`` is no jump for the gate: the checks
+        that agree on it re-initialise the pose."""
+        note, moved = self.flow.collect(self.p["min_inliers"], wait)
         if moved > self.p["jump_noise"]:
-            with self.lock:     # a correction the registrations agree on is no jump
+            with self.lock:
                 self.accepted = None
-        if not used:
-            return (f"; check: registered, no {self.flow.cfg.correction_support} of "
-                    f"{len(self.correction.samples)} registrations agree")
-        return (f"; check: registered, the correction from {used} of "
-                f"{len(self.correction.samples)} registrations moved the pose {moved:.2f} m")
+        return note
 
-    def _anchor_flow(self, gray: np.ndarray, shape: tuple, K: np.ndarray, T: np.ndarray,
-                     points: np.ndarray | None) -> None:
-        """Anchor flow tracks at an accepted pose ``T`` of ``gray``: ``points`` (a
-        registration's inliers; None at a flow pose), the tracks ``T`` agrees with, and map
-        points at image corners."""
+    def _crop_points(self, T: np.ndarray, K: np.ndarray, shape: tuple) -> np.ndarray:
+        """The map points in view at ``T`` (the plain crop, for the flow's tracks)."""
         with self.lock:
             pts, index = self.map_points, self.map_index
         if pts is None:
-            return
+            return np.zeros((0, 3))
         idx, _ = self._crop(T, K, shape, index, widen=False)
-        self.flow.anchor(gray, K, T, np.zeros((0, 3)) if points is None else points, pts[idx])
+        return pts[idx]
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
-        """The acceptance gate: '' when ``res`` is acceptable, else why not (too few inliers,
-        too low a ratio, an implausible jump from the last accepted pose in the same frame
-        within ``jump_timeout``)."""
-        p = self.p
-        if res.num_inliers < p["min_inliers"]:
-            return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
-        if res.inlier_ratio < p["min_inlier_ratio"]:
-            return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
+        """The acceptance gate (``a2si_core.acceptance``) against the last accepted pose."""
         with self.lock:
             ref = self.accepted
-        if ref is None or ref[2] != cloud_frame:
-            return ""
-        gap = (stamp_ns - ref[0]) * 1e-9
-        if gap > p["jump_timeout"]:
-            return ""
-        dt, dr = localization.pose_jump(ref[1], res.T_cam_from_cloud)
-        if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
-            return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
-        reach = p["max_speed"] * abs(gap) + p["jump_noise"]
-        if p["max_speed"] > 0 and dt > reach:
-            return (f"implausible jump of {dt:.2f} m in {gap:.2f} s > max_speed {p['max_speed']} "
-                    f"m/s x time + jump_noise {p['jump_noise']} m")
-        if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
-            return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
-        return ""
+        return acceptance.rejection(self.p, res, cloud_frame, stamp_ns, ref)
 
     def _register_map(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
         """Register against the crop at the tracker's prediction; while LOST (after

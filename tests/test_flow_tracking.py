@@ -144,7 +144,7 @@ def test_the_localizer_registers_once_then_follows_the_flow():
     loc.set_map(_plane_points().astype(np.float32), None, "map")
     loc.set_prior(np.eye(4))
     out = loc.localize(np.dstack([first] * 3), K, SECOND)
-    assert out.status == REGISTERED and reg.calls == 1 and loc.flow.active
+    assert out.status == REGISTERED and reg.calls == 1 and loc.flow.tracks.active
     for step in range(1, 4):
         T_true = _pose(1.0 * step, [0.03 * step, 0.0, 0.0])
         out = loc.localize(np.dstack([_view(first, T_true)] * 3), K, SECOND + step * SECOND // 10)
@@ -219,11 +219,11 @@ def test_checks_correct_a_wrong_anchor(background):
     errors = []
     for step in range(12):
         truth[0] = _pose(0.2 * step, [0.01 * step, 0.0, 0.0])
-        if background and loc._check_job is not None:
-            loc._check_job[0].result()          # let the worker finish, as time would
+        if background and loc.flow._job is not None:
+            loc.flow._job[0].result()          # let the worker finish, as time would
         out = loc.localize(np.dstack([_view(first, truth[0])] * 3), K, SECOND + step * SECOND // 10)
         assert out.status == REGISTERED, out.message
         errors.append(_errors(out.T_cam_from_cloud, truth[0])[0])
     assert errors[0] > 0.25 and errors[1] > 0.25          # the anchor's error, kept by the flow
     assert max(errors[-3:]) < 0.02, errors                 # two checks agreed: corrected
-    assert reg.calls >= 3 and loc.flow.active
+    assert reg.calls >= 3 and loc.flow.tracks.active

@@ -1,0 +1,32 @@
+"""The acceptance gate of a registered pose (the node's ``min_inliers``, ``min_inlier_ratio``
+and jump parameters), a pure function: the Localizer calls it for every registration and
+optical-flow pose, with the last accepted pose as the jump reference."""
+from __future__ import annotations
+
+from a2si_core.localization import pose_jump
+
+
+def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | None) -> str:
+    """'' when ``res`` (``num_inliers``, ``inlier_ratio``, ``T_cam_from_cloud``) is
+    acceptable under the parameters ``p``, else why not: too few inliers, too low a ratio, or
+    an implausible jump from ``accepted`` ((stamp_ns, T_cam_from_cloud, frame) of the last
+    accepted pose, or None), which counts only in the same frame within ``jump_timeout``."""
+    if res.num_inliers < p["min_inliers"]:
+        return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
+    if res.inlier_ratio < p["min_inlier_ratio"]:
+        return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
+    if accepted is None or accepted[2] != cloud_frame:
+        return ""
+    gap = (stamp_ns - accepted[0]) * 1e-9
+    if gap > p["jump_timeout"]:
+        return ""
+    dt, dr = pose_jump(accepted[1], res.T_cam_from_cloud)
+    if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
+        return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
+    reach = p["max_speed"] * abs(gap) + p["jump_noise"]
+    if p["max_speed"] > 0 and dt > reach:
+        return (f"implausible jump of {dt:.2f} m in {gap:.2f} s > max_speed {p['max_speed']} "
+                f"m/s x time + jump_noise {p['jump_noise']} m")
+    if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
+        return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
+    return ""

@@ -1,0 +1,136 @@
+"""Map mode's optical-flow tracking as the Localizer runs it: the tracks
+(``flow_tracking.FlowTracker``), the anchor's correction (``flow_tracking.AnchorCorrection``)
+and the check registrations that feed it, on a worker thread in the node.
+
+The Localizer owns the map and the acceptance gate; it hands this object the crops it
+needs and publishes what it returns:
+
+    flow = MapFlow(registrar, FlowConfig(enabled=True), background_checks=True)
+    res, T_flow = flow.track(gray, K, prior)     # corrected pose in res, or (None, None)
+    note, moved = flow.collect(min_inliers)      # a finished check updates the correction
+    if flow.check_due():
+        flow.start_check(image, K, T_flow, T_pose, crop_points, crop_colors)
+    flow.anchor(gray, K, T, inliers, crop)       # an accepted registration: tracks anew
+
+Poses are ``T_cam_from_map``. ``T_flow`` is the flow's own pose (in which its tracks live);
+the published one is ``T_flow @ correction``.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker
+from a2si_core.geometry import invert_transform
+from a2si_core.localization import pose_jump
+from a2si_core.pose_solver import InlineExecutor
+
+
+class MapFlow:
+    """Tracks, correction and checks of one map-mode Localizer (its inference thread)."""
+
+    def __init__(self, registrar, cfg: FlowConfig, background_checks: bool = False):
+        """``background_checks``: check registrations run on a worker thread while the next
+        images are tracked (the node: a check costs a registration, ~0.5 s, which would hold
+        up the camera's images); False = in ``start_check`` itself, so an offline run does not
+        depend on timing (the corrections are the same, applied a few images sooner)."""
+        self.registrar = registrar
+        self.tracks = FlowTracker(cfg)
+        self.correction = AnchorCorrection(cfg)
+        self._pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-check")
+                      if background_checks else InlineExecutor())
+        # a check in flight: (future of the registration, T_flow of its image, its anchor)
+        self._job: tuple | None = None
+        self._anchor_id = 0
+        self.reset()
+
+    @property
+    def cfg(self) -> FlowConfig:
+        """The flow's settings (new values take effect at once)."""
+        return self.tracks.cfg
+
+    @cfg.setter
+    def cfg(self, cfg: FlowConfig) -> None:
+        self.tracks.cfg = self.correction.cfg = cfg
+
+    def reset(self) -> None:
+        """No tracks and no correction; a check still in flight is ignored when it ends."""
+        self.tracks.reset()
+        self.correction.reset()
+        self.D = np.eye(4)          # the anchor's correction: published = T_flow @ D
+        self.images = 0             # flow poses since the last check began
+        self._anchor_id += 1
+
+    def track(self, gray: np.ndarray, K: np.ndarray, prior: np.ndarray | None):
+        """(the flow's RegistrationResult with the corrected pose, T_flow) for the next image,
+        or (None, None) when the flow gives no pose; ``prior`` is a predicted published
+        pose."""
+        seed = None if prior is None else prior @ invert_transform(self.D)
+        res = self.tracks.track(gray, K, seed)
+        if res is None:
+            return None, None
+        T_flow = res.T_cam_from_cloud
+        res.T_cam_from_cloud = T_flow @ self.D
+        return res, T_flow
+
+    def anchor(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray, inliers: np.ndarray,
+               crop: np.ndarray) -> None:
+        """An accepted registration ``T`` of ``gray``: tracks anew from its ``inliers`` (map
+        points) and the corners of ``crop`` (the map in view), no correction."""
+        self.reset()
+        self.tracks.anchor(gray, K, T, inliers, crop)
+
+    @property
+    def needs_tracks(self) -> bool:
+        """Fewer tracks than ``min_tracks``: ``add_tracks`` at the next flow pose."""
+        return len(self.tracks.points) < self.cfg.min_tracks
+
+    def add_tracks(self, gray: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
+                   crop: np.ndarray) -> None:
+        """New tracks at the flow's own pose (map points of ``crop`` at image corners)."""
+        self.tracks.anchor(gray, K, T_flow, np.zeros((0, 3)), crop)
+
+    def check_due(self) -> bool:
+        """Count this flow pose; True when it is the ``check_interval``-th since the last check
+        began and none is in flight."""
+        self.images += 1
+        return bool(self.cfg.check_interval) and self.images >= self.cfg.check_interval \
+            and self._job is None
+
+    def start_check(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
+                    T_pose: np.ndarray, crop: np.ndarray, colors: np.ndarray | None) -> None:
+        """Register ``image`` against ``crop`` (the map around the published pose ``T_pose``,
+        its prior); ``collect`` takes the result."""
+        self.images = 0
+        future = self._pool.submit(self.registrar.register, image, K, crop, colors,
+                                   prior=T_pose)
+        self._job = (future, T_flow, self._anchor_id)
+
+    def collect(self, min_inliers: int, wait: bool = False) -> tuple[str, float]:
+        """Take a finished check (``wait``: wait for one in flight; the registrar is not
+        reentrant, so call it before any other registration) into the correction. Returns
+        (the note for the outcome's message, how far (m) the correction moved the pose)."""
+        job = self._job
+        if job is None or not (wait or job[0].done()):
+            return "", 0.0
+        self._job = None
+        future, T_flow, anchor = job
+        try:
+            reg = future.result()
+        except ValueError as exc:         # the registrar refused the crop (InputError)
+            return f"; check: refused: {exc}", 0.0
+        if anchor != self._anchor_id:
+            return "", 0.0                # the tracks it checked are gone
+        if not reg.registered or reg.num_inliers < min_inliers:
+            return "; check: not registered", 0.0
+        self.correction.add(T_flow, reg.T_cam_from_cloud)
+        before = T_flow @ self.D
+        self.D, support = self.correction.estimate(T_flow)
+        moved, _ = pose_jump(before, T_flow @ self.D)
+        total = len(self.correction.samples)
+        if not support:
+            return (f"; check: registered, no {self.cfg.correction_support} of {total} "
+                    f"registrations agree"), 0.0
+        return (f"; check: registered, the correction from {support} of {total} "
+                f"registrations moved the pose {moved:.2f} m"), moved
