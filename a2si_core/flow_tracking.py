@@ -49,7 +49,7 @@ class FlowConfig:
     correction_samples: int = 10
     # Registrations whose cameras lie within this distance (m) of each other agree; the
     # correction needs this many that agree (the anchor counts as one).
-    correction_radius: float = 0.1
+    correction_radius: float = 0.2
     correction_support: int = 2
     # PnP inliers the flow's pose needs; fewer -> the image is registered by the network.
     min_inliers: int = 20

@@ -149,7 +149,7 @@ PARAMETERS: dict[str, tuple] = {
                             "registered, and the flow's anchor is corrected by the registrations "
                             "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",
                             (0, 1_000_000), False),
-    "flow_correction_radius": (0.1, "m: check registrations whose cameras lie this close agree",
+    "flow_correction_radius": (0.2, "m: check registrations whose cameras lie this close agree",
                                (0.001, 100.0), False),
     "flow_correction_support": (2, "agreeing registrations (the anchor's counts) the flow's "
                                 "correction needs", (1, 1000), False),

@@ -174,7 +174,7 @@ register_node:
     # each other correct it (one alone never moves the pose). 0 = never.
     flow_check_interval: 10
     # Check registrations whose cameras lie within this many metres of each other agree ...
-    flow_correction_radius: 0.1
+    flow_correction_radius: 0.2
     # ... and the correction needs this many that agree (the anchor counts as one).
     flow_correction_support: 2
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
