@@ -27,7 +27,14 @@ def test_product_benchmark_json(shared_data, tmp_path):
                  "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     rows = data["results"]
+    assert [r["mode"] for r in rows] == ["fragment", "flow", "map"]
+    flow = rows.pop(1)
     assert [(r["mode"], r["map_points"]) for r in rows] == [("fragment", None), ("map", 150_000)]
+    # the optical flow between registrations: every 3rd frame of 450-474 after the first
+    assert flow["frames"] == 8 and flow["threads"] == 1 and 0 < flow["total_ms"]
+    assert set(flow["stages_ms"]) == {"flow", "crop", "add_tracks"}
+    assert flow["map_points"] == data["map"]["points"] and flow["peak_rss_mb"] > 0
+    assert 0 <= flow["lost"] <= flow["frames"] and 0 <= flow["rr"] <= 1
     for r in rows:
         for key in ROW_KEYS:
             assert key in r, key

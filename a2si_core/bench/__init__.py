@@ -75,6 +75,7 @@ import json
 
 import torch
 
+from a2si_core.bench.flow import run_flow_case
 from a2si_core.bench.real import (DEFAULT_FRAMES, DEFAULT_MAP_FRAMES, DEFAULT_MAP_POINTS,
                                   NODE_MAP, SHARED_DATA, main_real, prepare_real_input,
                                   run_real_case, tile_map)
@@ -132,7 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     if args.case:
         case = json.loads(args.case)
-        print(json.dumps(run_real_case(case) if case["input"] == "real" else run_case(case)))
+        if case["input"] != "real":
+            row = run_case(case)
+        elif case["mode"] == "flow":
+            row = run_flow_case(case)
+        else:
+            row = run_real_case(case)
+        print(json.dumps(row))
         return 0
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         parser.error("CUDA requested but torch.cuda.is_available() is False")

@@ -1,5 +1,6 @@
 """What every ``a2si-bench`` case shares: the timing loop, per-stage medians, running a case in
-its own interpreter (its own peak RSS), and the machine description written with the rows."""
+its own interpreter (its own peak RSS), the machine description written with the rows, and
+the real frames' selection."""
 from __future__ import annotations
 
 import json
@@ -9,6 +10,7 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import torch
 
@@ -68,3 +70,18 @@ def env_info() -> dict:
             "nice": os.nice(0), "loadavg_1m": os.getloadavg()[0]}
 
 
+def frame_slice(text: str) -> slice:
+    """``START:END`` as a slice of frame numbers."""
+    from a2si_core.data.readers import parse_frame_range
+    return parse_frame_range(text)
+
+
+def one_sequence(root: Path, scene: str, frames: slice):
+    """The first 7-Scenes sequence of ``scene`` with frames in ``frames``."""
+    from a2si_core.data.readers import open_reader
+    seqs = [s for s in open_reader("7scenes", root, scenes=[scene], frames=frames).sequences()
+            if s.frames]
+    if not seqs:
+        raise ValueError(f"no 7-Scenes frames {frames.start}:{frames.stop} of '{scene}' "
+                         f"under {root}")
+    return seqs[0]

@@ -18,7 +18,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from a2si_core.bench.cases import env_info, stage_medians, subprocess_case, timed_calls
+from a2si_core.bench.cases import (env_info, frame_slice, one_sequence, stage_medians,
+                                   subprocess_case, timed_calls)
+from a2si_core.bench.flow import FLOW_STRIDE, flow_table
 
 SHARED_DATA = Path(os.environ.get("A2SI_SHARED_DATA",
                                   Path(__file__).resolve().parents[3] / "shared" / "data"))
@@ -31,21 +33,6 @@ DEFAULT_MAP_POINTS = (0, 1_000_000, 5_000_000, 20_000_000)   # 0: the fused map 
 NODE_MAP = {"crop_depth_min": 0.1, "crop_depth_max": 6.0, "crop_margin": 0.25,
             "global_crop_size": 4.0, "global_stride": 2.0, "min_cloud_points": 50,
             "global_max_crops": 50}
-
-
-def _frame_slice(text: str) -> slice:
-    from a2si_core.data.readers import parse_frame_range
-    return parse_frame_range(text)
-
-
-def _one_sequence(root: Path, scene: str, frames: slice):
-    from a2si_core.data.readers import open_reader
-    seqs = [s for s in open_reader("7scenes", root, scenes=[scene], frames=frames).sequences()
-            if s.frames]
-    if not seqs:
-        raise ValueError(f"no 7-Scenes frames {frames.start}:{frames.stop} of '{scene}' "
-                         f"under {root}")
-    return seqs[0]
 
 
 def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, max_frames: int,
@@ -65,7 +52,7 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
                                           fuse_fragment, voxel_downsample)
     from a2si_core.geometry import invert_transform, transform_points
 
-    seq = _one_sequence(root, scene, _frame_slice(frames))
+    seq = one_sequence(root, scene, frame_slice(frames))
     windows = fragment_windows(seq.frames)
     if not windows:
         raise ValueError(f"frames {frames} hold no complete {FRAGMENT_FRAMES}-frame window")
@@ -95,7 +82,7 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
              fragments=np.concatenate(clouds),
              offsets=np.cumsum([0] + [len(c) for c in clouds]), names=np.array(names))
 
-    map_seq = _one_sequence(root, scene, _frame_slice(map_frames))
+    map_seq = one_sequence(root, scene, frame_slice(map_frames))
     chunks = [map_seq.frames[i:i + FRAGMENT_FRAMES]
               for i in range(0, len(map_seq.frames), FRAGMENT_FRAMES)]
     parts, build_ms = [], 0.0
@@ -305,6 +292,10 @@ def main_real(args, parser: argparse.ArgumentParser) -> int:
             for blas in args.blas_threads:
                 one = {**base, "model": model, "blas_threads": blas}
                 cases.append({**one, "mode": "fragment"})
+                if model == "shipped":      # the flow uses no weights: one row is enough
+                    cases.append({**one, "mode": "flow", "data": str(root),
+                                  "scene": args.scene, "frames": args.frames,
+                                  "max_frames": args.max_frames, "node_map": NODE_MAP})
                 for n in args.map_points:
                     cases.append({**one, "mode": "map", "map_points": n})
         rows = []
@@ -318,7 +309,12 @@ def main_real(args, parser: argparse.ArgumentParser) -> int:
     for model in args.model:
         print(f"\n{model} model, real frames ({info['sequence']}, {len(info['frames'])} images), "
               f"median ms per frame (wall; cpu = process CPU time):")
-        print(_real_table([r for r in rows if r["model"] == model]))
+        print(_real_table([r for r in rows if r["model"] == model and r["mode"] != "flow"]))
+    flow_rows = [r for r in rows if r["mode"] == "flow"]
+    if flow_rows:
+        print(f"\nmap mode between registrations (optical flow, every {FLOW_STRIDE}th frame of "
+              f"{args.frames}, anchored at the first image's true pose), ms per image:")
+        print(flow_table(flow_rows))
     print(f"\nmap sizes (real map {info['map']['points']:,} points fused from frames "
           f"{info['map']['frames']} in {info['map']['build_ms'] / 1000:.1f} s; larger maps are "
           f"tiled copies of it):")
