@@ -6,11 +6,14 @@ from __future__ import annotations
 from a2si_core.localization import pose_jump
 
 
-def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | None) -> str:
+def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | None,
+              slack: tuple[float, float] | None = None) -> str:
     """'' when ``res`` (``num_inliers``, ``inlier_ratio``, ``T_cam_from_cloud``) is
     acceptable under the parameters ``p``, else why not: too few inliers, too low a ratio, or
     an implausible jump from ``accepted`` ((stamp_ns, T_cam_from_cloud, frame) of the last
-    accepted pose, or None), which counts only in the same frame within ``jump_timeout``."""
+    accepted pose or of an external prior, or None), which counts only in the same frame
+    within ``jump_timeout``. ``slack`` (m, deg) widens the jump limits by how uncertain the
+    reference is (a prior's covariance; a registered pose has none)."""
     if res.num_inliers < p["min_inliers"]:
         return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
     if res.inlier_ratio < p["min_inlier_ratio"]:
@@ -21,12 +24,16 @@ def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | N
     if gap > p["jump_timeout"]:
         return ""
     dt, dr = pose_jump(accepted[1], res.T_cam_from_cloud)
-    if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"]:
-        return f"implausible jump of {dt:.2f} m > max_translation_jump {p['max_translation_jump']}"
-    reach = p["max_speed"] * abs(gap) + p["jump_noise"]
+    slack_m, slack_deg = slack or (0.0, 0.0)
+    extra = f" + the prior's uncertainty {slack_m:.2f} m" if slack_m else ""
+    if p["max_translation_jump"] > 0 and dt > p["max_translation_jump"] + slack_m:
+        return (f"implausible jump of {dt:.2f} m > max_translation_jump "
+                f"{p['max_translation_jump']}{extra}")
+    reach = p["max_speed"] * abs(gap) + p["jump_noise"] + slack_m
     if p["max_speed"] > 0 and dt > reach:
         return (f"implausible jump of {dt:.2f} m in {gap:.2f} s > max_speed {p['max_speed']} "
-                f"m/s x time + jump_noise {p['jump_noise']} m")
-    if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"]:
-        return f"implausible turn of {dr:.1f} deg > max_rotation_jump {p['max_rotation_jump']}"
+                f"m/s x time + jump_noise {p['jump_noise']} m{extra}")
+    if p["max_rotation_jump"] > 0 and dr > p["max_rotation_jump"] + slack_deg:
+        return (f"implausible turn of {dr:.1f} deg > max_rotation_jump "
+                f"{p['max_rotation_jump']}" + (f" + {slack_deg:.1f}" if slack_deg else ""))
     return ""

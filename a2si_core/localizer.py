@@ -78,6 +78,9 @@ class Localizer:
         self.prior_extrinsic: np.ndarray | None = None
         self.seed_extrinsic: np.ndarray | None = None
         self.accepted: tuple[int, np.ndarray, str] | None = None  # (stamp, T_cam_from_cloud, frame)
+        # None while ``accepted`` is a registered pose; (m, deg) of extra jump allowance while
+        # it is an external prior (``prior_gate``)
+        self.accepted_slack: tuple[float, float] | None = None
         self.tracker = Tracker(tracking_config(self.p))
         self.registrar.tracking = self.tracker.cfg
         # map mode: smooths the published poses; the tracker keeps the registered ones
@@ -205,8 +208,9 @@ class Localizer:
             self.on_failure()
             return Outcome(REJECTED, f"rejected: {reject}{note}", res, cloud_frame, seconds)
         with self.lock:
-            reinitialised = self.accepted is None
+            reinitialised = self.accepted is None or self.accepted_slack is not None
             self.accepted = (stamp_ns, res.T_cam_from_cloud, cloud_frame)
+            self.accepted_slack = None
         T_out = res.T_cam_from_cloud
         if self.map_mode:
             self.tracker.on_accepted(stamp_ns * 1e-9, res.T_cam_from_cloud)
@@ -273,10 +277,25 @@ class Localizer:
         return pts[idx]
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
-        """The acceptance gate (``a2si_core.acceptance``) against the last accepted pose."""
+        """The acceptance gate (``a2si_core.acceptance``) against the last accepted pose (or,
+        with ``prior_gate``, an external prior not yet followed by an accepted pose)."""
         with self.lock:
-            ref = self.accepted
-        return acceptance.rejection(self.p, res, cloud_frame, stamp_ns, ref)
+            ref, slack = self.accepted, self.accepted_slack
+        return acceptance.rejection(self.p, res, cloud_frame, stamp_ns, ref, slack)
+
+    def _prior_slack(self, uncertainty: frames.PlanarUncertainty | None,
+                     extrinsic: np.ndarray | None) -> tuple[float, float]:
+        """(m, deg) an /initialpose's covariance widens the jump limits by around it: the
+        camera's reach at ``MARGIN_SIGMAS`` (as the crop's margin), 0 for a plain prior."""
+        if uncertainty is None:
+            return 0.0, 0.0
+        if extrinsic is None:
+            extrinsic = frames.base_from_camera(self.p["base_from_camera_xyz_rpy"],
+                                                self.p["camera_height"])
+        offset = float(np.hypot(*np.asarray(extrinsic, np.float64)[:2, 3]))
+        k = frames.MARGIN_SIGMAS
+        return (k * (uncertainty.sigma_xy + uncertainty.sigma_yaw * offset),
+                float(np.degrees(k * uncertainty.sigma_yaw)))
 
     def _register_map(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
         """Register against the crop at the tracker's prediction; while LOST (after
@@ -298,6 +317,10 @@ class Localizer:
         if external is not None:
             tracker.seed(stamp_s, external)
             self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
+            if p["prior_gate"]:
+                with self.lock:     # the prior is the first registration's jump reference
+                    self.accepted = (stamp_ns, external, map_frame)
+                    self.accepted_slack = self._prior_slack(uncertainty, extrinsic)
         prior = tracker.prior(stamp_s)
         lost_note = "no prior pose and global_search is off"
         if prior is None:

@@ -165,6 +165,10 @@ register_node:
     # The camera's acceleration (m/s^2, one sigma) the smoothing allows for: larger follows
     # turns and stops sooner and smooths less.
     smoothing_acceleration_sigma: 2.0
+    # The first registration after an external prior (prior_pose, initialpose) must lie
+    # within the jump limits (max_speed, jump_noise, ...) of that prior, widened by an
+    # initialpose's covariance at 2 sigma; false = a prior resets the jump check.
+    prior_gate: false
     # After an accepted pose, follow its map points into the next images by optical flow
     # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
     # an image only when the flow gives no pose (the first, or its tracks lost).
