@@ -171,3 +171,28 @@ def test_map_mode_publishes_smoothed_poses_and_tracks_the_registered_ones():
     reg.results.append(result(0.3))
     out = loc.localize(IMAGE, K, 2 * SECOND)
     assert np.isclose(out.T_cam_from_cloud[0, 3], 0.3)            # restarted: as registered
+
+
+def test_prior_gate_holds_the_first_registration_to_the_prior():
+    from a2si_core.frames import PlanarUncertainty
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    p = {**defaults(), "mode": "map", "global_search": False, "prior_gate": True}
+    reg = Registrar(result(0.8), result(0.1), result(0.8))
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, None, "map")
+    loc.set_prior(np.eye(4))
+    out = loc.localize(IMAGE, K, SECOND)                  # 0.8 m from a prior without covariance
+    assert out.status == REJECTED and "implausible jump of 0.80 m" in out.message
+    out = loc.localize(IMAGE, K, SECOND + SECOND // 10)    # near it: accepted, the gate is the
+    assert out.status == REGISTERED                        # last accepted pose's again
+    assert loc.accepted_slack is None
+    # an initialpose's covariance widens the limits by its 2-sigma reach
+    loc.set_prior(np.eye(4), PlanarUncertainty(sigma_xy=0.5, sigma_yaw=0.1))
+    assert loc.localize(IMAGE, K, 3 * SECOND).status == REGISTERED
+    # off: a prior resets the jump check, as before
+    reg = Registrar(result(0.8))
+    loc = Localizer(reg, {**p, "prior_gate": False}, map_mode=True)
+    loc.set_map(wall, None, "map")
+    loc.set_prior(np.eye(4))
+    assert loc.localize(IMAGE, K, SECOND).status == REGISTERED
