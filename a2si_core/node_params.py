@@ -141,10 +141,10 @@ PARAMETERS: dict[str, tuple] = {
     "smoothing_acceleration_sigma": (2.0, "map mode: the camera's acceleration (m/s^2, one sigma) "
                                      "the smoothing allows for; larger follows faster, smooths "
                                      "less", (0.001, 1000.0), False),
-    "prior_gate": (False, "map mode: the first registration after an external prior (prior_pose, "
+    "prior_gate": (True, "map mode: the first registration after an external prior (prior_pose, "
                    "initialpose) must lie within the jump limits of that prior (widened by an "
                    "initialpose's covariance); false = a prior resets the jump check", None, False),
-    "flow_tracking": (False, "map mode: after an accepted pose, follow its map points into the "
+    "flow_tracking": (True, "map mode: after an accepted pose, follow its map points into the "
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),

@@ -168,11 +168,11 @@ register_node:
     # The first registration after an external prior (prior_pose, initialpose) must lie
     # within the jump limits (max_speed, jump_noise, ...) of that prior, widened by an
     # initialpose's covariance at 2 sigma; false = a prior resets the jump check.
-    prior_gate: false
+    prior_gate: true
     # After an accepted pose, follow its map points into the next images by optical flow
     # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
     # an image only when the flow gives no pose (the first, or its tracks lost).
-    flow_tracking: false
+    flow_tracking: true
     # Optical flow: one image in this many is also registered by the network; the flow keeps
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.

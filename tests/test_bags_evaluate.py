@@ -140,7 +140,8 @@ def _result(inliers: int, x: float = 0.0, T: np.ndarray | None = None):
         T = np.eye(4)
         T[0, 3] = -x                                  # camera centre at x in the cloud
     return SimpleNamespace(registered=True, reason="", T_cam_from_cloud=T, num_inliers=inliers,
-                           inlier_ratio=0.5, pnp_iterations=10, pnp_seeding="no prior")
+                           inlier_ratio=0.5, pnp_iterations=10, pnp_seeding="no prior",
+                           points=np.zeros((0, 3)), inliers=np.zeros(0, bool))
 
 
 def test_offline_gate_is_the_nodes():
@@ -216,7 +217,10 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
 
     reg = Perfect(None)
     monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
-    records = evaluate.evaluate_offline(tiny_map_bag, progress=False)
+    # the registrations between which the optical flow tracks (tests/test_flow_tracking.py
+    # has the flow): with it off, every image is registered
+    records = evaluate.evaluate_offline(tiny_map_bag, progress=False,
+                                        node_args=["-p", "flow_tracking:=false"])
     assert [r.status for r in records] == ["registered"] * 5 and all(r.success for r in records)
     assert all(r.reason == "" for r in records)
     searched = len(reg.priors) - 4                   # the first image: one call per map crop

@@ -35,7 +35,8 @@ def result(x: float, inliers: int = 50, registered: bool = True):
     return SimpleNamespace(registered=registered, reason="" if registered else "too few matches",
                            T_cam_from_cloud=make_transform(np.eye(3), [x, 0.0, 0.0]),
                            num_inliers=inliers, inlier_ratio=0.5, pnp_iterations=10,
-                           pnp_seeding="no prior")
+                           pnp_seeding="no prior", points=np.zeros((0, 3)),
+                           inliers=np.zeros(0, bool))
 
 
 def test_fragment_outcomes_and_the_jump_gate():
@@ -168,9 +169,9 @@ def test_map_mode_publishes_smoothed_poses_and_tracks_the_registered_ones():
     assert np.isclose(outs[3].res.T_cam_from_cloud[0, 3], 0.05)   # the result keeps its own
     assert np.isclose(loc.tracker.history[-1][1][0, 3], 0.04)     # the tracker, the registered
     loc.set_prior(np.eye(4))                                      # a re-initialisation
-    reg.results.append(result(0.3))
+    reg.results.append(result(0.15))                              # (within prior_gate's 0.2 m)
     out = loc.localize(IMAGE, K, 2 * SECOND)
-    assert np.isclose(out.T_cam_from_cloud[0, 3], 0.3)            # restarted: as registered
+    assert np.isclose(out.T_cam_from_cloud[0, 3], 0.15)           # restarted: as registered
 
 
 def test_prior_gate_holds_the_first_registration_to_the_prior():
