@@ -97,3 +97,13 @@ def prior_crop_margin(uncertainty: PlanarUncertainty, T_base_from_camera: np.nda
     sideways = MARGIN_SIGMAS * (uncertainty.sigma_xy + uncertainty.sigma_yaw * offset)
     pixels = fx * math.tan(yaw) + fx * sideways / depth
     return float(min(MAX_MARGIN, max(base_margin, pixels / width)))
+
+
+def prior_jump_slack(uncertainty: PlanarUncertainty, T_base_from_camera: np.ndarray
+                     ) -> tuple[float, float]:
+    """(m, deg) an /initialpose's covariance widens the jump limits by around it
+    (``prior_gate``): the camera's reach at ``MARGIN_SIGMAS``, as ``prior_crop_margin``
+    takes it (a yaw error also swings a camera mounted off the base's z axis)."""
+    offset = float(np.hypot(*np.asarray(T_base_from_camera, np.float64)[:2, 3]))
+    return (MARGIN_SIGMAS * (uncertainty.sigma_xy + uncertainty.sigma_yaw * offset),
+            math.degrees(MARGIN_SIGMAS * uncertainty.sigma_yaw))

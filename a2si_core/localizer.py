@@ -133,7 +133,9 @@ class Localizer:
             self.prior = T_cam_from_map
             self.prior_uncertainty = uncertainty
             self.prior_extrinsic = T_base_from_camera
-            self.accepted = None  # an external prior is a re-initialisation, not a jump
+            # a re-initialisation, not a jump (with prior_gate the prior itself becomes the
+            # jump reference when the next image applies it)
+            self.accepted = None
             self.flow_stale = True
 
     def request_relocalize(self) -> None:
@@ -169,11 +171,9 @@ class Localizer:
                  cloud_colors: np.ndarray | None = None,
                  cloud_prior: np.ndarray | None = None) -> Outcome:
         """Register ``image`` (undistorted, the model's input) and judge the result. Fragment
-        mode registers against ``cloud`` (with ``cloud_prior``, a (4,4) T_cam_from_cloud known
-        beforehand, e.g. from TF, as the registrar's prior); map mode follows the map points of
-        the last accepted pose by optical flow (``flow_tracking``), and when that gives no
-        pose registers against the map around the prior, or by a global search. Input the
-        Registrar refuses raises its InputError."""
+        mode: against ``cloud`` (``cloud_prior``: a (4,4) T_cam_from_cloud known beforehand,
+        e.g. from TF); map mode: the optical flow's pose (``flow_tracking``), else against the
+        map around the prior, or by a global search. Refused input raises InputError."""
         t0 = time.monotonic()
         if not self.map_mode:
             res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior)
@@ -283,20 +283,6 @@ class Localizer:
             ref, slack = self.accepted, self.accepted_slack
         return acceptance.rejection(self.p, res, cloud_frame, stamp_ns, ref, slack)
 
-    def _prior_slack(self, uncertainty: frames.PlanarUncertainty | None,
-                     extrinsic: np.ndarray | None) -> tuple[float, float]:
-        """(m, deg) an /initialpose's covariance widens the jump limits by around it: the
-        camera's reach at ``MARGIN_SIGMAS`` (as the crop's margin), 0 for a plain prior."""
-        if uncertainty is None:
-            return 0.0, 0.0
-        if extrinsic is None:
-            extrinsic = frames.base_from_camera(self.p["base_from_camera_xyz_rpy"],
-                                                self.p["camera_height"])
-        offset = float(np.hypot(*np.asarray(extrinsic, np.float64)[:2, 3]))
-        k = frames.MARGIN_SIGMAS
-        return (k * (uncertainty.sigma_xy + uncertainty.sigma_yaw * offset),
-                float(np.degrees(k * uncertainty.sigma_yaw)))
-
     def _register_map(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
         """Register against the crop at the tracker's prediction; while LOST (after
         ``max_rejections``), for ``recovery_frames`` frames, against the crop at an earlier
@@ -320,7 +306,8 @@ class Localizer:
             if p["prior_gate"]:
                 with self.lock:     # the prior is the first registration's jump reference
                     self.accepted = (stamp_ns, external, map_frame)
-                    self.accepted_slack = self._prior_slack(uncertainty, extrinsic)
+                    self.accepted_slack = (0.0, 0.0) if uncertainty is None else \
+                        frames.prior_jump_slack(uncertainty, self._seed_extrinsic())
         prior = tracker.prior(stamp_s)
         lost_note = "no prior pose and global_search is off"
         if prior is None:
@@ -388,15 +375,17 @@ class Localizer:
         p = self.p
         margin = p["crop_margin"]
         if widen and self.seed_uncertainty is not None:
-            extrinsic = self.seed_extrinsic
-            if extrinsic is None:
-                extrinsic = frames.base_from_camera(p["base_from_camera_xyz_rpy"],
-                                                    p["camera_height"])
             margin = frames.prior_crop_margin(
-                self.seed_uncertainty, extrinsic, float(K[0, 0]), shape[1],
+                self.seed_uncertainty, self._seed_extrinsic(), float(K[0, 0]), shape[1],
                 0.5 * (p["crop_depth_min"] + p["crop_depth_max"]), margin)
         idx = index.crop(prior, K, shape[:2], p["crop_depth_min"], p["crop_depth_max"], margin)
         return idx, margin
+
+    def _seed_extrinsic(self) -> np.ndarray:
+        """T_base_from_camera of the seed's base pose: its own, else the parameters'."""
+        if self.seed_extrinsic is not None:
+            return self.seed_extrinsic
+        return frames.base_from_camera(self.p["base_from_camera_xyz_rpy"], self.p["camera_height"])
 
     def _register_crop(self, image, K, pts, colors, idx, prior, map_frame, source, margin):
         """Register ``image`` against the crop ``pts[idx]`` at ``prior`` (in its camera frame,

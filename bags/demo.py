@@ -1,19 +1,19 @@
 """``a2si-demo``: the whole system end to end, in one command (the README's ``./run demo``).
 
-1. Builds the input bag: the real 7-Scenes redkitchen frames 450-599 (every 5th image, each
-   with its 25-frame fragment) when ``../shared/data`` is present, otherwise a synthetic
-   room rendered on the spot (``a2si_core.data.synthetic``).
+1. Builds the input bag. By default the node's main job, map mode: the real 7-Scenes
+   redkitchen far-view validation frames 300-449 of ``../shared/data`` (a map fused from
+   them, an image every 5 frames at 6 Hz). ``--fragment``: the frames 450-599, every 5th
+   image with its 25-frame fragment. Without the real frames (or with ``--synthetic``), a
+   synthetic room rendered on the spot (``a2si_core.data.synthetic``), in fragment mode.
 2. Replays it live through ``register_node`` (its own process) with the shipped model
    (``a2si_core/weights/a2si_live.pt``; random weights with a warning when absent), records
-   the node's poses and diagnostics, and compares them with the ground truth.
+   the node's poses and diagnostics, and compares them with the ground truth. Map mode
+   replays at real time (1x): the node keeps the latest image and drops what arrives while
+   it is busy, so the summary's drops and latency are what a camera at that rate would see on
+   this machine; it starts from the first image's true pose (a user's "2D Pose Estimate"),
+   or with ``--search`` from nothing (the node searches the whole map first). Fragment mode
+   replays at 0.1x (a registration per image, ~0.5-0.9 s here).
 3. Prints the summary and where the JSON, CSV and plots are.
-
-``--map`` runs the node's main job instead, live: map mode at real time (1x) on the far-view
-validation frames 300-449 (a map fused from them, an image every 5 frames at 6 Hz): the node
-keeps the latest image and drops what arrives while it is busy, so the summary's drops and
-latency are what a camera at that rate would see on this machine. Its first image has no pose
-to start from, so the node searches the whole map first; ``--map --initial-pose`` gives it the
-first image's true pose instead (a user's "2D Pose Estimate"), which measures tracking.
 
 ROS settings for the processes it starts (when not set already): loopback-only discovery,
 a ROS_DOMAIN_ID, a temporary ROS_LOG_DIR and the project's Fast DDS profile.
@@ -37,9 +37,9 @@ REAL_STRIDE = 5                 # 30 images, 6 fragments
 SYNTH_FRAMES = 50               # two fragment windows; ~1 s of rendering per frame here
 SYNTH_STRIDE = 5
 DEMO_RATE = 0.1                 # bag time x0.1: an image every 1.7 s, ~2x the node's latency here
-MAP_FRAMES = "300:450"          # --map: the far-view validation frames (docs/training.md)
+MAP_FRAMES = "300:450"          # map mode: the far-view validation frames (docs/training.md)
 MAP_STRIDE = 5                  # an image every 5 frames: 6 Hz at the recorded 30 Hz
-MAP_RATE = 1.0                  # --map: real time
+MAP_RATE = 1.0                  # map mode: real time
 
 
 def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = False
@@ -51,7 +51,7 @@ def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = Fals
     redkitchen = SHARED_DATA / "7scenes" / "redkitchen"
     if map_mode:
         if not redkitchen.is_dir():
-            raise ValueError(f"--map needs the real redkitchen frames at {redkitchen}")
+            raise ValueError(f"map mode needs the real redkitchen frames at {redkitchen}")
         convert("7scenes", SHARED_DATA / "7scenes", bag, scene="redkitchen", sequence="seq-01",
                 frames=MAP_FRAMES, clouds="map", stride=MAP_STRIDE)
         return bag, (f"7-Scenes redkitchen frames {MAP_FRAMES} in map mode (a map fused from "
@@ -75,18 +75,22 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="a2si-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out-dir", default="out/demo", help="where the bag, JSON, CSV and plots go")
     p.add_argument("--rate", type=float, default=None,
-                   help=f"live replay speed factor (default {DEMO_RATE}, with --map {MAP_RATE})")
-    p.add_argument("--map", action="store_true",
-                   help="map mode at real time on the far-view frames 300-449 (the node's job)")
-    p.add_argument("--initial-pose", action="store_true",
-                   help="with --map: start the node at the first image's true pose (as RViz's "
-                        "2D Pose Estimate would) instead of a global search")
+                   help=f"live replay speed factor (default: map mode {MAP_RATE}, fragment "
+                        f"mode {DEMO_RATE})")
+    p.add_argument("--fragment", action="store_true",
+                   help="fragment mode (each image with its local cloud) on frames 450-599 "
+                        "instead of map mode on the far-view frames 300-449")
+    p.add_argument("--search", action="store_true",
+                   help="map mode: start without a pose (the node searches the map) instead "
+                        "of at the first image's true pose")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
-                   help="use a synthetic scene even when the real sample data is present")
+                   help="a synthetic room in fragment mode even when the real frames are there")
     a = p.parse_args(argv)
-    if a.initial_pose and not a.map:
-        p.error("--initial-pose needs --map")
+    real = (SHARED_DATA / "7scenes" / "redkitchen").is_dir()
+    map_mode = real and not (a.fragment or a.synthetic)
+    if a.search and not map_mode:
+        p.error("--search is map mode's (the real frames, without --fragment / --synthetic)")
     t0 = time.monotonic()
     os.environ.update(ros_environment())
     work = Path(a.out_dir).resolve()
@@ -100,13 +104,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[a2si-demo] ROS_DOMAIN_ID={os.environ['ROS_DOMAIN_ID']} (loopback only), "
           f"logs in {os.environ['ROS_LOG_DIR']}")
     try:
-        bag, what = build_input(work, a.synthetic, a.map)
+        if not real:
+            print(f"[a2si-demo] no real frames under {SHARED_DATA}: a synthetic room in "
+                  "fragment mode instead of map mode on the real frames")
+        bag, what = build_input(work, a.synthetic, map_mode)
         print(f"[a2si-demo] input: {what}\n[a2si-demo] bag: {bag}\n[a2si-demo] model: {model}")
-        rate = a.rate or (MAP_RATE if a.map else DEMO_RATE)
+        rate = a.rate or (MAP_RATE if map_mode else DEMO_RATE)
         summary = run_evaluation(bag, work / "live.json", live=True, rate=rate,
                                  checkpoint=checkpoint, out_dir=work,
-                                 node_args=["-p", "mode:=map"] if a.map else None,
-                                 initial_pose=a.initial_pose)
+                                 node_args=["-p", "mode:=map"] if map_mode else None,
+                                 initial_pose=map_mode and not a.search)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-demo: error: {exc}", file=sys.stderr)
         return 2

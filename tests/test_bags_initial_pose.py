@@ -1,4 +1,4 @@
-"""``a2si-bag-eval [--live] --initial-pose`` / ``a2si-demo --map --initial-pose``: the node gets
+"""``a2si-bag-eval [--live] --initial-pose`` / ``a2si-demo`` (map mode): the node gets
 the first image's true pose on its prior topic before the replay, so map mode starts tracking
 at once instead of searching the map (what a user's RViz "2D Pose Estimate" does)."""
 from __future__ import annotations
@@ -29,8 +29,8 @@ def test_an_initial_pose_needs_a_map_bag(tiny_bag, tmp_path):
         initial_prior(tiny_bag, inspect_bag(tiny_bag))
     assert evaluate.main([str(tiny_bag), "--json", str(tmp_path / "x.json"),
                           "--initial-pose"]) == 2
-    with pytest.raises(SystemExit):
-        demo.main(["--initial-pose", "--out-dir", str(tmp_path / "demo")])
+    with pytest.raises(SystemExit):      # the demo's start without a pose is map mode's
+        demo.main(["--search", "--fragment", "--out-dir", str(tmp_path / "demo")])
 
 
 def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch):
