@@ -8,8 +8,10 @@ next pose. No depth image is used and the 3-D side is the map's. When the tracks
 new ones are anchored at the flow's own pose; when the flow gives no pose (too few tracks
 followed, or too few PnP inliers), the network registers the image and anchors the tracks
 anew. A pose is therefore as good as the registration that anchored its tracks: on the
-tune rooms the flow held a good anchor's accuracy (1-5 cm) for hundreds of images, and
-kept a bad one's error as well (docs/experiments.md, 2026-12-24 third session).
+tune rooms the flow held a good anchor's accuracy (1-5 cm) over all 50 images (5 s) of a
+room, and kept a bad one's error as well (docs/experiments.md, 2026-12-24 third session);
+``AnchorCorrection`` estimates that error from later registrations of flow-posed images
+(a2si_core.map_flow runs them).
 
     flow = FlowTracker(FlowConfig(enabled=True))
     res = flow.track(gray, K, prior)          # RegistrationResult of the flow's PnP, or None
