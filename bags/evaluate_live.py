@@ -214,7 +214,7 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
     (what was recorded, seconds from the first image to the end of the drain, node exit
     code). A node that dies is a ``RuntimeError`` with its log's tail."""
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -227,7 +227,9 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
         for topic in replayer.skipped:
             print(f"[a2si-bag-eval] {topic} ({info.topics[topic]}) is not replayed: its "
                   "message package is not installed for rclpy")
-        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        # one thread: rclpy's MultiThreadedExecutor holds the GIL in its wait loop, which
+        # delayed the replay thread's images by seconds behind the 100 Hz /clock (docs/ros.md)
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         spin = threading.Thread(target=executor.spin, daemon=True)
         spin.start()
