@@ -312,7 +312,7 @@ def main_real(args, parser: argparse.ArgumentParser) -> int:
         print(_real_table([r for r in rows if r["model"] == model and r["mode"] != "flow"]))
     flow_rows = [r for r in rows if r["mode"] == "flow"]
     if flow_rows:
-        print(f"\nmap mode between registrations (optical flow, every {FLOW_STRIDE}th frame of "
+        print(f"\nmap mode between registrations (optical flow, one frame in {FLOW_STRIDE} of "
               f"{args.frames}, anchored at the first image's true pose), ms per image:")
         print(flow_table(flow_rows))
     print(f"\nmap sizes (real map {info['map']['points']:,} points fused from frames "
