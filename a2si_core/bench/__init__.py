@@ -19,6 +19,9 @@ redkitchen, one image per 25-frame window, ``--image-stride``):
   registered against the node's crop at the ground-truth pose as the prior (the per-map
   ``localization.MapIndex``, built once per map, then ``MapIndex.crop`` per image), with the
   node's crop settings (``NODE_MAP``);
+- ``flow`` (shipped model only): map mode between registrations, the optical flow following
+  the map points (``a2si_core.bench.flow``: one frame in 3 of ``--frames``, anchored at the
+  first image's true pose, per stage);
 - map sizes (``--map-points``, default 0 = the fused map itself, 1 M, 5 M, 20 M): the real
   map enlarged synthetically by tiling translated copies of it side by side,
   ``2 x crop_depth_max`` apart, so that the crop (and so the registration input) is the real
