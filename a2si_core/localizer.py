@@ -230,8 +230,8 @@ class Localizer:
             return None, None, None
         gray = flow_tracking.to_gray(image)
         with self.lock:
-            stale = self.flow_stale or self.prior is not None or self.relocalize_requested
-            self.flow_stale = False
+            # set by set_map, set_prior, request_relocalize and restart alike
+            stale, self.flow_stale = self.flow_stale, False
         if stale or self.tracker.state is not TrackingState.TRACKING:
             self.flow.reset()
             return None, gray, None
