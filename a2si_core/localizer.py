@@ -11,6 +11,11 @@ these calls and publishes what comes back; an offline evaluator can drive the sa
 Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_relocalize``
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
+
+About 410 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
+a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
+localization).
 """
 from __future__ import annotations
 
@@ -23,9 +28,9 @@ import numpy as np
 
 from a2si_core import acceptance, flow_tracking, frames, localization
 from a2si_core.map_flow import MapFlow
-from a2si_core.node_params import flow_config, pose_filter_config, tracking_config
+from a2si_core.node_params import align_config, flow_config, pose_filter_config, tracking_config
 from a2si_core.pose_filter import PoseFilter
-from a2si_core.registrar import ImageCache
+from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
@@ -86,10 +91,11 @@ class Localizer:
         # map mode: smooths the published poses; the tracker keeps the registered ones
         self.smoother = PoseFilter(pose_filter_config(self.p))
         self.relocalize_requested = False
-        # map mode: map points followed by optical flow after a registration, and its
-        # checks (a2si_core.map_flow); ``flow_stale`` (under the lock): a map, prior,
+        # map mode: optical flow, its checks and the alignment to the map's colours
+        # (a2si_core.map_flow); ``flow_stale`` (under the lock): a map, prior,
         # relocalization or restart came in since the tracks were made
-        self.flow = MapFlow(registrar, flow_config(self.p), background_checks)
+        self.flow = MapFlow(registrar, flow_config(self.p), background_checks,
+                            align_config(self.p))
         self.flow_stale = False
 
     # ------------------------------------------------------------------ inputs
@@ -102,6 +108,7 @@ class Localizer:
         self.tracker.cfg = self.registrar.tracking = tracking_config(new)
         self.smoother.cfg = pose_filter_config(new)
         self.flow.cfg = flow_config(new)
+        self.flow.aligner.cfg = align_config(new)
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -118,6 +125,9 @@ class Localizer:
             self.map_index = index
             if not same:
                 self.map_crops = None
+                # read by the inference thread without the lock: at worst one alignment
+                # renders the new map at the old one's spacing
+                self.flow.spacing = None
             self.accepted = None
             self.flow_stale = True
         return ("same content as the current map, index kept" if same else
@@ -189,10 +199,12 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
+        if res.registered:
+            note += self._align(image, gray, K, res)[1]
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
-                             self._crop_points(res.T_cam_from_cloud, K, image.shape))
+                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0])
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -252,29 +264,49 @@ class Localizer:
                                       None if colors is None else colors[idx])
                 note += self._collect_check()     # finished already without the worker
         res.T_cam_from_cloud = T_flow @ self.flow.D
+        aligned = None
+        if self.flow.align_due():
+            aligned, align_note = self._align(image, gray, K, res)
+            note += align_note
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
-        if self.flow.needs_tracks:
-            self.flow.add_tracks(gray, K, T_flow, self._crop_points(T_flow, K, image.shape))
+        if aligned is not None and outcome.status == REGISTERED:
+            self.flow.anchor(gray, K, res.T_cam_from_cloud, aligned.points,
+                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0])
+        elif self.flow.needs_tracks:
+            self.flow.add_tracks(gray, K, T_flow, self._map_view(T_flow, K, image.shape)[0])
         return outcome
+
+    def _align(self, image: np.ndarray, gray, K: np.ndarray, res):
+        """(the alignment or None, its note): ``res``'s pose refined in place by the map's
+        colours (``MapFlow.align``)."""
+        view = self._map_view(res.T_cam_from_cloud, K, image.shape)
+        out, note, moved = self.flow.align(image if gray is None else gray, K, res, view)
+        self._corrected(moved)
+        return out, note
 
     def _collect_check(self, wait: bool = False) -> str:
         """A finished check into the flow's correction (``MapFlow.collect``); a correction
         that moves the pose more than ``jump_noise`` is no jump for the gate: the checks
         that agree on it re-initialise the pose."""
         note, moved = self.flow.collect(self.p["min_inliers"], wait)
+        self._corrected(moved)
+        return note
+
+    def _corrected(self, moved: float) -> None:
+        """A correction (a check's, an alignment's) that moved the pose ``moved`` m: beyond
+        ``jump_noise`` it is no jump for the gate, it re-initialises the pose."""
         if moved > self.p["jump_noise"]:
             with self.lock:
                 self.accepted = None
-        return note
 
-    def _crop_points(self, T: np.ndarray, K: np.ndarray, shape: tuple) -> np.ndarray:
-        """The map points in view at ``T`` (the plain crop, for the flow's tracks)."""
+    def _map_view(self, T: np.ndarray, K: np.ndarray, shape: tuple):
+        """(the map points in view at ``T`` (the plain crop), their colours or None)."""
         with self.lock:
-            pts, index = self.map_points, self.map_index
+            pts, colors, index = self.map_points, self.map_colors, self.map_index
         if pts is None:
-            return np.zeros((0, 3))
+            return np.zeros((0, 3)), None
         idx, _ = self._crop(T, K, shape, index, widen=False)
-        return pts[idx]
+        return pts[idx], None if colors is None else colors[idx]
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
         """The acceptance gate (``a2si_core.acceptance``) against the last accepted pose (or,
@@ -349,18 +381,7 @@ class Localizer:
                                                          p["global_max_crops"])
             except ValueError as exc:   # a map too large for the grid the parameters ask
                 return None, "", f"global search impossible: {exc}"
-        # global_search hands the callback points[crop]; given the identity index array as
-        # the points, it hands over the crop's indices, which select the colours as well.
-        # Each crop is a pose hypothesis of its own: the registrar's second, whole-image one
-        # would multiply the search's cost (p90 7 s instead of ~5 s on the far-view map).
-        # The image's features do not depend on the crop: computed for the first, reused.
-        image_cache = ImageCache()
-        out = localization.global_search(
-            lambda idx: self.registrar.register(image, K, pts[idx],
-                                                None if colors is None else colors[idx],
-                                                global_hypothesis=False,
-                                                image_cache=image_cache),
-            self.map_crops, np.arange(len(pts)), time.monotonic)
+        out = search_map(self.registrar, image, K, pts, colors, self.map_crops)
         self.log(f"global search: {out.num_tried} crops in {out.seconds:.1f} s")
         if out.result is None:
             return None, "", f"global search: none of {out.num_tried} map crops registered"

@@ -1,6 +1,7 @@
 """Map mode's optical-flow tracking as the Localizer runs it: the tracks
 (``flow_tracking.FlowTracker``), the anchor's correction (``flow_tracking.AnchorCorrection``)
-and the check registrations that feed it, on a worker thread in the node.
+and the check registrations that feed it, on a worker thread in the node, and the alignment
+of poses to a coloured map (``map_alignment.MapAligner``) that anchors the tracks anew.
 
 The Localizer owns the map and the acceptance gate; it hands this object the crops it
 needs and publishes what it returns:
@@ -11,6 +12,7 @@ needs and publishes what it returns:
     if flow.check_due():
         flow.start_check(image, K, T_flow, T_pose, crop_points, crop_colors)
     flow.anchor(gray, K, T, inliers, crop)       # an accepted registration: tracks anew
+    out, note, moved = flow.align(image, K, res, (crop, crop_colors))  # res's pose refined
 
 Poses are ``T_cam_from_map``. ``T_flow`` is the flow's own pose (in which its tracks live);
 the published one is ``T_flow @ correction``.
@@ -21,23 +23,30 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker
+from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker, to_gray
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import pose_jump
+from a2si_core.map_alignment import AlignConfig, Alignment, MapAligner, map_spacing
 from a2si_core.pose_solver import InlineExecutor
 
 
 class MapFlow:
     """Tracks, correction and checks of one map-mode Localizer (its inference thread)."""
 
-    def __init__(self, registrar, cfg: FlowConfig, background_checks: bool = False):
+    def __init__(self, registrar, cfg: FlowConfig, background_checks: bool = False,
+                 align_cfg: AlignConfig | None = None):
         """``background_checks``: check registrations run on a worker thread while the next
         images are tracked (the node: a check costs a registration, ~0.5 s, which would hold
         up the camera's images); False = in ``start_check`` itself, so an offline run does not
-        depend on timing (the corrections are the same, applied a few images sooner)."""
+        depend on timing (the corrections are the same, applied a few images sooner).
+        ``align_cfg``: the alignment to a coloured map (off when None)."""
         self.registrar = registrar
         self.tracks = FlowTracker(cfg)
         self.correction = AnchorCorrection(cfg)
+        self.aligner = MapAligner(align_cfg)
+        # the map's point spacing (``map_spacing``), measured on the first crop aligned; the
+        # Localizer sets None with each new map
+        self.spacing: float | None = None
         self._pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-check")
                       if background_checks else InlineExecutor())
         # a check in flight: (future of the registration, T_flow of its image, its anchor)
@@ -60,6 +69,7 @@ class MapFlow:
         self.correction.reset()
         self.D = np.eye(4)          # the anchor's correction: published = T_flow @ D
         self.images = 0             # flow poses since the last check began
+        self.unaligned = 0          # flow poses since the tracks were anchored
         self._anchor_id += 1
 
     def track(self, gray: np.ndarray, K: np.ndarray, prior: np.ndarray | None):
@@ -80,6 +90,34 @@ class MapFlow:
         points) and the corners of ``crop`` (the map in view), no correction."""
         self.reset()
         self.tracks.anchor(gray, K, T, inliers, crop)
+
+    def align(self, image: np.ndarray, K: np.ndarray, res, view: tuple
+              ) -> tuple[Alignment | None, str, float]:
+        """Refine ``res.T_cam_from_cloud`` (a registration or flow pose of ``image``, RGB or
+        grey) in place by aligning ``image`` to ``view`` = (map points in view, their colours
+        or None). Returns (the alignment, or None when not aligned; the note for the outcome's
+        message; how far (m) it moved the pose). Nothing while it is off or the map has no
+        colours."""
+        points, colors = view
+        if not self.aligner.cfg.enabled or colors is None or len(points) < 2:
+            return None, "", 0.0
+        if self.spacing is None:
+            self.spacing = map_spacing(points)
+        T = res.T_cam_from_cloud
+        out = self.aligner.align(to_gray(image), K, T, points, colors, self.spacing)
+        if not out.aligned:
+            return None, f"; not aligned to the map's colours: {out.reason}", 0.0
+        moved, _ = pose_jump(T, out.T_cam_from_map)
+        res.T_cam_from_cloud = out.T_cam_from_map
+        return out, (f"; aligned to the map's colours ({out.num_inliers} inliers, moved "
+                     f"{moved:.2f} m)"), moved
+
+    def align_due(self) -> bool:
+        """Count this flow pose; True when it is the alignment ``interval``-th since the
+        tracks were anchored (``anchor`` at an aligned pose restarts the count)."""
+        self.unaligned += 1
+        interval = self.aligner.cfg.interval
+        return self.aligner.cfg.enabled and bool(interval) and self.unaligned >= interval
 
     @property
     def needs_tracks(self) -> bool:

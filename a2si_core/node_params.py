@@ -13,6 +13,7 @@ import re
 from a2si_core import frames
 from a2si_core.flow_tracking import FlowConfig
 from a2si_core.frames import OPTICAL_RPY
+from a2si_core.map_alignment import AlignConfig
 from a2si_core.pose_filter import PoseFilterConfig
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
 
@@ -156,6 +157,13 @@ PARAMETERS: dict[str, tuple] = {
                                (0.001, 100.0), False),
     "flow_correction_support": (2, "agreeing registrations (the anchor's counts) the flow's "
                                 "correction needs", (1, 1000), False),
+    "map_alignment": (False, "map mode, maps with colours: refine each registration, and one "
+                      "optical-flow pose in map_alignment_interval, by aligning the image to the "
+                      "map rendered at the pose (a2si_core/map_alignment.py); the flow's tracks "
+                      "are anchored anew at an aligned pose", None, False),
+    "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
+                               "is aligned; 0 = only the network's registrations",
+                               (0, 1_000_000), False),
     "pnp_seeded_iterations": (100, "map mode: RANSAC iterations when the matches agree with the "
                               "predicted pose (it then seeds PnP); 0 = always full RANSAC",
                               (0, 1_000_000), False),
@@ -244,6 +252,12 @@ def flow_config(values: dict) -> FlowConfig:
                       check_interval=values["flow_check_interval"],
                       correction_radius=values["flow_correction_radius"],
                       correction_support=values["flow_correction_support"])
+
+
+def align_config(values: dict) -> AlignConfig:
+    """The map-mode alignment to the map's colours from the parameters."""
+    return AlignConfig(enabled=values["map_alignment"],
+                       interval=values["map_alignment_interval"])
 
 
 def pose_filter_config(values: dict) -> PoseFilterConfig:

@@ -51,7 +51,7 @@ import torch
 from a2si_core.checkpoint import load_model
 from a2si_core.config import INFERENCE_SECTIONS, ModelConfig
 from a2si_core.geometry import invert_transform, is_rigid, transform_points
-from a2si_core.localization import MAX_COORDINATE_M, far_outliers
+from a2si_core.localization import MAX_COORDINATE_M, SearchOutcome, far_outliers, global_search
 from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image, validate_colors,
                                   validate_pair)
 from a2si_core.model.point_backbone import build_point_pyramid
@@ -293,6 +293,24 @@ class Registrar:
             reason=reason, num_invalid_points=inputs.num_invalid_points,
             num_outlier_points=num_far, pnp_iterations=seeding.iterations,
             pnp_seeding=seeding.reason)
+
+
+def search_map(registrar: Registrar, image: np.ndarray, K: np.ndarray, points: np.ndarray,
+               colors: np.ndarray | None, crops: list[np.ndarray]) -> SearchOutcome:
+    """Register ``image`` against every crop of a map (``localization.grid_crops`` index
+    arrays into ``points`` / ``colors``); the registration with the most inliers wins.
+
+    Each crop is a pose hypothesis of its own, so the whole-image one is off (it would
+    multiply the search's cost: p90 7 s instead of ~5 s on the far-view map), and the image's
+    features, which do not depend on the crop, are computed for the first crop and reused."""
+    cache = ImageCache()
+    # global_search hands the callback points[crop]; given the identity index array as the
+    # points, it hands over the crop's indices, which select the colours as well
+    return global_search(
+        lambda idx: registrar.register(image, K, points[idx],
+                                       None if colors is None else colors[idx],
+                                       global_hypothesis=False, image_cache=cache),
+        crops, np.arange(len(points)), time.monotonic)
 
 
 def _check_prior(T: np.ndarray) -> np.ndarray:
