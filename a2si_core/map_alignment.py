@@ -67,7 +67,9 @@ class AlignConfig:
     levels: int = 4
     # A corner whose backward flow returns farther than this (px at ``scale``) is dropped:
     # the rendering and the image differ there (a hole, a moved object, a reflection).
-    max_forward_backward_px: float = 0.5
+    # On the real kitchen frames 0.5 px kept too few corners (20 cm / 4 deg errors: 70 %
+    # aligned against 90 % at 1 px); the procedural tune rooms did not change.
+    max_forward_backward_px: float = 1.0
     # PnP over the followed corners: reprojection threshold (camera px), RANSAC iterations
     # (seeded with the pose being refined), and the inliers an alignment needs.
     reprojection_px: float = 3.0

@@ -69,7 +69,7 @@ class MapFlow:
         self.correction.reset()
         self.D = np.eye(4)          # the anchor's correction: published = T_flow @ D
         self.images = 0             # flow poses since the last check began
-        self.unaligned = 0          # flow poses since the tracks were anchored
+        self.unaligned = 0          # flow poses since the tracks were anchored or aligned
         self._anchor_id += 1
 
     def track(self, gray: np.ndarray, K: np.ndarray, prior: np.ndarray | None):
@@ -114,10 +114,14 @@ class MapFlow:
 
     def align_due(self) -> bool:
         """Count this flow pose; True when it is the alignment ``interval``-th since the
-        tracks were anchored (``anchor`` at an aligned pose restarts the count)."""
+        tracks were anchored or the last alignment was tried (a failed one is tried again
+        ``interval`` images later, not at every image)."""
         self.unaligned += 1
         interval = self.aligner.cfg.interval
-        return self.aligner.cfg.enabled and bool(interval) and self.unaligned >= interval
+        due = self.aligner.cfg.enabled and bool(interval) and self.unaligned >= interval
+        if due:
+            self.unaligned = 0
+        return due
 
     @property
     def needs_tracks(self) -> bool:

@@ -45,6 +45,7 @@ from rosbags.typesys import Stores, get_typestore
 from a2si_core.data.fragments import (FRAGMENT_FRAMES, VOXEL_SIZE, fragment_windows,
                                      fuse_fragment, voxel_means)
 from a2si_core.data.readers import open_reader, parse_frame_range
+from a2si_core.data.sources import parse_frames
 from a2si_core.data.synthetic import incomplete_sequences, make_scene, partial_sibling
 from a2si_core.geometry import invert_transform, orthonormalize, transform_points
 
@@ -328,8 +329,8 @@ def fragment_frame_id(fragment) -> str:
 
 def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
                   rate_hz: float = 30.0, map_voxel: float = VOXEL_SIZE,
-                  custom: dict[str, str] | None = None, progress: bool = True
-                  ) -> tuple[BagPlan, Iterator[BagImage]]:
+                  custom: dict[str, str] | None = None, progress: bool = True,
+                  map_frames: list | None = None) -> tuple[BagPlan, Iterator[BagImage]]:
     """The bag of one reader ``Sequence`` (frames already selected): plan + lazy images.
 
     fragments: the frames are cut into 25-frame windows (``fragments.fragment_windows``); the
@@ -338,6 +339,9 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
     window have no fragment and are left out.
     map: one cloud fused from every selected frame (voxel ``map_voxel``) in the sequence's
     world frame, published once; images every ``stride``-th frame (default 1).
+    ``map_frames`` (map only): the frames of the same sequence the map is fused from instead
+    (a map of another stretch of the trajectory than the images: views it was not made
+    from).
     Both carry each point's colour (the voxel's mean RGB) in an ``rgb`` field.
     """
     frames = list(seq.frames)
@@ -349,6 +353,8 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
         stride = FRAGMENT_FRAMES if clouds == "fragments" else 1
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    if map_frames is not None and (clouds != "map" or not map_frames):
+        raise ValueError("map_frames needs clouds='map' and at least one frame")
     custom = dict(custom or {})
     custom.update({"a2si.scene": seq.scene, "a2si.sequence": seq.name,
                    "a2si.clouds": clouds, "a2si.frame_rate_hz": f"{rate_hz:g}",
@@ -381,7 +387,9 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
         return plan, images()
 
     # Fused window by window (bounded memory, visible progress), merged in the world frame.
-    chunks = [frames[i:i + FRAGMENT_FRAMES] for i in range(0, len(frames), FRAGMENT_FRAMES)]
+    fused_frames = frames if map_frames is None else list(map_frames)
+    chunks = [fused_frames[i:i + FRAGMENT_FRAMES]
+              for i in range(0, len(fused_frames), FRAGMENT_FRAMES)]
     parts, color_parts = [], []
     for chunk in tqdm(chunks, desc="map: fusing depth", unit="window", disable=not progress):
         fused = fuse_fragment(chunk, voxel_size=map_voxel, with_colors=True)
@@ -446,13 +454,15 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
             sequence: str | None = None, frames: str | None = None, clouds: str = "fragments",
             stride: int | None = None, storage: str = "mcap", rate_hz: float | None = None,
             map_voxel: float = VOXEL_SIZE, synth_seed: int = 0, synth_frames: int = 150,
-            progress: bool = True) -> Path:
+            map_frames: str | None = None, progress: bool = True) -> Path:
     """One dataset sequence -> one bag at ``out``; returns ``out``.
 
     ``dataset="synthetic"`` reads a folder written by ``a2si-synth`` (either layout), refused
     when a sequence in it lacks its completion marker; when ``root`` does not exist, a
     7-Scenes-layout scene of ``synth_frames`` frames of room ``synth_seed`` is rendered there
-    first (atomically: a killed render leaves no ``root``).
+    first (atomically: a killed render leaves no ``root``). ``map_frames``
+    ('START:END[,START:END...]', map bags): the frames of the same sequence the map is fused
+    from (default: the images' frames).
     """
     if dataset not in FRAME_RATES:
         raise ValueError(f"unknown dataset '{dataset}', expected one of {sorted(FRAME_RATES)}")
@@ -471,9 +481,20 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
     else:
         reader_dataset = dataset
     seq = open_sequence(reader_dataset, root, scene, sequence, frames)
+    fused = None
+    if map_frames is not None:
+        selected = [i for r in parse_frames(map_frames) for i in r]
+        fused = open_sequence(reader_dataset, root, seq.scene, seq.name,
+                              f"{selected[0]}:{selected[-1] + 1}").frames
+        fused = [f for f in fused if f.index in set(selected)]
+        if not fused:
+            raise ValueError(f"--map-frames '{map_frames}' selects no frame of "
+                             f"{seq.scene}/{seq.name}")
     rate = rate_hz or FRAME_RATES[dataset]
     plan, images = plan_sequence(seq, clouds, stride, rate, map_voxel,
-                                 custom={"a2si.dataset": dataset}, progress=progress)
+                                 custom={"a2si.dataset": dataset,
+                                         **({"a2si.map_frames": map_frames} if fused else {})},
+                                 progress=progress, map_frames=fused)
     return write_bag(out, plan, images, storage=storage, progress=progress)
 
 
@@ -496,6 +517,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=None,
                    help="frame rate of the stamps in Hz (default: the dataset's, 30)")
     p.add_argument("--map-voxel", type=float, default=VOXEL_SIZE, help="map voxel size (m)")
+    p.add_argument("--map-frames", default=None,
+                   help="map bags: START:END[,START:END...] frames of the same sequence the map "
+                        "is fused from (default: the images' frames), e.g. a map of the rest "
+                        "of the trajectory")
     p.add_argument("--storage", default="mcap", choices=sorted(STORAGES))
     p.add_argument("--synth-seed", type=int, default=0,
                    help="synthetic: room seed when --root does not exist yet")
@@ -508,7 +533,8 @@ def main(argv: list[str] | None = None) -> int:
         out = convert(a.dataset, a.root, a.out, scene=a.scene, sequence=a.sequence,
                       frames=a.frames, clouds=a.clouds, stride=a.stride, storage=a.storage,
                       rate_hz=a.rate, map_voxel=a.map_voxel, synth_seed=a.synth_seed,
-                      synth_frames=a.synth_frames, progress=not a.no_progress)
+                      synth_frames=a.synth_frames, map_frames=a.map_frames,
+                      progress=not a.no_progress)
     except ValueError as exc:
         print(f"a2si-bag-convert: error: {exc}", file=sys.stderr)
         return 2

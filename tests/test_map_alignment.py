@@ -1,0 +1,138 @@
+"""The alignment of an image to a coloured map (a2si_core.map_alignment) and the Localizer's
+use of it: a textured plane whose map points carry the texture's colours, seen from known
+poses (the images are the first view warped by the plane's homography, as in
+test_flow_tracking), so the refined pose can be checked against the truth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from a2si_core.localizer import REGISTERED, Localizer
+from a2si_core.map_alignment import AlignConfig, MapAligner, map_spacing
+from a2si_core.node_params import defaults
+from tests.test_flow_tracking import (DEPTH, K, SECOND, SHAPE, _errors, _plane_points, _pose,
+                                      _Registrar, _texture, _view)
+
+
+def _colored_plane(texture: np.ndarray, step: float = 0.01):
+    """(N, 3) points of the plane z = DEPTH and (N, 3) uint8 colours: the texture where the
+    identity camera sees each point (grey where it sees none)."""
+    points = _plane_points(step)
+    uv = np.round(points[:, :2] / DEPTH * K[0, 0] + K[:2, 2]).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < SHAPE[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < SHAPE[0])
+    grey = np.full(len(points), 128, np.uint8)
+    grey[inside] = texture[uv[inside, 1], uv[inside, 0]]
+    return points, np.repeat(grey[:, None], 3, axis=1)
+
+
+def test_a_pose_a_few_centimetres_off_comes_back_to_the_truth():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    T_true = _pose(2.0, [0.05, 0.0, 0.02])
+    image = _view(texture, T_true)
+    start = _pose(3.5, [0.13, -0.03, 0.0])
+    assert _errors(start, T_true)[0] > 0.08
+    out = MapAligner(AlignConfig(enabled=True)).align(image, K, start, points, colors, 0.01)
+    assert out.aligned, out.reason
+    position, angle = _errors(out.T_cam_from_map, T_true)
+    assert position < 0.015 and angle < 0.5, (position, angle)
+    assert out.num_inliers >= 30 and len(out.points) == len(out.pixels) == out.num_inliers
+    # the inliers' map points lie on the plane, at the pixels the refined pose puts them
+    assert np.allclose(out.points[:, 2], DEPTH, atol=0.02)
+    cam = out.points @ out.T_cam_from_map[:3, :3].T + out.T_cam_from_map[:3, 3]
+    uv = cam[:, :2] / cam[:, 2:] * K[0, 0] + K[:2, 2]
+    assert np.median(np.linalg.norm(uv - out.pixels, axis=1)) < 1.5
+
+
+def test_a_pose_far_off_is_left_alone():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    image = _view(texture, np.eye(4))
+    far = _pose(0.0, [0.9, 0.0, 0.0])            # another patch of the random texture
+    out = MapAligner(AlignConfig(enabled=True)).align(image, K, far, points, colors, 0.01)
+    assert not out.aligned and out.reason and np.array_equal(out.T_cam_from_map, far)
+    # a blank map: nothing to follow, said so
+    out = MapAligner(AlignConfig(enabled=True)).align(image, K, np.eye(4), points,
+                                                      np.full_like(colors, 90), 0.01)
+    assert not out.aligned and "corners" in out.reason
+
+
+def test_a_move_beyond_the_limit_is_refused():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    image = _view(texture, np.eye(4))
+    start = _pose(0.0, [0.06, 0.0, 0.0])
+    out = MapAligner(AlignConfig(enabled=True, max_correction_m=0.02)).align(
+        image, K, start, points, colors, 0.01)
+    assert not out.aligned and "would move the pose" in out.reason
+
+
+def test_map_spacing_is_the_grid_step():
+    assert map_spacing(_plane_points(0.02)) == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="2 points"):
+        map_spacing(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="duplicates"):
+        map_spacing(np.zeros((5, 3)))
+
+
+def test_points_and_colours_must_pair():
+    with pytest.raises(ValueError, match="one colour per point"):
+        MapAligner().align(_texture(), K, np.eye(4), np.zeros((4, 3)), np.zeros((3, 3)), 0.01)
+
+
+@pytest.mark.parametrize("field, value", [("scale", 0.0), ("scale", 1.5), ("window", 8),
+                                          ("min_inliers", 0), ("interval", -1),
+                                          ("max_correction_m", 0.0)])
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        AlignConfig(**{field: value})
+
+
+def _localizer(reg, **params):
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
+         "map_alignment": True, **params}
+    return Localizer(reg, p, map_mode=True)
+
+
+@pytest.mark.parametrize("with_colors", [True, False])
+def test_the_localizer_aligns_a_registration_when_the_map_has_colours(with_colors):
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    off = _pose(1.5, [0.08, 0.0, 0.0])            # the network's pose, 8 cm off the truth
+    loc = _localizer(_Registrar(off))
+    loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
+    loc.set_prior(np.eye(4))
+    out = loc.localize(np.dstack([texture] * 3), K, SECOND)
+    assert out.status == REGISTERED, out.message
+    position = _errors(out.T_cam_from_cloud, np.eye(4))[0]
+    if with_colors:
+        assert position < 0.015 and "aligned to the map's colours" in out.message
+        assert loc.flow.spacing == pytest.approx(0.01)
+    else:
+        assert position == pytest.approx(0.08, abs=1e-6) and "aligned" not in out.message
+
+
+def test_one_flow_pose_in_interval_is_aligned_and_anchors_the_tracks():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    loc = _localizer(_Registrar(np.eye(4)), map_alignment_interval=2)
+    loc.set_map(points.astype(np.float32), colors, "map")
+    loc.set_prior(np.eye(4))
+    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
+    anchored, messages = [], []
+    anchor = loc.flow.anchor
+    loc.flow.anchor = lambda *args: (anchored.append(args[2]), anchor(*args))
+    for step in range(1, 5):
+        T_true = _pose(0.5 * step, [0.02 * step, 0.0, 0.0])
+        out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K,
+                           SECOND + step * SECOND // 10)
+        assert out.status == REGISTERED and "optical flow" in out.message, out.message
+        assert _errors(out.T_cam_from_cloud, T_true)[0] < 0.015
+        messages.append("aligned to the map's colours" in out.message)
+    assert messages == [False, True, False, True]
+    assert len(anchored) == 2 and loc.flow.tracks.active      # anchored at each aligned pose
+    # off: the flow alone, no alignment
+    loc.set_params({**loc.p, "map_alignment": False})
+    out = loc.localize(np.dstack([_view(texture, _pose(2.5, [0.1, 0.0, 0.0]))] * 3), K,
+                       2 * SECOND)
+    assert "aligned" not in out.message
