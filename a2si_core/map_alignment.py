@@ -43,7 +43,8 @@ _SPACING_SAMPLE = 5000
 @dataclass(frozen=True)
 class AlignConfig:
     """Settings of the alignment to the coloured map (one comment per field)."""
-    # Refine map-mode poses by aligning the image to the map's colours; False = never.
+    # Refine map-mode poses by aligning the image to the map's colours; False = never (the
+    # node's parameter map_alignment defaults to true).
     enabled: bool = False
     # While the optical flow gives poses, one image in this many is aligned, and the flow is
     # anchored anew at the aligned pose; 0 = only the network's registrations are aligned.

@@ -157,7 +157,7 @@ PARAMETERS: dict[str, tuple] = {
                                (0.001, 100.0), False),
     "flow_correction_support": (2, "agreeing registrations (the anchor's counts) the flow's "
                                 "correction needs", (1, 1000), False),
-    "map_alignment": (False, "map mode, maps with colours: refine each registration, and one "
+    "map_alignment": (True, "map mode, maps with colours: refine each registration, and one "
                       "optical-flow pose in map_alignment_interval, by aligning the image to the "
                       "map rendered at the pose (a2si_core/map_alignment.py); the flow's tracks "
                       "are anchored anew at an aligned pose", None, False),
@@ -183,7 +183,8 @@ PARAMETERS: dict[str, tuple] = {
                               "unseen views, costs CPU time; a2si_core/verification.py): on, "
                               "off, or model = the model config's", SWITCH, True),
     "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
-                        "(colour models use it, others ignore it)", None, True),
+                        "(colour models use it, others ignore it) and to map_alignment",
+                        None, True),
     "covariance_min_pixel_sigma": (1.0, "floor of the pixel noise used for the covariance",
                                    (0.01, 100.0), False),
     "publish_match_image": (False, "publish the match visualisation", None, False),

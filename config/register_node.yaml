@@ -181,6 +181,12 @@ register_node:
     flow_correction_radius: 0.2
     # ... and the correction needs this many that agree (the anchor counts as one).
     flow_correction_support: 2
+    # Maps with colours: refine each registration, and one optical-flow pose in
+    # map_alignment_interval, by aligning the image to the map rendered at the pose
+    # (a2si_core/map_alignment.py, 40-100 ms); the flow is anchored anew at an aligned pose.
+    map_alignment: true
+    # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
+    map_alignment_interval: 10
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100

@@ -179,6 +179,31 @@ def test_map_mode_sqlite3_latched(tiny, tmp_path):
     assert np.median(np.abs(got[0].colors - texture)) < 6
 
 
+def test_a_map_of_other_frames_than_the_images(tiny, tmp_path):
+    """--map-frames: the images are the selected frames, the map is fused from others."""
+    out = tmp_path / "other"
+    convert.convert("7scenes", tiny, out, clouds="map", stride=5, frames="10:20",
+                    map_frames="0:5,25:30", progress=False)
+    got = list(read_frames(out))
+    seq = list(open_reader("7scenes", tiny, frames=(10, 20)).sequences())[0]
+    assert len(got) == 2
+    for g, f in zip(got, seq.frames[::5]):
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt, invert_transform(f.T_world_from_cam),
+                                   atol=1e-12)
+    whole = tmp_path / "whole"
+    convert.convert("7scenes", tiny, whole, clouds="map", stride=5, frames="0:30",
+                    progress=False)
+    assert 0 < len(got[0].points) <= len(next(iter(read_frames(whole))).points)
+    assert inspect_bag(out).custom["a2si.map_frames"] == "0:5,25:30"
+    for bad in ("3:1", "9000:9050"):
+        with pytest.raises(ValueError, match="frame"):
+            convert.convert("7scenes", tiny, tmp_path / f"bad{bad[0]}", clouds="map",
+                            frames="10:20", map_frames=bad, progress=False)
+    with pytest.raises(ValueError, match="map_frames needs clouds='map'"):
+        convert.convert("7scenes", tiny, tmp_path / "frag", clouds="fragments",
+                        map_frames="0:5", progress=False)
+
+
 def test_truncated_bag_gives_clear_error(frag_bag, tmp_path):
     bad = tmp_path / "frag"
     bad.mkdir()

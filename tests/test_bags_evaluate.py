@@ -218,9 +218,11 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     reg = Perfect(None)
     monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
     # the registrations between which the optical flow tracks (tests/test_flow_tracking.py
-    # has the flow): with it off, every image is registered
+    # has the flow): with it off, every image is registered; the alignment to the map's
+    # colours (tests/test_map_alignment.py) would move the poses the prediction comes from
     records = evaluate.evaluate_offline(tiny_map_bag, progress=False,
-                                        node_args=["-p", "flow_tracking:=false"])
+                                        node_args=["-p", "flow_tracking:=false",
+                                                   "-p", "map_alignment:=false"])
     assert [r.status for r in records] == ["registered"] * 5 and all(r.success for r in records)
     assert all(r.reason == "" for r in records)
     searched = len(reg.priors) - 4                   # the first image: one call per map crop
