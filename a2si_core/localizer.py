@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 410 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 420 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).
@@ -199,12 +199,15 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
+        aligned = None
         if res.registered:
-            note += self._align(image, gray, K, res)[1]
+            aligned, align_note = self._align(image, gray, K, res)
+            note += align_note
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
-                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0])
+                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0],
+                             aligned is not None)
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -271,7 +274,7 @@ class Localizer:
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
         if aligned is not None and outcome.status == REGISTERED:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, aligned.points,
-                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0])
+                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0], True)
         elif self.flow.needs_tracks:
             self.flow.add_tracks(gray, K, T_flow, self._map_view(T_flow, K, image.shape)[0])
         return outcome

@@ -52,8 +52,12 @@ class AlignConfig:
     # Rendering and Lucas-Kanade at this fraction of the image size: a 2.5 cm map seen from
     # 1-3 m is a voxel every 2-7 px of a 480 x 640 image, every 1-3 px at half size.
     scale: float = 0.5
-    # Render -> follow -> PnP rounds; each round renders at the previous round's pose.
+    # Render -> follow -> PnP rounds; each round renders at the previous round's pose. A
+    # round that moved the pose less than ``converged_m`` and ``converged_deg`` is the last:
+    # a pose the flow kept near costs one rendering, not two.
     rounds: int = 2
+    converged_m: float = 0.01
+    converged_deg: float = 0.5
     # Shi-Tomasi corners of the rendering that are followed (at most), their least distance
     # (px at ``scale``) and relative quality.
     corners: int = 400
@@ -95,7 +99,7 @@ class AlignConfig:
         if self.window < 3 or self.window % 2 == 0:
             raise ValueError(f"alignment window must be an odd number >= 3, got {self.window}")
         for name in ("corner_quality", "max_forward_backward_px", "reprojection_px",
-                     "max_correction_m", "max_correction_deg"):
+                     "max_correction_m", "max_correction_deg", "converged_m", "converged_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"alignment {name} must be > 0, got {getattr(self, name)}")
 
@@ -171,7 +175,10 @@ class MapAligner:
             step = self._round(small, K, K_small, T, cloud)
             if isinstance(step, str):
                 return Alignment(False, T0, reason=step, ms=_ms(t0))
-            T, pixels, world, num_followed = step
+            T_before, (T, pixels, world, num_followed) = T, step
+            step_m, step_deg = pose_jump(T_before, T)
+            if step_m < cfg.converged_m and step_deg < cfg.converged_deg:
+                break
         moved_m, moved_deg = pose_jump(T0, T)
         if moved_m > cfg.max_correction_m or moved_deg > cfg.max_correction_deg:
             return Alignment(False, T0, len(pixels), num_followed,

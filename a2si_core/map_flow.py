@@ -52,6 +52,9 @@ class MapFlow:
         # a check in flight: (future of the registration, T_flow of its image, its anchor)
         self._job: tuple | None = None
         self._anchor_id = 0
+        # the tracks were anchored at a pose aligned to the map's colours, and no alignment
+        # failed since: no check registrations then (see ``check_due``)
+        self.aligned = False
         self.reset()
 
     @property
@@ -85,10 +88,12 @@ class MapFlow:
         return res, T_flow
 
     def anchor(self, gray: np.ndarray, K: np.ndarray, T: np.ndarray, inliers: np.ndarray,
-               crop: np.ndarray) -> None:
-        """An accepted registration ``T`` of ``gray``: tracks anew from its ``inliers`` (map
-        points) and the corners of ``crop`` (the map in view), no correction."""
+               crop: np.ndarray, aligned: bool = False) -> None:
+        """An accepted pose ``T`` of ``gray`` (a registration's, or ``aligned`` to the map's
+        colours): tracks anew from its ``inliers`` (map points) and the corners of ``crop``
+        (the map in view), no correction."""
         self.reset()
+        self.aligned = aligned
         self.tracks.anchor(gray, K, T, inliers, crop)
 
     def align(self, image: np.ndarray, K: np.ndarray, res, view: tuple
@@ -106,6 +111,7 @@ class MapFlow:
         T = res.T_cam_from_cloud
         out = self.aligner.align(to_gray(image), K, T, points, colors, self.spacing)
         if not out.aligned:
+            self.aligned = False
             return None, f"; not aligned to the map's colours: {out.reason}", 0.0
         moved, _ = pose_jump(T, out.T_cam_from_map)
         res.T_cam_from_cloud = out.T_cam_from_map
@@ -135,10 +141,12 @@ class MapFlow:
 
     def check_due(self) -> bool:
         """Count this flow pose; True when it is the ``check_interval``-th since the last check
-        began and none is in flight."""
+        began, none is in flight, and the tracks are not anchored at an aligned pose: while
+        alignments succeed they correct the anchor themselves, and a check (a registration on
+        the other core) would slow the next alignment and be discarded by it."""
         self.images += 1
         return bool(self.cfg.check_interval) and self.images >= self.cfg.check_interval \
-            and self._job is None
+            and self._job is None and not self.aligned
 
     def start_check(self, image: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
                     T_pose: np.ndarray, crop: np.ndarray, colors: np.ndarray | None) -> None:

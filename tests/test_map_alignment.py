@@ -136,3 +136,38 @@ def test_one_flow_pose_in_interval_is_aligned_and_anchors_the_tracks():
     out = loc.localize(np.dstack([_view(texture, _pose(2.5, [0.1, 0.0, 0.0]))] * 3), K,
                        2 * SECOND)
     assert "aligned" not in out.message
+
+
+def test_a_round_that_barely_moves_the_pose_is_the_last(monkeypatch):
+    import a2si_core.map_alignment as map_alignment
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    renders = []
+    render = map_alignment.render_view
+    monkeypatch.setattr(map_alignment, "render_view",
+                        lambda *args: (renders.append(1), render(*args))[1])
+    aligner = MapAligner(AlignConfig(enabled=True, rounds=3))
+    assert aligner.align(_view(texture, np.eye(4)), K, np.eye(4), points, colors, 0.01).aligned
+    assert len(renders) == 1                       # at the truth already: one rendering
+    renders.clear()
+    assert aligner.align(_view(texture, np.eye(4)), K, _pose(2.0, [0.1, 0.0, 0.0]), points,
+                         colors, 0.01).aligned
+    assert len(renders) >= 2
+
+
+@pytest.mark.parametrize("with_colors", [True, False])
+def test_no_check_registrations_while_the_flow_is_anchored_at_aligned_poses(with_colors):
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    reg = _Registrar(*[np.eye(4)] * 10)
+    loc = _localizer(reg, flow_check_interval=2, map_alignment_interval=3)
+    loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
+    loc.set_prior(np.eye(4))
+    loc.localize(np.dstack([texture] * 3), K, SECOND)
+    for step in range(1, 7):
+        T_true = _pose(0.3 * step, [0.01 * step, 0.0, 0.0])
+        out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K,
+                           SECOND + step * SECOND // 10)
+        assert out.status == REGISTERED, out.message
+    # aligned: the first registration alone; colourless: a check every second image
+    assert reg.calls == (1 if with_colors else 4)
