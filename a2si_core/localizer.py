@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 420 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 430 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).
@@ -199,10 +199,16 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
-        aligned = None
+        aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
         if res.registered:
             aligned, align_note = self._align(image, gray, K, res)
             note += align_note
+        elif predicted is not None:    # no pose from the network: the prediction, aligned
+            view = self._map_view(predicted, K, image.shape)
+            got, aligned, align_note = self.flow.align_prediction(
+                image if gray is None else gray, K, predicted, view)
+            res, note = (res, note) if got is None else \
+                (got, f" (the network: {res.reason}{note}){align_note}")
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],

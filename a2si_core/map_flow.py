@@ -27,6 +27,7 @@ from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker, t
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import AlignConfig, Alignment, MapAligner, map_spacing
+from a2si_core.registrar import RegistrationResult
 from a2si_core.pose_solver import InlineExecutor
 
 
@@ -115,8 +116,28 @@ class MapFlow:
             return None, f"; not aligned to the map's colours: {out.reason}", 0.0
         moved, _ = pose_jump(T, out.T_cam_from_map)
         res.T_cam_from_cloud = out.T_cam_from_map
+        # the gate's inlier floor is evidence that the pose is right: the alignment's inliers
+        # are such evidence too (a pose a metre off does not align), so the stronger counts
+        res.num_inliers = max(res.num_inliers, out.num_inliers)
+        res.inlier_ratio = max(res.inlier_ratio, out.num_inliers / max(out.num_followed, 1))
         return out, (f"; aligned to the map's colours ({out.num_inliers} inliers, moved "
                      f"{moved:.2f} m)"), moved
+
+    def align_prediction(self, image: np.ndarray, K: np.ndarray, T_predicted: np.ndarray,
+                         view: tuple) -> tuple[RegistrationResult | None, Alignment | None, str]:
+        """The network gave no pose: (a registered result of ``T_predicted`` aligned to the
+        map's colours, the alignment, its note), or (None, None, note) when it does not
+        align."""
+        res = RegistrationResult(True, T_predicted, np.zeros((0, 2)), np.zeros((0, 3)),
+                                 np.zeros(0), np.zeros(0, bool), 0, 0.0)
+        out, note, _ = self.align(image, K, res, view)
+        if out is None:
+            return None, None, note
+        res.pixels, res.points = out.pixels, out.points
+        res.scores, res.inliers = np.ones(len(out.points)), np.ones(len(out.points), bool)
+        res.timings_ms = {"alignment": out.ms, "total": out.ms}
+        res.pnp_seeding = "the prediction aligned to the map's colours"
+        return res, out, note
 
     def align_due(self) -> bool:
         """Count this flow pose; True when it is the alignment ``interval``-th since the
