@@ -235,9 +235,11 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     # nothing accepted (the inlier floor): no prior ever, every image searches the map
     reg = Perfect(None)
     monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: reg)
-    # (a bare off is a YAML bool to the node's parser as to node_parameters: quoted)
+    # (a bare off is a YAML bool to the node's parser as to node_parameters: quoted; an
+    # aligned registration's inliers would count for the floor: no alignment)
     records = evaluate.evaluate_offline(tiny_map_bag, progress=False, node_args=[
-        "-p", "pnp_iterations:=77", "-p", "pnp_guided:='off'", "-p", "min_inliers:=60"])
+        "-p", "pnp_iterations:=77", "-p", "pnp_guided:='off'", "-p", "min_inliers:=60",
+        "-p", "map_alignment:=false"])
     assert reg.cfg.pnp.iterations == 77 and reg.cfg.pnp.guided is False
     assert all(r.status == "failed" for r in records) and all(p is None for p in reg.priors)
     assert all(r.reason.startswith("rejected: 50 inliers < min_inliers 60 (global search, best of")

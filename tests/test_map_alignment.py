@@ -4,10 +4,12 @@ poses (the images are the first view warped by the plane's homography, as in
 test_flow_tracking), so the refined pose can be checked against the truth."""
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
-from a2si_core.localizer import REGISTERED, Localizer
+from a2si_core.localizer import REGISTERED, REJECTED, Localizer
 from a2si_core.map_alignment import AlignConfig, MapAligner, map_spacing
 from a2si_core.node_params import defaults
 from tests.test_flow_tracking import (DEPTH, K, SECOND, SHAPE, _errors, _plane_points, _pose,
@@ -171,3 +173,59 @@ def test_no_check_registrations_while_the_flow_is_anchored_at_aligned_poses(with
         assert out.status == REGISTERED, out.message
     # aligned: the first registration alone; colourless: a check every second image
     assert reg.calls == (1 if with_colors else 4)
+
+
+class _Weak(_Registrar):
+    """Registers at the queued poses with ``inliers`` inliers; None queued = not registered."""
+
+    def __init__(self, inliers, *poses):
+        super().__init__(*poses)
+        self.inliers = inliers
+
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
+        res = super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
+        if res.T_cam_from_cloud is None:
+            return SimpleNamespace(registered=False, reason="too few matches",
+                                   T_cam_from_cloud=np.eye(4), num_inliers=0, inlier_ratio=0.0,
+                                   pnp_iterations=10, pnp_seeding="no prior")
+        res.num_inliers = self.inliers
+        return res
+
+
+@pytest.mark.parametrize("with_colors", [True, False])
+def test_an_aligned_registration_passes_the_inlier_floor_on_the_alignments_inliers(with_colors):
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    loc = _localizer(_Weak(5, _pose(1.0, [0.06, 0.0, 0.0])))       # 5 < min_inliers 20
+    loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
+    loc.set_prior(np.eye(4))
+    out = loc.localize(np.dstack([texture] * 3), K, SECOND)
+    if with_colors:
+        assert out.status == REGISTERED and out.res.num_inliers >= 30, out.message
+        assert _errors(out.T_cam_from_cloud, np.eye(4))[0] < 0.015
+    else:
+        assert out.status == REJECTED and "5 inliers < min_inliers" in out.message
+
+
+def test_the_prediction_is_aligned_when_the_network_gives_no_pose():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    reg = _Weak(100, np.eye(4), None, None)
+    loc = _localizer(reg, flow_tracking=False)         # every image goes to the network
+    loc.set_map(points.astype(np.float32), colors, "map")
+    loc.set_prior(np.eye(4))
+    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
+    T_true = _pose(0.5, [0.02, 0.0, 0.0])
+    out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K, SECOND + SECOND // 10)
+    assert out.status == REGISTERED and reg.calls == 2, out.message
+    assert "the network: too few matches" in out.message
+    assert out.res.pnp_seeding == "the prediction aligned to the map's colours"
+    assert _errors(out.T_cam_from_cloud, T_true)[0] < 0.015
+    # without colours the network's failure stands
+    loc.set_map(points.astype(np.float32), None, "map")
+    loc.set_prior(np.eye(4))
+    reg.poses[:0] = [np.eye(4)]
+    loc.localize(np.dstack([texture] * 3), K, 2 * SECOND)
+    out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K, 2 * SECOND + SECOND // 10)
+    assert out.status != REGISTERED and "too few matches" in out.message
