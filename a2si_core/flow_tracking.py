@@ -243,10 +243,12 @@ class AnchorCorrection:
         self.cfg = cfg
         self.reset()
 
-    def reset(self) -> None:
-        """A new anchor: its registration is the only sample."""
-        self.samples: list[np.ndarray] = [np.eye(4)]
-        self.current = np.eye(4)
+    def reset(self, D: np.ndarray | None = None) -> None:
+        """A new anchor: its registration is the only sample (identity), or ``D``, a
+        correction known on its own (an alignment to the map's colours)."""
+        D = np.eye(4) if D is None else np.asarray(D, np.float64)
+        self.samples: list[np.ndarray] = [D]
+        self.current = D
 
     def add(self, T_flow: np.ndarray, T_registered: np.ndarray) -> None:
         """A registration ``T_registered`` of an image the flow posed at ``T_flow``."""

@@ -272,16 +272,13 @@ class Localizer:
                 self.flow.start_check(image, K, T_flow, res.T_cam_from_cloud, pts[idx],
                                       None if colors is None else colors[idx])
                 note += self._collect_check()     # finished already without the worker
+        if self.flow.align_due():      # on the worker thread, as the checks
+            self.flow.start_alignment(gray, K, T_flow, T_flow @ self.flow.D,
+                                      self._map_view(T_flow @ self.flow.D, K, image.shape))
+            note += self._collect_check()     # finished already without the worker
         res.T_cam_from_cloud = T_flow @ self.flow.D
-        aligned = None
-        if self.flow.align_due():
-            aligned, align_note = self._align(image, gray, K, res)
-            note += align_note
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
-        if aligned is not None and outcome.status == REGISTERED:
-            self.flow.anchor(gray, K, res.T_cam_from_cloud, aligned.points,
-                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0], True)
-        elif self.flow.needs_tracks:
+        if self.flow.needs_tracks:
             self.flow.add_tracks(gray, K, T_flow, self._map_view(T_flow, K, image.shape)[0])
         return outcome
 
@@ -294,9 +291,9 @@ class Localizer:
         return out, note
 
     def _collect_check(self, wait: bool = False) -> str:
-        """A finished check into the flow's correction (``MapFlow.collect``); a correction
-        that moves the pose more than ``jump_noise`` is no jump for the gate: the checks
-        that agree on it re-initialise the pose."""
+        """A finished check or alignment into the flow's correction (``MapFlow.collect``); a
+        correction that moves the pose more than ``jump_noise`` is no jump for the gate: it
+        re-initialises the pose."""
         note, moved = self.flow.collect(self.p["min_inliers"], wait)
         self._corrected(moved)
         return note

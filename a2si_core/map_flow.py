@@ -141,14 +141,29 @@ class MapFlow:
 
     def align_due(self) -> bool:
         """Count this flow pose; True when it is the alignment ``interval``-th since the
-        tracks were anchored or the last alignment was tried (a failed one is tried again
-        ``interval`` images later, not at every image)."""
+        tracks were anchored or the last alignment began (a failed one is tried again
+        ``interval`` images later, not at every image) and no check or alignment is in
+        flight."""
         self.unaligned += 1
         interval = self.aligner.cfg.interval
-        due = self.aligner.cfg.enabled and bool(interval) and self.unaligned >= interval
-        if due:
-            self.unaligned = 0
-        return due
+        return self.aligner.cfg.enabled and bool(interval) and self.unaligned >= interval \
+            and self._job is None
+
+    def start_alignment(self, gray: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
+                        T_pose: np.ndarray, view: tuple) -> None:
+        """Align ``gray`` at its published pose ``T_pose`` to ``view`` = (map points in view,
+        their colours or None), on the worker thread like a check (an alignment costs
+        40-100 ms, several camera images at 30 Hz); ``collect`` takes the result: the
+        correction becomes the alignment's own, ``T_true ~ T_flow @ D``."""
+        self.unaligned = 0
+        points, colors = view
+        if colors is None or len(points) < 2:
+            return
+        if self.spacing is None:
+            self.spacing = map_spacing(points)
+        future = self._pool.submit(self.aligner.align, gray, K, T_pose, points, colors,
+                                   self.spacing)
+        self._job = (future, T_flow, self._anchor_id)
 
     @property
     def needs_tracks(self) -> bool:
@@ -193,6 +208,8 @@ class MapFlow:
             return f"; check: refused: {exc}", 0.0
         if anchor != self._anchor_id:
             return "", 0.0                # the tracks it checked are gone
+        if isinstance(reg, Alignment):
+            return self._aligned(reg, T_flow)
         if not reg.registered or reg.num_inliers < min_inliers:
             return "; check: not registered", 0.0
         self.correction.add(T_flow, reg.T_cam_from_cloud)
@@ -205,3 +222,17 @@ class MapFlow:
                     f"registrations agree"), 0.0
         return (f"; check: registered, the correction from {support} of {total} "
                 f"registrations moved the pose {moved:.2f} m"), moved
+
+    def _aligned(self, out: Alignment, T_flow: np.ndarray) -> tuple[str, float]:
+        """A finished alignment of an image the flow posed at ``T_flow``: its correction
+        replaces the anchor's (and is the sample later checks are compared with)."""
+        if not out.aligned:
+            self.aligned = False          # the checks resume
+            return f"; not aligned to the map's colours: {out.reason}", 0.0
+        before = T_flow @ self.D
+        self.D = invert_transform(T_flow) @ out.T_cam_from_map
+        self.correction.reset(self.D)
+        self.aligned = True
+        moved, _ = pose_jump(before, T_flow @ self.D)
+        return (f"; aligned to the map's colours ({out.num_inliers} inliers), the correction "
+                f"moved the pose {moved:.2f} m"), moved

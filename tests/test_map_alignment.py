@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from a2si_core.geometry import make_transform
 from a2si_core.localizer import REGISTERED, REJECTED, Localizer
 from a2si_core.map_alignment import AlignConfig, MapAligner, map_spacing
 from a2si_core.node_params import defaults
@@ -114,28 +115,38 @@ def test_the_localizer_aligns_a_registration_when_the_map_has_colours(with_color
         assert position == pytest.approx(0.08, abs=1e-6) and "aligned" not in out.message
 
 
-def test_one_flow_pose_in_interval_is_aligned_and_anchors_the_tracks():
+@pytest.mark.parametrize("background", [False, True])
+def test_one_flow_pose_in_interval_is_aligned_and_corrects_the_flow(background):
     texture = _texture()
     points, colors = _colored_plane(texture)
-    loc = _localizer(_Registrar(np.eye(4)), map_alignment_interval=2)
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
+         "map_alignment": True, "map_alignment_interval": 2, "max_speed": 0.0,
+         "max_translation_jump": 0.0}
+    loc = Localizer(_Registrar(np.eye(4)), p, map_mode=True, background_checks=background)
     loc.set_map(points.astype(np.float32), colors, "map")
     loc.set_prior(np.eye(4))
     assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
-    anchored, messages = [], []
-    anchor = loc.flow.anchor
-    loc.flow.anchor = lambda *args: (anchored.append(args[2]), anchor(*args))
-    for step in range(1, 5):
+    # the flow's anchor made 8 cm off (as a registration the alignment could not mend)
+    loc.flow.D = make_transform(np.eye(3), [0.08, 0.0, 0.0])
+    errors, messages = [], []
+    for step in range(1, 6):
+        if background and loc.flow._job is not None:
+            loc.flow._job[0].result()          # let the worker finish, as time would
         T_true = _pose(0.5 * step, [0.02 * step, 0.0, 0.0])
         out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K,
                            SECOND + step * SECOND // 10)
         assert out.status == REGISTERED and "optical flow" in out.message, out.message
-        assert _errors(out.T_cam_from_cloud, T_true)[0] < 0.015
+        errors.append(_errors(out.T_cam_from_cloud, T_true)[0])
         messages.append("aligned to the map's colours" in out.message)
-    assert messages == [False, True, False, True]
-    assert len(anchored) == 2 and loc.flow.tracks.active      # anchored at each aligned pose
+    assert errors[0] > 0.07                                    # the anchor's error, kept
+    # the second flow pose is aligned: at once offline, at the next image on the worker
+    assert max(errors[3 if background else 1:]) < 0.015, errors
+    assert messages == ([False, False, True, False, True] if background else
+                        [False, True, False, True, False])
+    assert loc.flow.aligned and loc.flow.tracks.active
     # off: the flow alone, no alignment
     loc.set_params({**loc.p, "map_alignment": False})
-    out = loc.localize(np.dstack([_view(texture, _pose(2.5, [0.1, 0.0, 0.0]))] * 3), K,
+    out = loc.localize(np.dstack([_view(texture, _pose(3.0, [0.12, 0.0, 0.0]))] * 3), K,
                        2 * SECOND)
     assert "aligned" not in out.message
 
