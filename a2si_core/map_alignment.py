@@ -8,10 +8,11 @@ pose can be drawn: the map crop is rendered at the pose by z-buffered point spla
 voxels are a pixel or two apart), corners of the rendering are followed into the camera image
 by pyramidal Lucas-Kanade (forward-backward checked), each corner's 3-D point is the
 rendering's depth, and PnP over the followed pixels is the refined pose. A second round
-renders at that pose. On procedural rooms 10-30 cm / 2-4 deg errors came back within 2 cm
-(docs/experiments.md, 2026-12-24 fourth session); a pose a metre off renders a different view
-that Lucas-Kanade cannot follow, so the alignment fails instead of moving it. Nothing is
-learnt and no depth image is used; a colourless map (a lidar's) cannot be aligned.
+renders at that pose when the first moved it. On procedural rooms 10-30 cm / 2-4 deg errors
+came back within 2 cm (docs/experiments.md, 2026-12-24 fourth session); a pose a metre off
+renders a different view that Lucas-Kanade cannot follow, so the alignment fails instead of
+moving it. Nothing is learnt and no depth image is used; a colourless map (a lidar's)
+cannot be aligned. How the node uses it: a2si_core.map_flow and docs/ros.md.
 
     aligner = MapAligner(AlignConfig(enabled=True))
     out = aligner.align(gray, K, T_cam_from_map, crop_points, crop_colors, spacing)

@@ -1,7 +1,8 @@
 """Map mode's optical-flow tracking as the Localizer runs it: the tracks
 (``flow_tracking.FlowTracker``), the anchor's correction (``flow_tracking.AnchorCorrection``)
-and the check registrations that feed it, on a worker thread in the node, and the alignment
-of poses to a coloured map (``map_alignment.MapAligner``) that anchors the tracks anew.
+and what feeds it on a worker thread in the node: check registrations, or alignments of
+flow poses to a coloured map (``map_alignment.MapAligner``), whose correction replaces the
+anchor's; registrations are aligned in the caller's thread (``align``).
 
 The Localizer owns the map and the acceptance gate; it hands this object the crops it
 needs and publishes what it returns:
@@ -11,8 +12,10 @@ needs and publishes what it returns:
     note, moved = flow.collect(min_inliers)      # a finished check updates the correction
     if flow.check_due():
         flow.start_check(image, K, T_flow, T_pose, crop_points, crop_colors)
-    flow.anchor(gray, K, T, inliers, crop)       # an accepted registration: tracks anew
+    if flow.align_due():
+        flow.start_alignment(gray, K, T_flow, T_pose, (crop, crop_colors))
     out, note, moved = flow.align(image, K, res, (crop, crop_colors))  # res's pose refined
+    flow.anchor(gray, K, T, inliers, crop)       # an accepted registration: tracks anew
 
 Poses are ``T_cam_from_map``. ``T_flow`` is the flow's own pose (in which its tracks live);
 the published one is ``T_flow @ correction``.

@@ -158,9 +158,11 @@ PARAMETERS: dict[str, tuple] = {
     "flow_correction_support": (2, "agreeing registrations (the anchor's counts) the flow's "
                                 "correction needs", (1, 1000), False),
     "map_alignment": (True, "map mode, maps with colours: refine each registration, and one "
-                      "optical-flow pose in map_alignment_interval, by aligning the image to the "
-                      "map rendered at the pose (a2si_core/map_alignment.py); the flow's tracks "
-                      "are anchored anew at an aligned pose", None, False),
+                      "optical-flow pose in map_alignment_interval (on the worker thread), by "
+                      "aligning the image to the map rendered at the pose "
+                      "(a2si_core/map_alignment.py); an aligned registration's inliers count "
+                      "for min_inliers, and with no pose from the network the prediction is "
+                      "aligned", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),

@@ -183,7 +183,9 @@ register_node:
     flow_correction_support: 2
     # Maps with colours: refine each registration, and one optical-flow pose in
     # map_alignment_interval, by aligning the image to the map rendered at the pose
-    # (a2si_core/map_alignment.py, 40-100 ms); the flow is anchored anew at an aligned pose.
+    # (a2si_core/map_alignment.py, 40-100 ms); a flow pose's alignment runs on the worker
+    # thread and its correction replaces the flow anchor's; an aligned registration's
+    # inliers count for min_inliers; with no pose from the network, the prediction aligned.
     map_alignment: true
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
