@@ -35,6 +35,8 @@ def test_product_benchmark_json(shared_data, tmp_path):
     assert set(flow["stages_ms"]) == {"flow", "crop", "add_tracks"}
     assert flow["map_points"] == data["map"]["points"] and flow["peak_rss_mb"] > 0
     assert 0 <= flow["lost"] <= flow["frames"] and 0 <= flow["rr"] <= 1
+    # 8 flow images: none is the alignment interval's (10) -th, so no alignment to time
+    assert flow["alignment_ms"] is None and flow["aligned"] is None
     for r in rows:
         for key in ROW_KEYS:
             assert key in r, key

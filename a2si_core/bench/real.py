@@ -41,7 +41,8 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
 
     Writes ``out_dir/frames.npz`` (images (F,H,W,3) uint8, K (F,3,3), T_cam_from_world (F,4,4),
     T_cam_from_fragment (F,4,4), fragment points concatenated (sum N_f,3) float32 with their
-    offsets (F+1,), names) and ``out_dir/map.npy`` ((N,3) float32, world frame).
+    offsets (F+1,), names), ``out_dir/map.npy`` ((N,3) float32, world frame) and
+    ``out_dir/map_colors.npy`` ((N,3) uint8 RGB, the voxels' mean colours).
     Images: positions 0, ``image_stride``, ... of the ``frames`` selection (the first
     ``max_frames``), each with the fragment of its own 25-frame window (as
     ``a2si-bag-convert`` pairs them). ``build_ms`` is the map's fusion time, whether its
@@ -49,7 +50,7 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
     Returns {frames, map: {frames, points, build_ms}, sequence}.
     """
     from a2si_core.data.fragments import (FRAGMENT_FRAMES, VOXEL_SIZE, fragment_windows,
-                                          fuse_fragment, voxel_downsample)
+                                          fuse_fragment, voxel_means)
     from a2si_core.geometry import invert_transform, transform_points
 
     seq = one_sequence(root, scene, frame_slice(frames))
@@ -65,7 +66,9 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
         key = (window[0].index, window[-1].index)
         if key not in fused:
             t0 = time.perf_counter()
-            fused[key] = (fuse_fragment(window), 1000.0 * (time.perf_counter() - t0))
+            # with colours: the map's are the alignment's (the flow rows)
+            fused[key] = (fuse_fragment(window, with_colors=True),
+                          1000.0 * (time.perf_counter() - t0))
         return fused[key]
 
     images, Ks, T_world, T_frag, clouds, names = [], [], [], [], [], []
@@ -85,16 +88,19 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
     map_seq = one_sequence(root, scene, frame_slice(map_frames))
     chunks = [map_seq.frames[i:i + FRAGMENT_FRAMES]
               for i in range(0, len(map_seq.frames), FRAGMENT_FRAMES)]
-    parts, build_ms = [], 0.0
+    parts, color_parts, build_ms = [], [], 0.0
     for chunk in tqdm(chunks, desc="bench: map", unit="window"):
         frag, ms = fuse(chunk)
         t0 = time.perf_counter()
         parts.append(transform_points(frag.T_world_from_fragment, frag.points.astype(np.float64)))
+        color_parts.append(frag.colors.astype(np.float64))
         build_ms += ms + 1000.0 * (time.perf_counter() - t0)
     t0 = time.perf_counter()
-    world_map = voxel_downsample(np.concatenate(parts), VOXEL_SIZE)
+    points, rgb = voxel_means(np.concatenate(parts), VOXEL_SIZE, np.concatenate(color_parts))
+    world_map = np.ascontiguousarray(points, dtype=np.float32)
     build_ms += 1000.0 * (time.perf_counter() - t0)
     np.save(out_dir / "map.npy", world_map)
+    np.save(out_dir / "map_colors.npy", np.clip(np.round(rgb), 0, 255).astype(np.uint8))
     return {"frames": names, "sequence": f"{seq.scene}/{seq.name}",
             "map": {"frames": map_frames, "points": int(len(world_map)), "build_ms": build_ms}}
 
