@@ -203,12 +203,15 @@ class Localizer:
         if res.registered:
             aligned, align_note = self._align(image, gray, K, res)
             note += align_note
-        elif predicted is not None:    # no pose from the network: the prediction, aligned
-            view = self._map_view(predicted, K, image.shape)
+        refused = "" if res.registered else res.reason
+        if aligned is None and res.registered:
+            refused = self.rejection(stamp_ns, res, cloud_frame)
+        if refused and predicted is not None:   # no pose the gate takes: the prediction,
+            view = self._map_view(predicted, K, image.shape)   # aligned
             got, aligned, align_note = self.flow.align_prediction(
                 image if gray is None else gray, K, predicted, view)
             res, note = (res, note) if got is None else \
-                (got, f" (the network: {res.reason}{note}){align_note}")
+                (got, f" (the network: {refused}{note}){align_note}")
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],

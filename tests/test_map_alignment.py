@@ -240,3 +240,16 @@ def test_the_prediction_is_aligned_when_the_network_gives_no_pose():
     loc.localize(np.dstack([texture] * 3), K, 2 * SECOND)
     out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K, 2 * SECOND + SECOND // 10)
     assert out.status != REGISTERED and "too few matches" in out.message
+
+
+def test_the_prediction_is_aligned_when_the_gate_refuses_the_networks_pose():
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    far = _pose(0.0, [0.9, 0.0, 0.0])      # the network's pose: a jump from the prior
+    loc = _localizer(_Weak(100, far))
+    loc.set_map(points.astype(np.float32), colors, "map")
+    loc.set_prior(_pose(1.0, [0.04, 0.0, 0.0]))              # a prior 4 cm off the truth
+    out = loc.localize(np.dstack([texture] * 3), K, SECOND)
+    assert out.status == REGISTERED, out.message
+    assert "the network: implausible jump" in out.message
+    assert _errors(out.T_cam_from_cloud, np.eye(4))[0] < 0.015
