@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 430 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 440 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).
@@ -212,6 +212,13 @@ class Localizer:
                 image if gray is None else gray, K, predicted, view)
             res, note = (res, note) if got is None else \
                 (got, f" (the network: {refused}{note}){align_note}")
+        if predicted is None and aligned is None and res.registered and \
+                self.flow.aligner.cfg.enabled and self.map_colors is not None:
+            # a recovery or search has no pose to be judged against; on a map with colours
+            # one the alignment cannot confirm is a look-alike more often than not
+            self.on_failure()
+            return Outcome(REJECTED, f"rejected: the map's colours do not confirm this "
+                           f"re-initialisation{note}", res, cloud_frame, time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],

@@ -253,3 +253,34 @@ def test_the_prediction_is_aligned_when_the_gate_refuses_the_networks_pose():
     assert out.status == REGISTERED, out.message
     assert "the network: implausible jump" in out.message
     assert _errors(out.T_cam_from_cloud, np.eye(4))[0] < 0.015
+
+
+class _Always(_Registrar):
+    """Registers every call (every search crop) at one pose."""
+
+    def __init__(self, T):
+        super().__init__()
+        self.T = T
+
+    def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
+                 image_cache=None):
+        self.poses.append(self.T)
+        return super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
+
+
+@pytest.mark.parametrize("pose, with_colors, accepted", [
+    ("near", True, True), ("far", True, False), ("far", False, True)])
+def test_a_search_result_must_align_on_a_map_with_colours(pose, with_colors, accepted):
+    texture = _texture()
+    points, colors = _colored_plane(texture)
+    T = _pose(1.0, [0.05, 0.0, 0.0]) if pose == "near" else _pose(0.0, [0.9, 0.0, 0.0])
+    p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 2,
+         "flow_tracking": True, "map_alignment": True}
+    loc = Localizer(_Always(T), p, map_mode=True)
+    loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
+    out = loc.localize(np.dstack([texture] * 3), K, SECOND)          # no prior: the search
+    assert (out.status == REGISTERED) == accepted, out.message
+    if not accepted:
+        assert out.status == REJECTED and "do not confirm" in out.message
+    elif with_colors:
+        assert _errors(out.T_cam_from_cloud, np.eye(4))[0] < 0.015
