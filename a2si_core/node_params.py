@@ -161,8 +161,8 @@ PARAMETERS: dict[str, tuple] = {
                       "optical-flow pose in map_alignment_interval (on the worker thread), by "
                       "aligning the image to the map rendered at the pose "
                       "(a2si_core/map_alignment.py); an aligned registration's inliers count "
-                      "for min_inliers, and with no pose from the network the prediction is "
-                      "aligned", None, False),
+                      "for min_inliers, with no pose from the network the prediction is aligned, "
+                      "and a recovery or search result must align", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),

@@ -185,7 +185,8 @@ register_node:
     # map_alignment_interval, by aligning the image to the map rendered at the pose
     # (a2si_core/map_alignment.py, 40-100 ms); a flow pose's alignment runs on the worker
     # thread and its correction replaces the flow anchor's; an aligned registration's
-    # inliers count for min_inliers; with no pose from the network, the prediction aligned.
+    # inliers count for min_inliers; with no pose from the network (or one the gate refuses),
+    # the prediction aligned; a recovery or search result must align to be accepted.
     map_alignment: true
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
