@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 440 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 450 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).
@@ -199,26 +199,12 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
-        aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
-        if res.registered:
-            aligned, align_note = self._align(image, gray, K, res)
-            note += align_note
-        refused = "" if res.registered else res.reason
-        if aligned is None and res.registered:
-            refused = self.rejection(stamp_ns, res, cloud_frame)
-        if refused and predicted is not None:   # no pose the gate takes: the prediction,
-            view = self._map_view(predicted, K, image.shape)   # aligned
-            got, aligned, align_note = self.flow.align_prediction(
-                image if gray is None else gray, K, predicted, view)
-            res, note = (res, note) if got is None else \
-                (got, f" (the network: {refused}{note}){align_note}")
-        if predicted is None and aligned is None and res.registered and \
-                self.flow.aligner.cfg.enabled and self.map_colors is not None:
-            # a recovery or search has no pose to be judged against; on a map with colours
-            # one the alignment cannot confirm is a look-alike more often than not
+        res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
+                                                                    res, cloud_frame, note)
+        if unconfirmed:
             self.on_failure()
-            return Outcome(REJECTED, f"rejected: the map's colours do not confirm this "
-                           f"re-initialisation{note}", res, cloud_frame, time.monotonic() - t0)
+            return Outcome(REJECTED, f"rejected: {unconfirmed}{note}", res, cloud_frame,
+                           time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
@@ -291,6 +277,32 @@ class Localizer:
         if self.flow.needs_tracks:
             self.flow.add_tracks(gray, K, T_flow, self._map_view(T_flow, K, image.shape)[0])
         return outcome
+
+    def _align_registration(self, image: np.ndarray, gray, K: np.ndarray, stamp_ns: int, res,
+                            cloud_frame: str, note: str):
+        """The map's colours applied to a network result (``map_alignment``): its pose
+        aligned; when the gate would refuse it (or there is none) and the tracker predicts a
+        pose, that prediction aligned instead; a re-initialisation (no prediction: recovery,
+        search) that does not align is unconfirmed. Returns (result, alignment or None, note,
+        why it is unconfirmed or '')."""
+        aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
+        if res.registered:
+            aligned, align_note = self._align(image, gray, K, res)
+            note += align_note
+        refused = res.reason if not res.registered else \
+            "" if aligned is not None else self.rejection(stamp_ns, res, cloud_frame)
+        if refused and predicted is not None:
+            view = self._map_view(predicted, K, image.shape)
+            got, aligned, align_note = self.flow.align_prediction(
+                image if gray is None else gray, K, predicted, view)
+            if got is not None:
+                res, note = got, f" (the network: {refused}{note}){align_note}"
+        if predicted is None and aligned is None and res.registered and \
+                self.flow.aligner.cfg.enabled and self.map_colors is not None:
+            # nothing judges a recovery or search: on a map with colours, one the alignment
+            # cannot confirm was a look-alike more often than not (docs/experiments.md)
+            return res, None, note, "the map's colours do not confirm this re-initialisation"
+        return res, aligned, note, ""
 
     def _align(self, image: np.ndarray, gray, K: np.ndarray, res):
         """(the alignment or None, its note): ``res``'s pose refined in place by the map's
