@@ -30,8 +30,8 @@ from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker, t
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import AlignConfig, Alignment, MapAligner, map_spacing
-from a2si_core.registrar import RegistrationResult
 from a2si_core.pose_solver import InlineExecutor
+from a2si_core.registrar import RegistrationResult
 
 
 class MapFlow:
@@ -53,11 +53,11 @@ class MapFlow:
         self.spacing: float | None = None
         self._pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-check")
                       if background_checks else InlineExecutor())
-        # a check in flight: (future of the registration, T_flow of its image, its anchor)
+        # a check or alignment in flight: (its future, T_flow of its image, its anchor)
         self._job: tuple | None = None
         self._anchor_id = 0
-        # the tracks were anchored at a pose aligned to the map's colours, and no alignment
-        # failed since: no check registrations then (see ``check_due``)
+        # the flow's pose comes from an alignment to the map's colours (its anchor's, or an
+        # alignment's correction), and no alignment failed since: no checks (``check_due``)
         self.aligned = False
         self.reset()
 
@@ -102,9 +102,9 @@ class MapFlow:
 
     def align(self, image: np.ndarray, K: np.ndarray, res, view: tuple
               ) -> tuple[Alignment | None, str, float]:
-        """Refine ``res.T_cam_from_cloud`` (a registration or flow pose of ``image``, RGB or
-        grey) in place by aligning ``image`` to ``view`` = (map points in view, their colours
-        or None). Returns (the alignment, or None when not aligned; the note for the outcome's
+        """Refine ``res.T_cam_from_cloud`` (a registration of ``image``, RGB or grey, or a
+        prediction) in place by aligning ``image`` to ``view`` = (map points in view, their
+        colours or None); a flow pose's alignment is ``start_alignment``'s. Returns (the alignment, or None when not aligned; the note for the outcome's
         message; how far (m) it moved the pose). Nothing while it is off or the map has no
         colours."""
         points, colors = view
@@ -128,9 +128,9 @@ class MapFlow:
 
     def align_prediction(self, image: np.ndarray, K: np.ndarray, T_predicted: np.ndarray,
                          view: tuple) -> tuple[RegistrationResult | None, Alignment | None, str]:
-        """The network gave no pose: (a registered result of ``T_predicted`` aligned to the
-        map's colours, the alignment, its note), or (None, None, note) when it does not
-        align."""
+        """The network gave no pose, or one the gate refuses: (a registered result of
+        ``T_predicted`` aligned to the map's colours, the alignment, its note), or (None,
+        None, note) when it does not align."""
         res = RegistrationResult(True, T_predicted, np.zeros((0, 2)), np.zeros((0, 3)),
                                  np.zeros(0), np.zeros(0, bool), 0, 0.0)
         out, note, _ = self.align(image, K, res, view)
