@@ -47,8 +47,9 @@ class AlignConfig:
     # Refine map-mode poses by aligning the image to the map's colours; False = never (the
     # node's parameter map_alignment defaults to true).
     enabled: bool = False
-    # While the optical flow gives poses, one image in this many is aligned, and the flow is
-    # anchored anew at the aligned pose; 0 = only the network's registrations are aligned.
+    # While the optical flow gives poses, one image in this many is aligned, and the
+    # alignment's correction replaces the flow anchor's (a2si_core.map_flow); 0 = only the
+    # network's registrations (and predictions) are aligned.
     interval: int = 10
     # Rendering and Lucas-Kanade at this fraction of the image size: a 2.5 cm map seen from
     # 1-3 m is a voxel every 2-7 px of a 480 x 640 image, every 1-3 px at half size.
@@ -85,6 +86,8 @@ class AlignConfig:
     # surface): it is a refinement, not a search.
     max_correction_m: float = 0.5
     max_correction_deg: float = 10.0
+    # The point splatting (training's renderer), without inpainting: a pixel no point reaches
+    # has no depth, and must not become a corner.
     render: RenderConfig = field(default_factory=lambda: RenderConfig(inpaint_image=False))
 
     def __post_init__(self) -> None:
