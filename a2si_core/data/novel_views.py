@@ -1,8 +1,10 @@
 """Novel training views: a coloured cloud fused from real RGB-D frames, rendered from camera
 poses near (and beyond) the recorded ones by z-buffered point splatting.
 
-Training data only: the renderer makes images the recorded trajectory never saw, so that
-matching is trained on views that are not memorised; inference never sees a rendered view.
+For training: the renderer makes images the recorded trajectory never saw, so that matching
+is trained on views that are not memorised; the network never sees a rendered view at
+inference. ``render_view`` is also what map mode's alignment to a coloured map draws the
+map with (a2si_core.map_alignment), at half the image size and without inpainting.
 
 - **Fusion** (``fuse_colored_cloud``): every ``pixel_stride``-th valid depth pixel of each
   frame (<= ``max_depth``) is back-projected with its colour, moved into the world by the
