@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 450 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 440 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).
@@ -269,8 +269,9 @@ class Localizer:
                                       None if colors is None else colors[idx])
                 note += self._collect_check()     # finished already without the worker
         if self.flow.align_due():      # on the worker thread, as the checks
-            self.flow.start_alignment(gray, K, T_flow, T_flow @ self.flow.D,
-                                      self._map_view(T_flow @ self.flow.D, K, image.shape))
+            T_pose = T_flow @ self.flow.D
+            self.flow.start_alignment(gray, K, T_flow, T_pose,
+                                      self._map_view(T_pose, K, image.shape))
             note += self._collect_check()     # finished already without the worker
         res.T_cam_from_cloud = T_flow @ self.flow.D
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
@@ -286,15 +287,17 @@ class Localizer:
         search) that does not align is unconfirmed. Returns (result, alignment or None, note,
         why it is unconfirmed or '')."""
         aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
+        picture = image if gray is None else gray       # grey when the flow made it
         if res.registered:
-            aligned, align_note = self._align(image, gray, K, res)
+            view = self._map_view(res.T_cam_from_cloud, K, image.shape)
+            aligned, align_note, moved = self.flow.align(picture, K, res, view)
+            self._corrected(moved)
             note += align_note
         refused = res.reason if not res.registered else \
             "" if aligned is not None else self.rejection(stamp_ns, res, cloud_frame)
         if refused and predicted is not None:
             view = self._map_view(predicted, K, image.shape)
-            got, aligned, align_note = self.flow.align_prediction(
-                image if gray is None else gray, K, predicted, view)
+            got, aligned, align_note = self.flow.align_prediction(picture, K, predicted, view)
             if got is not None:
                 res, note = got, f" (the network: {refused}{note}){align_note}"
         if predicted is None and aligned is None and res.registered and \
@@ -303,14 +306,6 @@ class Localizer:
             # cannot confirm was a look-alike more often than not (docs/experiments.md)
             return res, None, note, "the map's colours do not confirm this re-initialisation"
         return res, aligned, note, ""
-
-    def _align(self, image: np.ndarray, gray, K: np.ndarray, res):
-        """(the alignment or None, its note): ``res``'s pose refined in place by the map's
-        colours (``MapFlow.align``)."""
-        view = self._map_view(res.T_cam_from_cloud, K, image.shape)
-        out, note, moved = self.flow.align(image if gray is None else gray, K, res, view)
-        self._corrected(moved)
-        return out, note
 
     def _collect_check(self, wait: bool = False) -> str:
         """A finished check or alignment into the flow's correction (``MapFlow.collect``); a

@@ -486,7 +486,8 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
         selected = [i for r in parse_frames(map_frames) for i in r]
         fused = open_sequence(reader_dataset, root, seq.scene, seq.name,
                               f"{selected[0]}:{selected[-1] + 1}").frames
-        fused = [f for f in fused if f.index in set(selected)]
+        keep = set(selected)
+        fused = [f for f in fused if f.index in keep]
         if not fused:
             raise ValueError(f"--map-frames '{map_frames}' selects no frame of "
                              f"{seq.scene}/{seq.name}")
