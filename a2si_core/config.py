@@ -12,6 +12,9 @@ Presets
   RGB input (``a2si_core/model/pretrained_backbone.py``).
 
 Variants (paper Table 2): which of Phase / RAI / Tri-stage / Top-k are on.
+
+Over 400 lines on purpose: one concept, the configuration, and most lines are the comment
+on each knob that the style asks for (the PnP and view-matching sections alone are ~90).
 """
 from __future__ import annotations
 
@@ -175,6 +178,45 @@ class PnPConfig:
 
 
 @dataclass
+class ViewMatchConfig:
+    """Pose from pretrained 2-D matches between the image and renderings of a coloured cloud
+    (``a2si_core/view_matching.py``; not in the paper, nothing learnt on this project's data).
+    Used only when the cloud has colours; a colourless cloud is registered by the network
+    alone. Off by default (the paper's pipeline); the shipped checkpoint's stored settings
+    say whether it is deployed (MODEL_CARD.md)."""
+    enabled: bool = False
+    # Rendering, keypoints and matching at this fraction of the image size: a 2.5 cm fragment
+    # seen from 1-3 m is a voxel every 2-7 px of a 480 x 640 image, every 1-3 px at half size,
+    # where the splats close into surfaces and ALIKED costs a quarter.
+    scale: float = 0.5
+    max_keypoints: int = 1024                 # ALIKED keypoints per image and per rendering
+    # "lightglue": the pretrained ALIKED LightGlue (about 0.5 s per match of 512 keypoints on
+    # one core of this CPU); "nearest": mutual nearest descriptors with a cosine of at least
+    # ``min_similarity`` (about a millisecond), PnP-RANSAC removing what it gets wrong.
+    matcher: Literal["lightglue", "nearest"] = "lightglue"
+    min_similarity: float = 0.0
+    # Render -> match -> PnP rounds per viewpoint: a round renders at the previous round's
+    # pose, whose rendering looks more like the image (more, better matches); a round that
+    # moved the pose less than 1 cm / 0.5 deg is the last.
+    rounds: int = 2
+    # Viewpoints are tried in order (the cloud's frame, then the network's pose): False = the
+    # first that gives a pose is kept (the next costs a rendering and its keypoints only when
+    # it failed); True = all are tried and the pose with the most inliers is kept.
+    all_viewpoints: bool = False
+    # PnP over the matches (camera pixels of the image, RANSAC then the Cauchy refit at the
+    # same scale) and the inliers a pose needs to replace the network's.
+    reprojection_px: float = 4.0
+    iterations: int = 1000
+    min_inliers: int = 30
+    # A viewpoint whose rendering covers less of the image than this is not matched (the
+    # cloud is behind it or out of its view).
+    min_coverage: float = 0.1
+    # A rendered keypoint whose 3x3 depths spread by more than this fraction of its depth lies
+    # on an occluding edge, where the rendering's depth mixes two surfaces: no 3-D point.
+    max_depth_spread: float = 0.05
+
+
+@dataclass
 class ModelConfig:
     """The whole model's configuration: one sub-config per component, plus the preset and variant
     names it was made from and the network's input size. Built by ``make_config``."""
@@ -188,6 +230,7 @@ class ModelConfig:
     agents: AgentConfig = field(default_factory=AgentConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    view: ViewMatchConfig = field(default_factory=ViewMatchConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Nested plain dict of every field (what a checkpoint stores); ``from_dict`` inverts it."""
@@ -218,7 +261,8 @@ class ModelConfig:
 
 _SUBCONFIGS = {"image": ImageBackboneConfig, "phase": PhaseConfig, "point": PointBackboneConfig,
                "interaction": InteractionConfig, "agents": AgentConfig,
-               "matching": MatchingConfig, "pnp": PnPConfig}
+               "matching": MatchingConfig, "pnp": PnPConfig,
+               "view": ViewMatchConfig}
 
 
 def _tuplify(value):
@@ -368,14 +412,14 @@ def apply_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
 
 
 # Config sections that do not change the weights: they may be overridden at load time.
-INFERENCE_SECTIONS = ("matching.", "pnp.")
+INFERENCE_SECTIONS = ("matching.", "pnp.", "view.")
 
 
 def apply_inference_overrides(cfg: ModelConfig, overrides: list[str]) -> ModelConfig:
-    """``apply_overrides`` restricted to the matching and PnP settings, which a trained model's
-    weights do not depend on; any other key is a ValueError naming it."""
+    """``apply_overrides`` restricted to the matching, PnP and view-matching settings, which a
+    trained model's weights do not depend on; any other key is a ValueError naming it."""
     shaping = [o for o in overrides if not o.strip().startswith(INFERENCE_SECTIONS)]
     if shaping:
-        raise ValueError(f"only {' and '.join(s + '*' for s in INFERENCE_SECTIONS)} settings may "
+        raise ValueError(f"only {', '.join(s + '*' for s in INFERENCE_SECTIONS)} settings may "
                          f"change for trained weights, not: {', '.join(shaping)}")
     return apply_overrides(cfg, overrides)

@@ -436,8 +436,10 @@ class Localizer:
         and seeding PnP, unless pnp_seeded_iterations is 0)."""
         p = self.p
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
+        # view_match=False: the view step is decided for fragment mode only so far
+        # (docs/experiments.md, 2026-12-24 fifth session); map mode has the alignment
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed)
+                                      prior=seed, view_match=False)
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

@@ -57,6 +57,7 @@ from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image,
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pose_solver import PoseSolver
 from a2si_core.tracking import TrackingConfig
+from a2si_core.view_matching import ViewMatcher
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,10 @@ class RegistrationResult:
     num_outlier_points: int = 0      # far outliers removed (localization.far_outliers)
     pnp_iterations: int = 0          # RANSAC iterations run (fewer when a prior agreed)
     pnp_seeding: str = ""            # the seeding decision ("no prior", "prior agrees: ...")
+    # "network", or "view": the pose is the view step's (``cfg.view``, a2si_core/view_matching),
+    # whose PnP inliers are ``view_inliers``; pixels/points/inliers stay the network's matches.
+    pose_source: str = "network"
+    view_inliers: int = 0
 
 
 @dataclass
@@ -126,6 +131,10 @@ class Registrar:
         # refines one of two pose hypotheses beside the other (pose_solver.PoseSolver)
         self._hypothesis_pool = ThreadPoolExecutor(max_workers=1,
                                                    thread_name_prefix="a2si-hypothesis")
+        # the view step's pretrained networks, loaded on its first use (cfg.view), and the
+        # thread that finds the camera image's keypoints beside the network
+        self._view_matcher: ViewMatcher | None = None
+        self._view_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-view")
 
     @property
     def min_image_size(self) -> tuple[int, int]:
@@ -168,7 +177,8 @@ class Registrar:
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray | None = None, prior: np.ndarray | None = None,
                  global_hypothesis: bool | None = None,
-                 image_cache: ImageCache | None = None) -> RegistrationResult:
+                 image_cache: ImageCache | None = None,
+                 view_match: bool | None = None) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -191,6 +201,11 @@ class Registrar:
             image_cache: optional ``ImageCache`` of this image: its image features are used
                 when it holds this image and K, and stored otherwise (the same result as
                 without it; "image_backbone" and "phase" then time 0 ms).
+            view_match: run the view step (``cfg.view``: the coloured cloud rendered from the
+                cloud's frame, then from the network's pose, matched to the image by
+                pretrained ALIKED keypoints; its pose replaces the network's when it has
+                ``view.min_inliers`` PnP inliers) for this call; None = ``cfg.view.enabled``.
+                Needs ``colors``; a colourless cloud is registered by the network alone.
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -229,6 +244,7 @@ class Registrar:
             points = transform_points(prior, points)          # float32 in, float32 out
             prior = np.eye(4)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
+        view_features = self._start_view_features(image, colors, view_match)
         key = None if image_cache is None else _image_key(image, K)
         cached = image_cache is not None and image_cache.key == key
         if cached:
@@ -274,10 +290,13 @@ class Registrar:
         solver = PoseSolver(self.cfg, self.tracking, self._hypothesis_pool)
         pnp, seeding, pixels_net, points_m, scores = solver.solve(
             outputs, inputs.K, pixels_net, points_m, scores, prior, global_hypothesis, timings)
-        T_cam_from_cloud = pnp.T_cam_from_cloud
+        registered, T_cam_from_cloud, reason = pnp.registered, pnp.T_cam_from_cloud, pnp.reason
+        view = self._view_step(image, K, points, colors, pnp, view_features, timings)
+        if view is not None and view.matched:
+            registered, T_cam_from_cloud, reason = True, view.T_cam_from_cloud, ""
         if to_prior is not None:
             points_m = transform_points(invert_transform(to_prior), points_m)
-            if pnp.registered:
+            if registered:
                 T_cam_from_cloud = T_cam_from_cloud @ to_prior
         timings["total"] = 1000.0 * (time.perf_counter() - t0)
 
@@ -285,14 +304,53 @@ class Registrar:
         pixels = np.stack([(pixels_net[:, 0] + 0.5) / sx - 0.5,
                            (pixels_net[:, 1] + 0.5) / sy - 0.5], axis=1)
         count = len(pixels)
-        reason = pnp.reason if pnp.registered else pnp.reason + removed_note
+        if not registered:
+            reason += removed_note
+            if view is not None:
+                reason += f"; view step: {view.reason}"
         return RegistrationResult(
-            registered=pnp.registered, T_cam_from_cloud=T_cam_from_cloud, pixels=pixels,
+            registered=registered, T_cam_from_cloud=T_cam_from_cloud, pixels=pixels,
             points=points_m, scores=scores, inliers=pnp.inliers, num_inliers=pnp.num_inliers,
             inlier_ratio=pnp.num_inliers / count if count else 0.0, timings_ms=timings,
             reason=reason, num_invalid_points=inputs.num_invalid_points,
             num_outlier_points=num_far, pnp_iterations=seeding.iterations,
-            pnp_seeding=seeding.reason)
+            pnp_seeding=seeding.reason,
+            pose_source="view" if view is not None and view.matched else "network",
+            view_inliers=0 if view is None else view.num_inliers)
+
+    def _start_view_features(self, image: np.ndarray, colors: np.ndarray | None,
+                             view_match: bool | None):
+        """The camera image's keypoints for the view step, computed on a worker thread
+        beside the network (torch releases the GIL; a second core runs it), or None when the
+        step does not run for this call."""
+        if view_match is None:
+            view_match = self.cfg.view.enabled
+        if not view_match or colors is None:
+            return None
+        if self._view_matcher is None or self._view_matcher.cfg != self.cfg.view:
+            self._view_matcher = ViewMatcher(self.cfg.view, self.device)
+        return self._view_pool.submit(self._view_matcher.image_features, image)
+
+    def _view_step(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
+                   colors: np.ndarray | None, pnp, view_features, timings: dict[str, float]):
+        """The view step's ``ViewMatch`` (viewpoints: the cloud's frame, which with a prior
+        is the predicted camera, then the network's pose), or None when it does not run
+        (``view_features`` None)."""
+        if view_features is None:
+            return None
+        t0 = time.perf_counter()
+        features = view_features.result()
+        timings["view_features_wait"] = 1000.0 * (time.perf_counter() - t0)
+        # the cloud's frame first: a scan's or fragment's own camera sees most of it, while
+        # the network's pose is often far off in a room it never saw
+        viewpoints = [np.eye(4)]
+        if pnp.registered:
+            viewpoints.append(pnp.T_cam_from_cloud)
+        colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
+        view = self._view_matcher.register(image, K, points, colors, viewpoints,
+                                           features=features)
+        timings["view"] = view.ms
+        return view
 
 
 def search_map(registrar: Registrar, image: np.ndarray, K: np.ndarray, points: np.ndarray,
@@ -309,7 +367,8 @@ def search_map(registrar: Registrar, image: np.ndarray, K: np.ndarray, points: n
     return global_search(
         lambda idx: registrar.register(image, K, points[idx],
                                        None if colors is None else colors[idx],
-                                       global_hypothesis=False, image_cache=cache),
+                                       global_hypothesis=False, image_cache=cache,
+                                       view_match=False),
         crops, np.arange(len(points)), time.monotonic)
 
 

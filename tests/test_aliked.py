@@ -159,6 +159,31 @@ def test_forward_crops_the_padded_levels():
         model.align_x4(x4, 480, 640)
 
 
+@pytest.mark.parametrize("batch,height,width", [
+    (2, 240, 320),   # padded 256 x 320, 8 rows before the image
+    (1, 37, 51),     # padded 64 x 64, all of it after the image
+    (1, 20, 24),     # 32 x 32: the 1 x 1 block4 map, which upsamples to a constant
+])
+def test_sparse_maps_equal_dense_maps(batch, height, width):
+    """The fast path (score head first layer per level, descriptors at chosen pixels from the
+    low-resolution levels) against the full maps, at every pixel and at repeated ones."""
+    torch.manual_seed(2)
+    model = ALIKEDEncoder("aliked-t16").eval()
+    image = torch.rand(batch, 3, height, width, generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode():
+        dense, scores = model.dense_maps(image)
+        pixels, sparse_scores = model.sparse_maps(image)
+        every = torch.arange(height * width)
+        some = torch.tensor([0, width - 1, height * width - 1, 5 * width + 7, 0, 5 * width + 7])
+        got = [(pixels.at(i, every), pixels.at(i, some)) for i in range(batch)]
+    torch.testing.assert_close(sparse_scores, scores, atol=1e-5, rtol=0)
+    assert pixels.dim == model.dim
+    for i, (at_every, at_some) in enumerate(got):
+        want = dense[i].reshape(model.dim, -1).T                         # (H*W, dim)
+        torch.testing.assert_close(at_every, want, atol=1e-5, rtol=0)
+        torch.testing.assert_close(at_some, want[some], atol=1e-5, rtol=0)
+
+
 # ---------------------------------------------------------------------------- loading
 
 def test_missing_package_names_the_install_command(monkeypatch):

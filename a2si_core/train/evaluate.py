@@ -124,6 +124,7 @@ def evaluate_pairs(model_or_registrar, cfg: ModelConfig | None, dataset, device=
                                 pixels=res.pixels, corr_points=res.points, depth=s.depth, K=s.K,
                                 patch_pairs=pairs, patch_overlap=overlap)
             rec.update(num_inliers=int(res.num_inliers), reason=res.reason,
+                       pose_source=res.pose_source, view_inliers=int(res.view_inliers),
                        time_ms=1000.0 * times[-1], seq=s.seq, image_index=s.image_index,
                        fragment=None if s.fragment_frames is None else list(s.fragment_frames),
                        gap=None if s.fragment_frames is None
