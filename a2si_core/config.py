@@ -190,10 +190,12 @@ class ViewMatchConfig:
     # where the splats close into surfaces and ALIKED costs a quarter.
     scale: float = 0.5
     max_keypoints: int = 1024                 # ALIKED keypoints per image and per rendering
-    # "lightglue": the pretrained ALIKED LightGlue (about 0.5 s per match of 512 keypoints on
-    # one core of this CPU); "nearest": mutual nearest descriptors with a cosine of at least
-    # ``min_similarity`` (about a millisecond), PnP-RANSAC removing what it gets wrong.
-    matcher: Literal["lightglue", "nearest"] = "lightglue"
+    # "nearest": mutual nearest descriptors with a cosine of at least ``min_similarity``
+    # (about a millisecond), PnP-RANSAC removing what it gets wrong; "lightglue": the
+    # pretrained ALIKED LightGlue (about 0.5 s per match of 512 keypoints on one core of this
+    # CPU). On the tune set LightGlue (512 keypoints) registered no more pairs than "nearest"
+    # (1024) at 1.6x its time (docs/experiments.md, 2026-12-24 fifth session).
+    matcher: Literal["lightglue", "nearest"] = "nearest"
     min_similarity: float = 0.0
     # Render -> match -> PnP rounds per viewpoint: a round renders at the previous round's
     # pose, whose rendering looks more like the image (more, better matches); a round that

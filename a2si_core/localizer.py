@@ -34,6 +34,8 @@ from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
+# the view_matching switch as Registrar.register's view_match (None = the model config's)
+_SWITCH = {"model": None, "on": True, "off": False}
 
 
 @dataclass
@@ -186,7 +188,8 @@ class Localizer:
         map around the prior, or by a global search. Refused input raises InputError."""
         t0 = time.monotonic()
         if not self.map_mode:
-            res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior)
+            res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior,
+                                          view_match=_SWITCH[self.p["view_matching"]])
             note = "" if cloud_prior is None else " (prior from TF)"
             return self._judge(stamp_ns, res, cloud_frame, note, t0)
         flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
@@ -436,10 +439,10 @@ class Localizer:
         and seeding PnP, unless pnp_seeded_iterations is 0)."""
         p = self.p
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
-        # view_match=False: the view step is decided for fragment mode only so far
-        # (docs/experiments.md, 2026-12-24 fifth session); map mode has the alignment
+        # "model" is off here: the view step was decided for fragment mode (docs/
+        # experiments.md, 2026-12-24 fifth session); map mode has the alignment
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed, view_match=False)
+                                      prior=seed, view_match=p["view_matching"] == "on")
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

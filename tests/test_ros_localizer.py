@@ -24,7 +24,7 @@ class Registrar:
         self.hypothesis_flags, self.image_caches = [], []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None):
+                 image_cache=None, view_match=None):
         self.calls.append((np.asarray(points), prior))
         self.hypothesis_flags.append(global_hypothesis)
         self.image_caches.append(image_cache)

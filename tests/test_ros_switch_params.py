@@ -13,7 +13,7 @@ SWITCHES = [name for name, entry in PARAMETERS.items() if entry[2] == SWITCH]
 
 
 def test_switches_take_yaml_booleans_offline():
-    assert SWITCHES == ["pnp_guided", "pnp_global_hypothesis"]
+    assert SWITCHES == ["pnp_guided", "pnp_global_hypothesis", "view_matching"]
     for name in SWITCHES:
         assert node_parameters(["-p", f"{name}:=off"])[name] == "off"
         assert node_parameters(["-p", f"{name}:=true"])[name] == "on"
