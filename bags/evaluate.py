@@ -29,10 +29,12 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from a2si_core.metrics import json_safe
 from a2si_ros.environment import FASTDDS_PROFILE, ros_environment
 from bags.evaluate_live import (DIAGNOSTICS_TOPIC, NODE_POSE_TOPIC, REPO, evaluate_live,
-                                node_command)
+                                initial_pose_text, node_command)
 from bags.evaluate_offline import evaluate_offline, node_parameters
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import inspect_bag
@@ -49,10 +51,12 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    rate: float = 1.0, checkpoint: str | None = None,
                    out_dir: str | Path | None = None, node_args: list[str] | None = None,
                    domain_id: int | None = None, progress: bool = True,
-                   initial_pose: bool = False) -> dict:
+                   initial_pose: bool = False,
+                   initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
     ``initial_pose`` (map bags): the node (or, offline, its localizer) gets the first image's
-    true pose as its prior first."""
+    true pose as its prior first, moved and turned by ``initial_pose_error`` (metres,
+    degrees)."""
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -60,11 +64,13 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     if live:
         records, extras = evaluate_live(bag, rate=rate, checkpoint=checkpoint, out_dir=out_dir,
                                         node_args=node_args, domain_id=domain_id,
-                                        progress=progress, initial_pose=initial_pose)
+                                        progress=progress, initial_pose=initial_pose,
+                                        initial_pose_error=initial_pose_error)
     else:
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
-                                   node_args=node_args, initial_pose=initial_pose)
-        extras = {"initial_pose": "ground truth of the first image" if initial_pose else "none"}
+                                   node_args=node_args, initial_pose=initial_pose,
+                                   initial_pose_error=initial_pose_error)
+        extras = {"initial_pose": initial_pose_text(initial_pose, initial_pose_error)}
     if not records:
         raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)
@@ -103,12 +109,20 @@ def main(argv: list[str] | None = None) -> int:
                         "node's prior_pose topic before the replay (as RViz's 2D Pose Estimate "
                         "would; offline: the localizer's prior), so the run measures tracking, "
                         "not the first global search")
+    p.add_argument("--initial-pose-error", default=None, metavar="M,DEG",
+                   help="with --initial-pose: move that pose M metres sideways and turn it DEG "
+                        "degrees (a rough initial pose, as a person gives one)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
+        error = (0.0, 0.0)
+        if a.initial_pose_error is not None:
+            if not a.initial_pose:
+                raise ValueError("--initial-pose-error needs --initial-pose")
+            error = _pose_error(a.initial_pose_error)
         run_evaluation(a.bag, a.json, live=a.live, rate=a.rate, checkpoint=a.checkpoint,
                        out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress,
-                       initial_pose=a.initial_pose)
+                       initial_pose=a.initial_pose, initial_pose_error=error)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-bag-eval: error: {exc}", file=sys.stderr)
         return 2
@@ -117,3 +131,15 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def _pose_error(text: str) -> tuple[float, float]:
+    """``--initial-pose-error M,DEG`` -> (metres, degrees); ValueError naming the problem."""
+    parts = text.split(",")
+    try:
+        metres, degrees = (float(v) for v in parts)
+    except ValueError:
+        raise ValueError(f"--initial-pose-error wants M,DEG (e.g. 0.5,15), got {text!r}") from None
+    if not (np.isfinite(metres) and np.isfinite(degrees)):
+        raise ValueError(f"--initial-pose-error must be finite, got {text!r}")
+    return metres, degrees

@@ -149,13 +149,15 @@ def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
                   out_dir: str | Path | None = None, node_args: list[str] | None = None,
                   pose_topic: str = NODE_POSE_TOPIC, domain_id: int | None = None,
-                  progress: bool = True, initial_pose: bool = False
+                  progress: bool = True, initial_pose: bool = False,
+                  initial_pose_error: tuple[float, float] = (0.0, 0.0)
                   ) -> tuple[list[FrameRecord], dict]:
     """Replay ``bag`` through a ``register_node`` process; returns (records, live extras).
     ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
-    bags only; a ValueError otherwise or without ground truth)."""
+    bags only; a ValueError otherwise or without ground truth), moved and turned by
+    ``initial_pose_error`` (metres, degrees; ``replay.initial_prior``)."""
     info = inspect_bag(bag)
-    prior = initial_prior(bag, info) if initial_pose else None
+    prior = initial_prior(bag, info, initial_pose_error) if initial_pose else None
     static = read_static_transforms(bag)
     env = ros_environment(domain_id=domain_id)
     # This process joins the same (loopback-only) domain as the node it starts.
@@ -179,8 +181,18 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     extras = {"node_counts": node_counts, "replay_s": replay_s, "rate": rate,
               "node_log": str(log_path), "node_exit_code": node_rc,
               "images_published": len(published), "diagnostics_received": len(diagnostics),
-              "initial_pose": "ground truth of the first image" if initial_pose else "none"}
+              "initial_pose": initial_pose_text(initial_pose, initial_pose_error)}
     return records, extras
+
+
+def initial_pose_text(initial_pose: bool, error: tuple[float, float]) -> str:
+    """The summary's words for the initial pose the run was given."""
+    if not initial_pose:
+        return "none"
+    if not any(error):
+        return "ground truth of the first image"
+    return (f"ground truth of the first image moved {error[0]:g} m sideways and turned "
+            f"{error[1]:g} deg")
 
 
 def _send_prior(node, prior: tuple[str, np.ndarray], proc, log_path: Path) -> None:

@@ -59,12 +59,14 @@ def node_parameters(node_args: list[str] | None) -> dict:
 
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
                      progress: bool = True, node_args: list[str] | None = None,
-                     initial_pose: bool = False) -> list[FrameRecord]:
+                     initial_pose: bool = False,
+                     initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> list[FrameRecord]:
     """Run every synchronised input of the bag through the node's ``Localizer`` (fragment or
     map mode from the bag's clouds, as ``a2si-bag-eval --live`` starts the node) with the
     node's parameters (``node_args``' ``-p name:=value`` pairs over its defaults, the
     ``pnp_*`` overrides included). ``initial_pose`` (map bags): the first image's true pose
-    is the localizer's prior before the first image, as the node's prior topic makes it."""
+    is the localizer's prior before the first image, as the node's prior topic makes it;
+    ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``)."""
     params = node_parameters(node_args)
     from a2si_core.registrar import InputError, Registrar
     info = inspect_bag(bag)
@@ -86,7 +88,7 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         except ValueError as exc:     # the node's TF callback skips such a transform too
             warnings.warn(f"/tf_static: {exc}; skipped")
     if initial_pose:
-        _, T_map_from_cam = initial_prior(bag, info)
+        _, T_map_from_cam = initial_prior(bag, info, initial_pose_error)
         localizer.set_prior(invert_transform(T_map_from_cam))
     records, t0, map_points = [], None, None
     frames = read_frames(bag, info)

@@ -280,15 +280,28 @@ def read_ground_truth(path: str | Path, info: BagInfo | None = None
     return out
 
 
-def initial_prior(bag: str | Path, info: BagInfo) -> tuple[str, np.ndarray]:
-    """(map frame, T_map_from_cam) of the bag's first image with ground truth."""
+def initial_prior(bag: str | Path, info: BagInfo,
+                  error: tuple[float, float] = (0.0, 0.0)) -> tuple[str, np.ndarray]:
+    """(map frame, T_map_from_cam) of the bag's first image with ground truth; ``error``
+    (metres, degrees) moves that camera sideways (along its x axis) and turns it about its
+    y axis by as much, as a rough pose from a person or another system would be off."""
     if info.clouds != "map":
         raise ValueError(f"an initial pose needs a map bag (a2si-bag-convert --clouds map); "
                          f"'{bag}' has {info.clouds}")
     for f in read_frames(bag, info):
         if f.T_cam_from_cloud_gt is not None:
-            return f.cloud_frame, invert_transform(f.T_cam_from_cloud_gt)
+            return f.cloud_frame, invert_transform(f.T_cam_from_cloud_gt) @ _camera_offset(*error)
     raise ValueError(f"an initial pose needs ground truth: '{bag}' has no pose for any image")
+
+
+def _camera_offset(metres: float, degrees: float) -> np.ndarray:
+    """T_cam_from_moved_cam: ``metres`` along the camera's x axis, turned ``degrees`` about
+    its y axis (a yaw for an upright camera)."""
+    a = np.radians(degrees)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]]
+    T[0, 3] = metres
+    return T
 
 
 def read_static_transforms(path: str | Path) -> dict[tuple[str, str], np.ndarray]:
