@@ -24,6 +24,24 @@ def test_the_prior_is_the_first_images_ground_truth_in_the_map_frame(tiny_map_ba
     np.testing.assert_allclose(T_map_from_cam, invert_transform(first.T_cam_from_cloud_gt))
 
 
+def test_an_initial_pose_error_moves_and_turns_the_camera(tiny_map_bag, tmp_path):
+    info = inspect_bag(tiny_map_bag)
+    _, T_true = initial_prior(tiny_map_bag, info)
+    _, T_rough = initial_prior(tiny_map_bag, info, (0.5, 15.0))
+    # the camera moved 0.5 m along its own x axis and turned 15 deg about its own y axis
+    np.testing.assert_allclose(T_rough[:3, 3], T_true[:3, 3] + 0.5 * T_true[:3, 0], atol=1e-9)
+    R = T_true[:3, :3].T @ T_rough[:3, :3]
+    assert np.isclose(np.degrees(np.arccos((np.trace(R) - 1) / 2)), 15.0)
+    np.testing.assert_allclose(R[:, 1], [0, 1, 0], atol=1e-12)
+    assert evaluate.initial_pose_text(True, (0.5, 15.0)) == (
+        "ground truth of the first image moved 0.5 m sideways and turned 15 deg")
+    # the flag needs --initial-pose and two numbers
+    out = str(tmp_path / "x.json")
+    assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose-error", "0.5,15"]) == 2
+    assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose",
+                          "--initial-pose-error", "0.5"]) == 2
+
+
 def test_an_initial_pose_needs_a_map_bag(tiny_bag, tmp_path):
     with pytest.raises(ValueError, match="needs a map bag"):
         initial_prior(tiny_bag, inspect_bag(tiny_bag))

@@ -21,11 +21,12 @@ class Registrar:
 
     def __init__(self, *results):
         self.results, self.calls, self.tracking = list(results), [], None
-        self.hypothesis_flags, self.image_caches = [], []
+        self.hypothesis_flags, self.image_caches, self.view_flags = [], [], []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
                  image_cache=None, view_match=None):
         self.calls.append((np.asarray(points), prior))
+        self.view_flags.append(view_match)
         self.hypothesis_flags.append(global_hypothesis)
         self.image_caches.append(image_cache)
         return self.results.pop(0)
@@ -197,3 +198,26 @@ def test_prior_gate_holds_the_first_registration_to_the_prior():
     loc.set_map(wall, None, "map")
     loc.set_prior(np.eye(4))
     assert loc.localize(IMAGE, K, SECOND).status == REGISTERED
+
+
+def test_the_view_matching_switch_reaches_the_registrar():
+    """model: the checkpoint's setting in fragment mode (None), off in map mode; on / off
+    force it in both."""
+    cloud = np.zeros((100, 3), np.float32)
+    for switch, want in (("model", None), ("on", True), ("off", False)):
+        reg = Registrar(result(0.0))
+        Localizer(reg, {**defaults(), "view_matching": switch}, map_mode=False).localize(
+            IMAGE, K, SECOND, cloud, "world")
+        assert reg.view_flags == [want], switch
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    for switch, want in (("model", False), ("on", True), ("off", False)):
+        reg = Registrar(result(0.0))
+        p = {**defaults(), "mode": "map", "global_search": False, "view_matching": switch,
+             "flow_tracking": False, "map_alignment": False}
+        loc = Localizer(reg, p, map_mode=True)
+        loc.set_map(wall, None, "map")
+        loc.set_prior(np.eye(4))
+        loc.localize(IMAGE, K, SECOND)
+        assert reg.view_flags[:1] == [want], switch
+
