@@ -13,10 +13,13 @@ def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | N
     an implausible jump from ``accepted`` ((stamp_ns, T_cam_from_cloud, frame) of the last
     accepted pose or of an external prior, or None), which counts only in the same frame
     within ``jump_timeout``. ``slack`` (m, deg) widens the jump limits by how uncertain the
-    reference is (a prior's covariance; a registered pose has none)."""
-    if res.num_inliers < p["min_inliers"]:
-        return f"{res.num_inliers} inliers < min_inliers {p['min_inliers']}"
-    if res.inlier_ratio < p["min_inlier_ratio"]:
+    reference is (a prior's covariance; a registered pose has none). A pose from the view
+    step (``res.pose_source == "view"``) is judged by the view step's PnP inliers, and the
+    inlier ratio, a property of the network's matches, does not apply to it."""
+    inliers = pose_inliers(res)
+    if inliers < p["min_inliers"]:
+        return f"{inliers} inliers < min_inliers {p['min_inliers']}"
+    if not _from_view(res) and res.inlier_ratio < p["min_inlier_ratio"]:
         return f"inlier ratio {res.inlier_ratio:.3f} < min_inlier_ratio {p['min_inlier_ratio']}"
     if accepted is None or accepted[2] != cloud_frame:
         return ""
@@ -37,3 +40,15 @@ def rejection(p: dict, res, cloud_frame: str, stamp_ns: int, accepted: tuple | N
         return (f"implausible turn of {dr:.1f} deg > max_rotation_jump "
                 f"{p['max_rotation_jump']}" + (f" + {slack_deg:.1f}" if slack_deg else ""))
     return ""
+
+
+def pose_inliers(res) -> int:
+    """The correspondences that support ``res``'s pose: the view step's PnP inliers when the
+    pose is its (a2si_core/view_matching.py), else the network's."""
+    return int(res.view_inliers) if _from_view(res) else int(getattr(res, "num_inliers", 0))
+
+
+def _from_view(res) -> bool:
+    # results of other sources (optical flow, stand-ins) have no pose_source: the network's
+    return getattr(res, "pose_source", "network") == "view"
+

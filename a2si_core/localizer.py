@@ -238,8 +238,9 @@ class Localizer:
             if reinitialised:               # a seed, recovery or search: nothing to blend with
                 self.smoother.reset()
             T_out = self.smoother.update(stamp_ns * 1e-9, res.T_cam_from_cloud)
-        return Outcome(REGISTERED, f"registered with {res.num_inliers} inliers{note}", res,
-                       cloud_frame, seconds, T_out)
+        via = " (view step)" if getattr(res, "pose_source", "") == "view" else ""
+        return Outcome(REGISTERED, f"registered with {acceptance.pose_inliers(res)} "
+                       f"inliers{via}{note}", res, cloud_frame, seconds, T_out)
 
     def _flow_step(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
         """(the flow's result for this image, with the corrected pose, or None; the image in

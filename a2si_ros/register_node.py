@@ -49,7 +49,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import Image
 
-from a2si_core import localization
+from a2si_core import acceptance, localization
 from a2si_core.geometry import invert_transform
 from a2si_core.localizer import REGISTERED, REJECTED
 from a2si_core.node_params import (PARAMETERS, SWITCH, check_value, cross_check, normalize_value,
@@ -215,7 +215,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         """The outcome diagnostic of one image (and its terminal line when it is a WARN)."""
         latency = (self.get_clock().now().nanoseconds - frame.stamp_ns) * 1e-6
         self.last = {"level": level, "message": message,
-                     "inliers": getattr(res, "num_inliers", 0),
+                     "inliers": acceptance.pose_inliers(res) if res is not None else 0,
                      "inlier_ratio": float(getattr(res, "inlier_ratio", 0.0)),
                      "inference_ms": t_infer * 1e3, "latency_ms": latency}
         extra = {"reason": message, "image_stamp": str(frame.stamp_ns),

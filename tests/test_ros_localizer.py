@@ -221,3 +221,20 @@ def test_the_view_matching_switch_reaches_the_registrar():
         loc.localize(IMAGE, K, SECOND)
         assert reg.view_flags[:1] == [want], switch
 
+
+def test_a_view_step_pose_is_judged_by_the_view_steps_inliers():
+    """The network's matches say nothing of a pose the view step found: its own PnP inliers
+    pass the gate, the network's ratio does not apply, and the message says where it came
+    from."""
+    view = result(0.0, inliers=2)
+    view.pose_source, view.view_inliers, view.inlier_ratio = "view", 120, 0.01
+    weak = result(0.0, inliers=2)
+    weak.pose_source, weak.view_inliers = "view", 5
+    reg = Registrar(view, weak)
+    loc = Localizer(reg, {**defaults(), "min_inlier_ratio": 0.2}, map_mode=False)
+    cloud = np.zeros((100, 3), np.float32)
+    out = loc.localize(IMAGE, K, SECOND, cloud, "world")
+    assert out.status == REGISTERED and out.message == "registered with 120 inliers (view step)"
+    out = loc.localize(IMAGE, K, 2 * SECOND, cloud, "world")
+    assert out.status == REJECTED and "5 inliers < min_inliers 20" in out.message
+
