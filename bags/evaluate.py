@@ -110,8 +110,9 @@ def main(argv: list[str] | None = None) -> int:
                         "would; offline: the localizer's prior), so the run measures tracking, "
                         "not the first global search")
     p.add_argument("--initial-pose-error", default=None, metavar="M,DEG",
-                   help="with --initial-pose: move that pose M metres sideways and turn it DEG "
-                        "degrees (a rough initial pose, as a person gives one)")
+                   help="with --initial-pose, offline: move that pose M metres sideways and "
+                        "turn it DEG degrees, and give it RViz's 2D Pose Estimate covariance "
+                        "(0.5 m, 15 deg), as a person's rough initial pose comes")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -119,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         if a.initial_pose_error is not None:
             if not a.initial_pose:
                 raise ValueError("--initial-pose-error needs --initial-pose")
+            if a.live:
+                raise ValueError("--initial-pose-error is offline only: live, a rough pose "
+                                 "would go to /initialpose with a covariance, which the "
+                                 "replay does not send yet")
             error = _pose_error(a.initial_pose_error)
         run_evaluation(a.bag, a.json, live=a.live, rate=a.rate, checkpoint=a.checkpoint,
                        out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress,

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from a2si_core import frames as a2si_frames
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
@@ -25,6 +26,10 @@ from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
 from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import initial_prior, inspect_bag, read_frames, read_static_transforms
+
+# RViz's 2D Pose Estimate covariance (x, y variance 0.25 m^2, yaw 0.0685 rad^2): 0.5 m and
+# 15 deg standard deviations, what a rough initial pose (--initial-pose-error) comes with.
+ROUGH_POSE_UNCERTAINTY = a2si_frames.PlanarUncertainty(0.5, 0.0685 ** 0.5)
 
 
 def node_parameters(node_args: list[str] | None) -> dict:
@@ -66,7 +71,8 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     node's parameters (``node_args``' ``-p name:=value`` pairs over its defaults, the
     ``pnp_*`` overrides included). ``initial_pose`` (map bags): the first image's true pose
     is the localizer's prior before the first image, as the node's prior topic makes it;
-    ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``)."""
+    ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``),
+    and the prior then carries ``ROUGH_POSE_UNCERTAINTY``, as an /initialpose would."""
     params = node_parameters(node_args)
     from a2si_core.registrar import InputError, Registrar
     info = inspect_bag(bag)
@@ -89,7 +95,13 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
             warnings.warn(f"/tf_static: {exc}; skipped")
     if initial_pose:
         _, T_map_from_cam = initial_prior(bag, info, initial_pose_error)
-        localizer.set_prior(invert_transform(T_map_from_cam))
+        if any(initial_pose_error):
+            # a rough pose comes with its uncertainty, as RViz's 2D Pose Estimate sends one
+            localizer.set_prior(invert_transform(T_map_from_cam), ROUGH_POSE_UNCERTAINTY,
+                                a2si_frames.base_from_camera(params["base_from_camera_xyz_rpy"],
+                                                             params["camera_height"]))
+        else:
+            localizer.set_prior(invert_transform(T_map_from_cam))
     records, t0, map_points = [], None, None
     frames = read_frames(bag, info)
     for i, f in enumerate(tqdm(frames, total=info.num_images, desc="offline", unit="img",

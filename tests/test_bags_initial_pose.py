@@ -35,11 +35,35 @@ def test_an_initial_pose_error_moves_and_turns_the_camera(tiny_map_bag, tmp_path
     np.testing.assert_allclose(R[:, 1], [0, 1, 0], atol=1e-12)
     assert evaluate.initial_pose_text(True, (0.5, 15.0)) == (
         "ground truth of the first image moved 0.5 m sideways and turned 15 deg")
-    # the flag needs --initial-pose and two numbers
+    # the flag needs --initial-pose, two numbers, and the offline evaluation
     out = str(tmp_path / "x.json")
     assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose-error", "0.5,15"]) == 2
     assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose",
                           "--initial-pose-error", "0.5"]) == 2
+    assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose", "--live",
+                          "--initial-pose-error", "0.5,15"]) == 2
+
+
+def test_offline_a_rough_initial_pose_comes_with_its_uncertainty(tiny_map_bag, monkeypatch):
+    from a2si_core.localizer import Localizer
+    from bags.evaluate_offline import ROUGH_POSE_UNCERTAINTY
+    got = []
+    monkeypatch.setattr(Localizer, "set_prior",
+                        lambda self, T, uncertainty=None, extrinsic=None:
+                        got.append((T, uncertainty, extrinsic)))
+    monkeypatch.setattr(Registrar, "from_checkpoint",
+                        lambda *a, **k: Registrar.from_config(make_config("live", "M8")))
+    info = inspect_bag(tiny_map_bag)
+    evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True,
+                              initial_pose_error=(0.5, 15.0))
+    _, T_rough = initial_prior(tiny_map_bag, info, (0.5, 15.0))
+    np.testing.assert_allclose(got[0][0], invert_transform(T_rough))
+    assert got[0][1] == ROUGH_POSE_UNCERTAINTY and got[0][2].shape == (4, 4)
+    assert np.isclose(ROUGH_POSE_UNCERTAINTY.sigma_xy, 0.5)
+    assert np.isclose(np.degrees(ROUGH_POSE_UNCERTAINTY.sigma_yaw), 15.0, atol=0.01)
+    got.clear()
+    evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True)
+    assert got[0][1] is None                    # the true pose: exact
 
 
 def test_an_initial_pose_needs_a_map_bag(tiny_bag, tmp_path):
