@@ -217,6 +217,21 @@ class ViewMatchConfig:
     # on an occluding edge, where the rendering's depth mixes two surfaces: no 3-D point.
     max_depth_spread: float = 0.05
 
+    def __post_init__(self) -> None:
+        if not 0 < self.scale <= 1:
+            raise ValueError(f"view.scale must be in (0, 1], got {self.scale}")
+        for name, least in (("max_keypoints", 1), ("rounds", 1), ("iterations", 1),
+                            ("min_inliers", 4)):
+            if getattr(self, name) < least:
+                raise ValueError(f"view.{name} must be >= {least}, got {getattr(self, name)}")
+        if self.matcher not in ("lightglue", "nearest"):
+            raise ValueError(f"view.matcher must be lightglue or nearest, got {self.matcher!r}")
+        if not (self.reprojection_px > 0 and 0 <= self.min_coverage <= 1
+                and self.max_depth_spread > 0):
+            raise ValueError("view.reprojection_px and view.max_depth_spread must be > 0 and "
+                             f"view.min_coverage in [0, 1], got {self.reprojection_px}, "
+                             f"{self.max_depth_spread}, {self.min_coverage}")
+
 
 @dataclass
 class ModelConfig:

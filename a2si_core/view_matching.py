@@ -80,22 +80,27 @@ class ViewMatcher:
     def __init__(self, cfg: ViewMatchConfig | None = None, device: str | torch.device = "cpu"):
         self.cfg = cfg or ViewMatchConfig()
         self.device = torch.device(device)
-        self._networks = None
+        self._extractor = self._lightglue = None
+        # the image's keypoints are found on another thread than the rest (Registrar)
         self._load_lock = threading.Lock()
 
-    def _load(self):
+    def _keypoints(self):
         with self._load_lock:
-            if self._networks is None:
-                # imported here: the modules read the wheel's files, which only this needs
+            if self._extractor is None:
+                # imported here: the module reads the wheel's files, which only this needs
                 from a2si_core.model.aliked_keypoints import load_aliked_keypoints
+                self._extractor = load_aliked_keypoints().to(self.device)
+        return self._extractor
+
+    def _matcher(self):
+        with self._load_lock:
+            if self._lightglue is None:
                 from a2si_core.model.lightglue import load_lightglue
-                self._networks = (load_aliked_keypoints().to(self.device),
-                                  load_lightglue("aliked").to(self.device))
-        return self._networks
+                self._lightglue = load_lightglue("aliked").to(self.device)
+        return self._lightglue
 
     def _features(self, image: np.ndarray) -> _Features:
-        extractor, _ = self._load()
-        keypoints, descriptors, _ = extractor.extract(image, self.cfg.max_keypoints)
+        keypoints, descriptors, _ = self._keypoints().extract(image, self.cfg.max_keypoints)
         return _Features(torch.as_tensor(keypoints, dtype=torch.float32, device=self.device),
                          torch.as_tensor(descriptors, dtype=torch.float32, device=self.device),
                          image.shape[:2])
@@ -183,8 +188,7 @@ class ViewMatcher:
                     f"(< {100 * cfg.min_coverage:.0f} %)")
         rendered = self._features(view.image)
         if cfg.matcher == "lightglue":
-            _, matcher = self._load()
-            matches, _ = matcher.match(rendered.keypoints, rendered.descriptors, rendered.size,
+            matches, _ = self._matcher().match(rendered.keypoints, rendered.descriptors, rendered.size,
                                        features.keypoints, features.descriptors, features.size)
         else:
             matches = _mutual_nearest(rendered.descriptors, features.descriptors,

@@ -129,6 +129,14 @@ def test_config_is_an_inference_section_and_old_checkpoints_load_without_it():
     assert cfg.view.enabled and cfg.view.min_inliers == 50 and cfg.view.matcher == "nearest"
 
 
+@pytest.mark.parametrize("field, value", [("scale", 0.0), ("scale", 1.5), ("rounds", 0),
+                                          ("min_inliers", 3), ("matcher", "sift"),
+                                          ("min_coverage", 2.0)])
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ValueError, match=f"view.{field}"):
+        ViewMatchConfig(**{field: value})
+
+
 class _FakeMatcher:
     """Stands in for the Registrar's ViewMatcher: records the viewpoints, returns ``result``."""
 
