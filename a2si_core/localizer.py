@@ -440,10 +440,8 @@ class Localizer:
         and seeding PnP, unless pnp_seeded_iterations is 0)."""
         p = self.p
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
-        # "model" is off here: the view step was decided for fragment mode (docs/
-        # experiments.md, 2026-12-24 fifth session); map mode has the alignment
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed, view_match=p["view_matching"] == "on")
+                                      prior=seed, view_match=_SWITCH[p["view_matching"]])
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

@@ -184,13 +184,13 @@ PARAMETERS: dict[str, tuple] = {
                               "one the image features agree with best kept (registers more on "
                               "unseen views, costs CPU time; a2si_core/verification.py): on, "
                               "off, or model = the model config's", SWITCH, True),
-    "view_matching": ("model", "clouds with colours: the view step (a2si_core/view_matching.py: "
-                      "the cloud rendered from its own frame, or the prior, and from the "
-                      "network's pose, matched to the image by pretrained ALIKED keypoints; "
-                      "registers far more pairs in rooms the model never saw, +0.1-0.3 s per "
-                      "registration): on, off, or model = the model config's in fragment mode "
-                      "and off in map mode, where the map's colours refine poses by "
-                      "map_alignment", SWITCH, False),
+    "view_matching": ("model", "clouds and maps with colours: the view step "
+                      "(a2si_core/view_matching.py: the cloud rendered from its own frame, or "
+                      "the map crop at the prior, then at the network's pose, matched to the "
+                      "image by pretrained ALIKED keypoints; registers far more images in "
+                      "rooms the model never saw, +0.1-0.3 s per registration): on, off, or "
+                      "model = the model config's (on in the shipped checkpoint)",
+                      SWITCH, False),
     "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "
                         "(colour models use it, others ignore it) and to map_alignment",
                         None, True),

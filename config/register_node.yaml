@@ -211,11 +211,11 @@ register_node:
     # A second pose hypothesis from fine matches over the whole image, the one the image
     # features agree with best kept (a2si_core/verification.py): on, off, or model.
     pnp_global_hypothesis: model
-    # Clouds with colours: the view step (a2si_core/view_matching.py): the cloud rendered from
-    # its own frame (or the prior) and from the network's pose, matched to the image by
-    # pretrained ALIKED keypoints, PnP over the rendering's depths; +0.1-0.3 s per
-    # registration. model = the model config's in fragment mode, off in map mode (where
-    # map_alignment refines poses by the map's colours); on / off force it in both modes.
+    # Clouds and maps with colours: the view step (a2si_core/view_matching.py): the cloud
+    # rendered from its own frame (map mode: the crop at the prior), then from the network's
+    # pose, matched to the image by pretrained ALIKED keypoints, PnP over the rendering's
+    # depths; +0.1-0.3 s per registration. model = the checkpoint's setting (on in the
+    # shipped one); on / off force it.
     view_matching: model
     # ---------------------------------------------------------------- point colour (read-only)
     # Pass the rgb/rgba field of clouds and the map to the model; models trained with colour

@@ -201,8 +201,7 @@ def test_prior_gate_holds_the_first_registration_to_the_prior():
 
 
 def test_the_view_matching_switch_reaches_the_registrar():
-    """model: the checkpoint's setting in fragment mode (None), off in map mode; on / off
-    force it in both."""
+    """model: the checkpoint's setting (None) in both modes; on / off force it."""
     cloud = np.zeros((100, 3), np.float32)
     for switch, want in (("model", None), ("on", True), ("off", False)):
         reg = Registrar(result(0.0))
@@ -211,7 +210,7 @@ def test_the_view_matching_switch_reaches_the_registrar():
         assert reg.view_flags == [want], switch
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
-    for switch, want in (("model", False), ("on", True), ("off", False)):
+    for switch, want in (("model", None), ("on", True), ("off", False)):
         reg = Registrar(result(0.0))
         p = {**defaults(), "mode": "map", "global_search": False, "view_matching": switch,
              "flow_tracking": False, "map_alignment": False}
