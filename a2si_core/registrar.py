@@ -11,8 +11,9 @@ Stages (``res.timings_ms``): "preprocess" (validation, grayscale, resize), "poin
 ``pnp.global_hypothesis`` only), "guided" (guided re-matching of every hypothesis, with
 ``pnp.guided`` only), "verify" (their dense agreement, with ``pnp.global_hypothesis`` or
 ``tracking.prior_use="hypothesis"``), "direct" (guided re-matching from the prior, with
-``tracking.prior_use="direct"``) and
-"total" (wall time of the whole call). The point pyramid is built on a worker thread while
+``tracking.prior_use="direct"``), "view" (the view step, ``cfg.view`` with a coloured cloud;
+"view_features_wait": how long it waited for the image's keypoints, found on a worker
+thread beside the network) and "total" (wall time of the whole call). The point pyramid is built on a worker thread while
 the image backbone runs, so on a multi-core machine "point_pyramid" overlaps
 "image_backbone"/"phase" and the stages sum to more than "total".
 Pixels come back in the caller's
@@ -33,7 +34,11 @@ guided re-matching and the choice between hypotheses) are ``a2si_core.pose_solve
 settings are ``cfg.pnp`` and ``Registrar.tracking``, read on every call, and
 ``res.pnp_iterations`` / ``res.pnp_seeding`` say how PnP ran. With ``register(..., prior=T)``
 (map-mode tracking) the cloud is registered in T's camera frame, the frame every training
-cloud had, and the pose and points are mapped back to the cloud's frame.
+cloud had, and the pose and points are mapped back to the cloud's frame. Then, for a
+coloured cloud with ``cfg.view.enabled`` (or ``register(view_match=True)``), the view step
+(``a2si_core.view_matching``) renders the cloud from that frame, then from the network's
+pose, and its pose replaces the network's when it has ``view.min_inliers`` inliers
+(``res.pose_source``); the correspondences returned stay the network's.
 """
 from __future__ import annotations
 
@@ -116,7 +121,7 @@ class Registrar:
 
     def __init__(self, model: A2SI, cfg: ModelConfig, device: str | torch.device = "cpu",
                  metadata: dict | None = None):
-        """``cfg`` may differ from ``model.cfg`` in its matching and PnP settings only."""
+        """``cfg`` may differ from ``model.cfg`` in its matching, PnP and view settings only."""
         diffs = [d for d in model.cfg.diff(cfg) if not d.startswith(INFERENCE_SECTIONS)]
         if diffs:
             raise ValueError("config does not match the model's: " + "; ".join(diffs))
