@@ -286,6 +286,10 @@ def main(argv=None) -> int:
         return 2
     name = args.model_name or f"A2SI-{reg.cfg.variant}"
     print(format_table1(res, name))
+    by_view = sum(1 for r in res["pairs"] if r.get("pose_source") == "view")
+    if by_view:
+        print(f"view step (cfg.view): {by_view} of {len(res['pairs'])} poses are its; IR and "
+              "FMR count the network's matches")
     print()
     print(format_report(generalisation, generalisation["max_angle_deg"]))
     if args.out_dir:
