@@ -34,7 +34,9 @@ from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
-# the view_matching switch as Registrar.register's view_match (None = the model config's)
+# the view_matching switch as Registrar.register's view_match (None = the model config's);
+# the node registers with view_first (the network only when the view step from the cloud's
+# frame or the prior fails: the same poses, less time)
 _SWITCH = {"model": None, "on": True, "off": False}
 
 
@@ -189,7 +191,8 @@ class Localizer:
         t0 = time.monotonic()
         if not self.map_mode:
             res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior,
-                                          view_match=_SWITCH[self.p["view_matching"]])
+                                          view_match=_SWITCH[self.p["view_matching"]],
+                                          view_first=True)
             note = "" if cloud_prior is None else " (prior from TF)"
             return self._judge(stamp_ns, res, cloud_frame, note, t0)
         flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
@@ -441,7 +444,8 @@ class Localizer:
         p = self.p
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed, view_match=_SWITCH[p["view_matching"]])
+                                      prior=seed, view_match=_SWITCH[p["view_matching"]],
+                                      view_first=True)
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

@@ -62,7 +62,7 @@ from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image,
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pose_solver import PoseSolver
 from a2si_core.tracking import TrackingConfig
-from a2si_core.view_matching import ViewMatcher
+from a2si_core.view_matching import ViewMatch, ViewMatcher
 
 log = logging.getLogger(__name__)
 
@@ -183,7 +183,8 @@ class Registrar:
                  colors: np.ndarray | None = None, prior: np.ndarray | None = None,
                  global_hypothesis: bool | None = None,
                  image_cache: ImageCache | None = None,
-                 view_match: bool | None = None) -> RegistrationResult:
+                 view_match: bool | None = None, view_first: bool = False
+                 ) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -211,6 +212,12 @@ class Registrar:
                 pretrained ALIKED keypoints; its pose replaces the network's when it has
                 ``view.min_inliers`` PnP inliers) for this call; None = ``cfg.view.enabled``.
                 Needs ``colors``; a colourless cloud is registered by the network alone.
+            view_first: with the view step, render from the cloud's frame before the network
+                runs, and run the network only when that gives no pose (then the network's
+                pose is the view step's second viewpoint). The same pose as without it, at a
+                fraction of the time (the node's choice); but a pose found this way has no
+                network matches: its correspondences are the view step's (a2si-eval keeps
+                the default, False, to measure the network).
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -248,8 +255,13 @@ class Registrar:
             # the prior is the identity, and the pose and points are mapped back below.
             points = transform_points(prior, points)          # float32 in, float32 out
             prior = np.eye(4)
-        future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
         view_features = self._start_view_features(image, colors, view_match)
+        first = None                    # the view step from the cloud's frame, before the network
+        if view_features is not None and view_first:
+            first = self._view_step(image, K, points, colors, view_features, [np.eye(4)], {})
+            if first.matched:
+                return _view_result(first, to_prior, removed, num_far, t0)
+        future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
         key = None if image_cache is None else _image_key(image, K)
         cached = image_cache is not None and image_cache.key == key
         if cached:
@@ -296,7 +308,19 @@ class Registrar:
         pnp, seeding, pixels_net, points_m, scores = solver.solve(
             outputs, inputs.K, pixels_net, points_m, scores, prior, global_hypothesis, timings)
         registered, T_cam_from_cloud, reason = pnp.registered, pnp.T_cam_from_cloud, pnp.reason
-        view = self._view_step(image, K, points, colors, pnp, view_features, timings)
+        view = None
+        if view_features is not None:
+            # the cloud's frame first (unless it already failed before the network): a scan's
+            # or fragment's own camera sees most of it, while the network's pose is often far
+            # off in a room it never saw
+            viewpoints = ([] if first is not None else [np.eye(4)]) + (
+                [pnp.T_cam_from_cloud] if pnp.registered else [])
+            view = (self._view_step(image, K, points, colors, view_features, viewpoints, timings)
+                    if viewpoints else first)
+            if first is not None:
+                timings["view"] = timings.get("view", 0.0) + first.ms
+                if view is not first and not view.matched:
+                    view.reason = f"{first.reason}; the network's pose: {view.reason}"
         if view is not None and view.matched:
             registered, T_cam_from_cloud, reason = True, view.T_cam_from_cloud, ""
         if to_prior is not None:
@@ -337,25 +361,38 @@ class Registrar:
         return self._view_pool.submit(self._view_matcher.image_features, image)
 
     def _view_step(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
-                   colors: np.ndarray | None, pnp, view_features, timings: dict[str, float]):
-        """The view step's ``ViewMatch`` (viewpoints: the cloud's frame, which with a prior
-        is the predicted camera, then the network's pose), or None when it does not run
-        (``view_features`` None)."""
-        if view_features is None:
-            return None
+                   colors: np.ndarray, view_features, viewpoints: list[np.ndarray],
+                   timings: dict[str, float]) -> ViewMatch:
+        """The view step's ``ViewMatch`` from ``viewpoints`` (tried in order), with the image's
+        keypoints from the ``view_features`` future."""
         t0 = time.perf_counter()
         features = view_features.result()
         timings["view_features_wait"] = 1000.0 * (time.perf_counter() - t0)
-        # the cloud's frame first: a scan's or fragment's own camera sees most of it, while
-        # the network's pose is often far off in a room it never saw
-        viewpoints = [np.eye(4)]
-        if pnp.registered:
-            viewpoints.append(pnp.T_cam_from_cloud)
         colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
         view = self._view_matcher.register(image, K, points, colors, viewpoints,
                                            features=features)
         timings["view"] = view.ms
         return view
+
+
+def _view_result(view: ViewMatch, to_prior: np.ndarray | None, removed: int, num_far: int,
+                 t0: float) -> RegistrationResult:
+    """A registration by the view step alone (``view_first``): its inliers are the result's
+    correspondences, mapped back from the prior's camera frame to the cloud's."""
+    T, points = view.T_cam_from_cloud, view.points
+    if to_prior is not None:
+        T = T @ to_prior
+        points = transform_points(invert_transform(to_prior), points)
+    count = len(view.pixels)
+    total = 1000.0 * (time.perf_counter() - t0)
+    return RegistrationResult(
+        registered=True, T_cam_from_cloud=T, pixels=np.asarray(view.pixels, np.float64),
+        points=np.asarray(points, np.float64), scores=np.ones(count),
+        inliers=np.ones(count, bool), num_inliers=view.num_inliers,
+        inlier_ratio=1.0 if count else 0.0, timings_ms={"view": view.ms, "total": total},
+        num_invalid_points=removed, num_outlier_points=num_far,
+        pnp_seeding="the view step from the cloud's frame (the network did not run)",
+        pose_source="view", view_inliers=view.num_inliers)
 
 
 def search_map(registrar: Registrar, image: np.ndarray, K: np.ndarray, points: np.ndarray,

@@ -24,7 +24,7 @@ class Registrar:
         self.hypothesis_flags, self.image_caches, self.view_flags = [], [], []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None):
+                 image_cache=None, view_match=None, view_first=False):
         self.calls.append((np.asarray(points), prior))
         self.view_flags.append(view_match)
         self.hypothesis_flags.append(global_hypothesis)

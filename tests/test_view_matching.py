@@ -141,7 +141,7 @@ class _FakeMatcher:
     """Stands in for the Registrar's ViewMatcher: records the viewpoints, returns ``result``."""
 
     def __init__(self, result: ViewMatch, cfg: ViewMatchConfig):
-        self.result, self.cfg, self.viewpoints = result, cfg, None
+        self.result, self.cfg, self.viewpoints, self.calls = result, cfg, None, []
 
     def image_features(self, image):
         return "features of " + str(image.shape)
@@ -149,7 +149,8 @@ class _FakeMatcher:
     def register(self, image, K, points, colors, viewpoints, spacing=None, features=None):
         assert features == "features of " + str(image.shape)
         self.viewpoints = [np.asarray(v) for v in viewpoints]
-        return self.result
+        self.calls.append(self.viewpoints)
+        return dataclasses.replace(self.result)
 
 
 def _registrar(enabled: bool) -> Registrar:
@@ -207,3 +208,43 @@ def test_the_registrar_keeps_the_network_when_the_view_step_fails_or_cannot_run(
     monkeypatch.setattr(off, "_view_matcher", fake)
     off.register(image, K, points, colors)
     assert fake.viewpoints is None
+
+
+def test_view_first_skips_the_network_when_the_clouds_frame_gives_a_pose(monkeypatch):
+    rng = np.random.default_rng(2)
+    image, points, colors = _fragment(rng)
+    reg = _registrar(True)
+    T_view = _pose(4.0, [0.05, 0.0, 0.0])
+    pixels, cloud_points = rng.uniform(0, 200, (40, 2)), rng.uniform(-1, 1, (40, 3))
+    fake = _FakeMatcher(ViewMatch(True, T_view, 40, pixels, cloud_points, ms=9.0), reg.cfg.view)
+    monkeypatch.setattr(reg, "_view_matcher", fake)
+    monkeypatch.setattr(reg.model, "forward", lambda *a, **k: pytest.fail("the network ran"))
+    prior = _pose(0.0, [0.0, 0.0, 0.5])
+    res = reg.register(image, K, points, colors, prior=prior, view_first=True)
+    assert res.registered and res.pose_source == "view" and res.num_inliers == 40
+    assert np.allclose(res.T_cam_from_cloud, T_view @ prior)
+    assert len(fake.calls) == 1 and np.allclose(fake.calls[0][0], np.eye(4))
+    # its correspondences are the view step's, in the cloud's frame
+    assert np.allclose(res.pixels, pixels) and res.inliers.all()
+    back = res.points @ prior[:3, :3].T + prior[:3, 3]      # into the prior's camera frame
+    assert np.allclose(back, cloud_points, atol=1e-5)
+
+
+def test_view_first_falls_back_to_the_network_without_retrying_the_clouds_frame(monkeypatch):
+    rng = np.random.default_rng(3)
+    image, points, colors = _fragment(rng)
+    reg = _registrar(True)
+    fake = _FakeMatcher(ViewMatch(False, np.eye(4), reason="viewpoint 0: 2 matches", ms=5.0),
+                        reg.cfg.view)
+    monkeypatch.setattr(reg, "_view_matcher", fake)
+    ran = []
+    forward = reg.model.forward
+    monkeypatch.setattr(reg.model, "forward", lambda *a, **k: ran.append(1) or forward(*a, **k))
+    res = reg.register(image, K, points, colors, view_first=True)
+    assert ran and res.pose_source == "network"
+    # first the cloud's frame alone; after the network only its pose, when it has one
+    assert np.allclose(fake.calls[0][0], np.eye(4)) and len(fake.calls[0]) == 1
+    assert all(not np.allclose(c[0], np.eye(4)) for c in fake.calls[1:]) and len(fake.calls) <= 2
+    if not res.registered:
+        assert "view step: viewpoint 0: 2 matches" in res.reason
+
