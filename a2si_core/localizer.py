@@ -35,10 +35,9 @@ from a2si_core.tracking import Tracker, TrackingState
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
 # the view_matching switch as Registrar.register's view_match (None = the model config's).
-# Fragment mode registers with view_first (the network only when the view step from the
-# cloud's frame fails: the same poses, 0.48 instead of 0.64 s); map mode does not, since a
-# view-step result anchors the optical flow with its many inliers, which made each flow
-# image 2-3x dearer (docs/experiments.md, 2026-12-24 fifth session).
+# The node registers with view_first: the network runs only when the view step from the
+# cloud's frame (map mode: the crop at the prior) fails; the same poses in less time
+# (docs/experiments.md, 2026-12-24 fifth session).
 _SWITCH = {"model": None, "on": True, "off": False}
 
 
@@ -446,7 +445,8 @@ class Localizer:
         p = self.p
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed, view_match=_SWITCH[p["view_matching"]])
+                                      prior=seed, view_match=_SWITCH[p["view_matching"]],
+                                      view_first=True)
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")

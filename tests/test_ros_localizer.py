@@ -203,15 +203,15 @@ def test_prior_gate_holds_the_first_registration_to_the_prior():
 
 
 def test_the_view_matching_switch_reaches_the_registrar():
-    """model: the checkpoint's setting (None) in both modes; on / off force it. Fragment
-    mode tries the view step before the network, map mode after it."""
+    """model: the checkpoint's setting (None) in both modes; on / off force it. Both modes
+    try the view step before the network."""
     cloud = np.zeros((100, 3), np.float32)
     for switch, want in (("model", None), ("on", True), ("off", False)):
         reg = Registrar(result(0.0))
         Localizer(reg, {**defaults(), "view_matching": switch}, map_mode=False).localize(
             IMAGE, K, SECOND, cloud, "world")
         assert reg.view_flags == [want], switch
-        assert reg.view_first == [True]          # fragment mode: the view step first
+        assert reg.view_first == [True]          # the view step before the network
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
     for switch, want in (("model", None), ("on", True), ("off", False)):
@@ -223,7 +223,7 @@ def test_the_view_matching_switch_reaches_the_registrar():
         loc.set_prior(np.eye(4))
         loc.localize(IMAGE, K, SECOND)
         assert reg.view_flags[:1] == [want], switch
-        assert reg.view_first[:1] == [False]     # map mode: the network first
+        assert reg.view_first[:1] == [True]
 
 
 def test_a_view_step_pose_is_judged_by_the_view_steps_inliers():
