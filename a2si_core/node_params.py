@@ -188,7 +188,8 @@ PARAMETERS: dict[str, tuple] = {
                       "(a2si_core/view_matching.py: the cloud rendered from its own frame, or "
                       "the map crop at the prior, then at the network's pose, matched to the "
                       "image by pretrained ALIKED keypoints; registers far more images in "
-                      "rooms the model never saw, +0.1-0.3 s per registration): on, off, or "
+                      "rooms the model never saw; tried before the network, which runs "
+                      "only when it fails): on, off, or "
                       "model = the model config's (on in the shipped checkpoint)",
                       SWITCH, False),
     "use_cloud_color": (True, "pass the rgb/rgba colour of clouds and the map to the model "

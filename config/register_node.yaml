@@ -214,8 +214,8 @@ register_node:
     # Clouds and maps with colours: the view step (a2si_core/view_matching.py): the cloud
     # rendered from its own frame (map mode: the crop at the prior), then from the network's
     # pose, matched to the image by pretrained ALIKED keypoints, PnP over the rendering's
-    # depths; +0.1-0.3 s per registration. model = the checkpoint's setting (on in the
-    # shipped one); on / off force it.
+    # depths; tried before the network, which runs only when it fails. model = the
+    # checkpoint's setting (on in the shipped one); on / off force it.
     view_matching: model
     # ---------------------------------------------------------------- point colour (read-only)
     # Pass the rgb/rgba field of clouds and the map to the model; models trained with colour
