@@ -39,6 +39,10 @@ coloured cloud with ``cfg.view.enabled`` (or ``register(view_match=True)``), the
 (``a2si_core.view_matching``) renders the cloud from that frame, then from the network's
 pose, and its pose replaces the network's when it has ``view.min_inliers`` inliers
 (``res.pose_source``); the correspondences returned stay the network's.
+
+Over 400 lines on purpose: one concept, the inference call; its docstrings are a quarter of
+it, and the view step's glue (~70 lines) belongs here because it works in the frames and the
+result type of ``register``.
 """
 from __future__ import annotations
 
