@@ -43,7 +43,11 @@ def test_product_benchmark_json(shared_data, tmp_path):
         assert r["model"] == "shipped" and r["input"] == "real" and r["threads"] == 1
         assert r["blas_threads"] == 1 and r["frames"] == 1 and r["total_ms"] > 0
         assert r["settings"]["pnp_guided"] is True          # the deployed settings
-        assert {"image_backbone", "point_backbone", "pnp"} <= set(r["stages_ms"])
+        # as the node registers: the view step first, the network when it fails
+        assert r["settings"]["view"] is True and r["settings"]["view_first"] is True
+        assert 0 <= r["view_poses"] <= 1 and "view" in r["stages_ms"]
+        if r["view_poses"] < 1:
+            assert {"image_backbone", "point_backbone", "pnp"} <= set(r["stages_ms"])
         assert len(r["loadavg"]) == 3
     fragment, big_map = rows
     assert "crop" not in fragment["stages_ms"] and "crop" in big_map["stages_ms"]

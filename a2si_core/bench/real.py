@@ -41,7 +41,7 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
 
     Writes ``out_dir/frames.npz`` (images (F,H,W,3) uint8, K (F,3,3), T_cam_from_world (F,4,4),
     T_cam_from_fragment (F,4,4), fragment points concatenated (sum N_f,3) float32 with their
-    offsets (F+1,), names), ``out_dir/map.npy`` ((N,3) float32, world frame) and
+    colours (sum N_f,3) uint8 and offsets (F+1,), names), ``out_dir/map.npy`` ((N,3) float32, world frame) and
     ``out_dir/map_colors.npy`` ((N,3) uint8 RGB, the voxels' mean colours).
     Images: positions 0, ``image_stride``, ... of the ``frames`` selection (the first
     ``max_frames``), each with the fragment of its own 25-frame window (as
@@ -71,7 +71,7 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
                           1000.0 * (time.perf_counter() - t0))
         return fused[key]
 
-    images, Ks, T_world, T_frag, clouds, names = [], [], [], [], [], []
+    images, Ks, T_world, T_frag, clouds, cloud_colors, names = [], [], [], [], [], [], []
     for window, frame in tqdm(picked, desc="bench: fragments", unit="image"):
         frag = fuse(window)[0]
         images.append(frame.load_color())
@@ -79,10 +79,11 @@ def prepare_real_input(root: Path, scene: str, frames: str, image_stride: int, m
         T_world.append(invert_transform(frame.T_world_from_cam))
         T_frag.append(invert_transform(frame.T_world_from_cam) @ frag.T_world_from_fragment)
         clouds.append(frag.points)
+        cloud_colors.append(frag.colors)
         names.append(f"{seq.scene}/{seq.name}/frame-{frame.index:06d}")
     np.savez(out_dir / "frames.npz", images=np.stack(images), K=np.stack(Ks),
              T_cam_from_world=np.stack(T_world), T_cam_from_fragment=np.stack(T_frag),
-             fragments=np.concatenate(clouds),
+             fragments=np.concatenate(clouds), fragment_colors=np.concatenate(cloud_colors),
              offsets=np.cumsum([0] + [len(c) for c in clouds]), names=np.array(names))
 
     map_seq = one_sequence(root, scene, frame_slice(map_frames))
@@ -153,13 +154,15 @@ def run_real_case(case: dict) -> dict:
            "map_points": None, "map_source": None, "map_build_ms": None,
            "search_grid_ms": None, "search_grid_crops": None, "map_index_ms": None,
            "map_mb": None}
-    world_map = None
+    world_map = map_colors = None
     if case["mode"] == "map":
         world_map = np.load(work / "map.npy")
+        map_colors = np.load(work / "map_colors.npy")
         row["map_source"] = "fused"
         if case["map_points"]:
             t0 = time.perf_counter()
             world_map = tile_map(world_map, case["map_points"], 2 * NODE_MAP["crop_depth_max"])
+            map_colors = np.resize(map_colors, (len(world_map), 3))    # the copies' colours
             row["map_build_ms"] = 1000.0 * (time.perf_counter() - t0)
             row["map_source"] = "tiled copies of the fused map"
         t0 = time.perf_counter()
@@ -175,28 +178,31 @@ def run_real_case(case: dict) -> dict:
         row["map_index_ms"] = 1000.0 * (time.perf_counter() - t0)
         row.update(map_points=int(len(world_map)), map_mb=world_map.nbytes / 2 ** 20)
 
-    def cloud_of(i: int) -> tuple[np.ndarray, np.ndarray, float]:
-        """(registered cloud, its T_cam_from_cloud ground truth, crop ms)."""
+    def cloud_of(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(registered cloud, its colours, its T_cam_from_cloud ground truth, crop ms)."""
         if world_map is None:
             o = data["offsets"]
-            return data["fragments"][o[i]:o[i + 1]], data["T_cam_from_fragment"][i], 0.0
+            return (data["fragments"][o[i]:o[i + 1]], data["fragment_colors"][o[i]:o[i + 1]],
+                    data["T_cam_from_fragment"][i], 0.0)
         t0 = time.perf_counter()
         T = data["T_cam_from_world"][i]
         idx = index.crop(T, data["K"][i], data["images"][i].shape[:2],
                          NODE_MAP["crop_depth_min"], NODE_MAP["crop_depth_max"],
                          NODE_MAP["crop_margin"])
         cloud = world_map[idx]
-        return cloud, T, 1000.0 * (time.perf_counter() - t0)
+        return cloud, map_colors[idx], T, 1000.0 * (time.perf_counter() - t0)
 
     def crop_and_register(i: int):
-        """Frame i's cloud (cropped from the map in map mode) registered: the crop is timed too,
-        as the node does it per frame."""
-        cloud, T_gt, crop_ms = cloud_of(i)
+        """Frame i's cloud (cropped from the map in map mode) registered as the node does it
+        (with its colours, the view step first): the crop is timed too, as the node does it
+        per frame."""
+        cloud, colors, T_gt, crop_ms = cloud_of(i)
         # map mode: the crop's prior (here the truth) goes with it, as the node passes its
         # prediction, so the crop is registered in the camera's frame
         prior = None if world_map is None else T_gt
-        return (reg.register(data["images"][i], data["K"][i], cloud, prior=prior), cloud, T_gt,
-                crop_ms)
+        res = reg.register(data["images"][i], data["K"][i], cloud, colors, prior=prior,
+                           view_first=True)
+        return res, cloud, T_gt, crop_ms
 
     runs, _, cpu = timed_calls(crop_and_register, len(names), case["warmup"], case["repeats"])
     totals, stages, sizes, records = [], [], [], []
@@ -228,14 +234,18 @@ def run_real_case(case: dict) -> dict:
         settings={"image_size": list(cfg.image_size), "max_points": cfg.point.max_points,
                   "pnp_iterations": cfg.pnp.iterations, "pnp_refine": cfg.pnp.refine,
                   "pnp_guided": cfg.pnp.guided,
-                  "pnp_global_hypothesis": cfg.pnp.global_hypothesis, **(NODE_MAP if world_map is not None else {})})
+                  "pnp_global_hypothesis": cfg.pnp.global_hypothesis,
+                  "view": cfg.view.enabled, "view_first": True,
+                  **(NODE_MAP if world_map is not None else {})},
+        view_poses=float(np.mean([r.pose_source == "view" for r, *_ in runs[:len(names)]])))
     return row
 
 
 def _real_table(rows: list[dict]) -> str:
     head = (f"{'model':7} {'mode':8} {'map pts':>10} {'cloud':>6} {'n':>3} {'total':>7} "
             f"{'p90':>7} {'cpu':>7} {'crop':>6} {'pyr':>5} {'img':>5} {'pcd':>5} {'match':>5} "
-            f"{'pnp':>5} {'glob':>5} {'guide':>5} {'verif':>5} {'RR':>5} {'RSS MB':>7} {'thr':>3} {'blas':>4}")
+            f"{'pnp':>5} {'glob':>5} {'guide':>5} {'verif':>5} {'view':>5} {'RR':>5} {'RSS MB':>7} "
+            f"{'thr':>3} {'blas':>4}")
     lines = [head, "-" * len(head)]
     for r in rows:
         s = r["stages_ms"]
@@ -248,7 +258,7 @@ def _real_table(rows: list[dict]) -> str:
             f"{r['cpu_ms']:>7.0f} {s.get('crop', 0):>6.0f} {s.get('point_pyramid', 0):>5.0f} "
             f"{img:>5.0f} {s.get('point_backbone', 0):>5.0f} {match:>5.0f} {s.get('pnp', 0):>5.0f} "
             f"{s.get('global', 0):>5.0f} {s.get('guided', 0):>5.0f} {s.get('verify', 0):>5.0f} "
-            f"{100 * r['rr']:>4.0f}% {r['peak_rss_mb']:>7.0f} "
+            f"{s.get('view', 0):>5.0f} {100 * r['rr']:>4.0f}% {r['peak_rss_mb']:>7.0f} "
             f"{r['threads']:>3} {r['blas_threads'] or 'def':>4}")
     return "\n".join(lines)
 
