@@ -55,8 +55,11 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
     ``initial_pose`` (map bags): the node (or, offline, its localizer) gets the first image's
-    true pose as its prior first, moved and turned by ``initial_pose_error`` (metres,
-    degrees)."""
+    true pose as its prior first, offline moved and turned by ``initial_pose_error``
+    (metres, degrees) and given RViz's covariance (a ValueError live)."""
+    if live and any(initial_pose_error):
+        raise ValueError("a rough initial pose is offline only: live, it would go to "
+                         "/initialpose with a covariance, which the replay does not send yet")
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -64,8 +67,7 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     if live:
         records, extras = evaluate_live(bag, rate=rate, checkpoint=checkpoint, out_dir=out_dir,
                                         node_args=node_args, domain_id=domain_id,
-                                        progress=progress, initial_pose=initial_pose,
-                                        initial_pose_error=initial_pose_error)
+                                        progress=progress, initial_pose=initial_pose)
     else:
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
                                    node_args=node_args, initial_pose=initial_pose,
@@ -120,10 +122,6 @@ def main(argv: list[str] | None = None) -> int:
         if a.initial_pose_error is not None:
             if not a.initial_pose:
                 raise ValueError("--initial-pose-error needs --initial-pose")
-            if a.live:
-                raise ValueError("--initial-pose-error is offline only: live, a rough pose "
-                                 "would go to /initialpose with a covariance, which the "
-                                 "replay does not send yet")
             error = _pose_error(a.initial_pose_error)
         run_evaluation(a.bag, a.json, live=a.live, rate=a.rate, checkpoint=a.checkpoint,
                        out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress,

@@ -149,15 +149,15 @@ def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
                   out_dir: str | Path | None = None, node_args: list[str] | None = None,
                   pose_topic: str = NODE_POSE_TOPIC, domain_id: int | None = None,
-                  progress: bool = True, initial_pose: bool = False,
-                  initial_pose_error: tuple[float, float] = (0.0, 0.0)
+                  progress: bool = True, initial_pose: bool = False
                   ) -> tuple[list[FrameRecord], dict]:
     """Replay ``bag`` through a ``register_node`` process; returns (records, live extras).
     ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
-    bags only; a ValueError otherwise or without ground truth), moved and turned by
-    ``initial_pose_error`` (metres, degrees; ``replay.initial_prior``)."""
+    bags only; a ValueError otherwise or without ground truth). A rough initial pose
+    (``evaluate_offline``'s ``initial_pose_error``) is offline only: live it would have to go
+    to /initialpose as a base pose with a covariance."""
     info = inspect_bag(bag)
-    prior = initial_prior(bag, info, initial_pose_error) if initial_pose else None
+    prior = initial_prior(bag, info) if initial_pose else None
     static = read_static_transforms(bag)
     env = ros_environment(domain_id=domain_id)
     # This process joins the same (loopback-only) domain as the node it starts.
@@ -181,7 +181,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     extras = {"node_counts": node_counts, "replay_s": replay_s, "rate": rate,
               "node_log": str(log_path), "node_exit_code": node_rc,
               "images_published": len(published), "diagnostics_received": len(diagnostics),
-              "initial_pose": initial_pose_text(initial_pose, initial_pose_error)}
+              "initial_pose": initial_pose_text(initial_pose, (0.0, 0.0))}
     return records, extras
 
 
