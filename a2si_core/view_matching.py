@@ -45,6 +45,7 @@ from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, 
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import map_spacing
+from a2si_core.model.matching import mutual_topk_mask
 from a2si_core.pnp import solve_pnp
 
 log = logging.getLogger(__name__)
@@ -226,11 +227,7 @@ def _mutual_nearest(desc0: torch.Tensor, desc1: torch.Tensor, min_similarity: fl
     if len(desc0) == 0 or len(desc1) == 0:
         return torch.zeros((0, 2), dtype=torch.long)
     sim = desc0 @ desc1.T                                               # (N0, N1)
-    best1 = sim.argmax(dim=1)                                           # (N0,)
-    best0 = sim.argmax(dim=0)                                           # (N1,)
-    i = torch.arange(len(desc0), device=desc0.device)
-    keep = (best0[best1] == i) & (sim[i, best1] >= min_similarity)
-    return torch.stack([i[keep], best1[keep]], dim=1)
+    return (mutual_topk_mask(sim, 1) & (sim >= min_similarity)).nonzero()
 
 
 def _front_depth(depth: np.ndarray, pixels: np.ndarray, max_spread: float) -> np.ndarray:

@@ -74,7 +74,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from a2si_core.model.aliked import ALIKEDEncoder, pretrained_state
+from a2si_core.model.aliked import ALIKEDEncoder, load_exactly, pretrained_state
 
 # name -> (K, M): SDDH's patch side and number of sample positions, from ALIKED's
 # configuration table (the encoder's channels are aliked.CONFIGS).
@@ -418,15 +418,7 @@ class SDDH(nn.Module):
             ValueError: naming the missing, unexpected and mis-shaped keys.
         """
         head = {k[len(SDDH_PREFIX):]: v for k, v in state.items() if k.startswith(SDDH_PREFIX)}
-        own = self.state_dict()
-        missing = sorted(set(own) - set(head))
-        unexpected = sorted(set(head) - set(own))
-        misshaped = [f"{k} {tuple(head[k].shape)} (want {tuple(own[k].shape)})"
-                     for k in sorted(set(own) & set(head)) if head[k].shape != own[k].shape]
-        if missing or unexpected or misshaped:
-            raise ValueError(f"{source}: {SDDH_PREFIX}* does not fit SDDH: missing {missing}, "
-                             f"unexpected {unexpected}, wrong shape {misshaped}")
-        self.load_state_dict(head, strict=True)
+        load_exactly(self, head, f"{source}: {SDDH_PREFIX}* does not fit SDDH")
 
 
 # ---------------------------------------------------------------------------- extractor
