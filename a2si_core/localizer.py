@@ -28,10 +28,12 @@ import numpy as np
 
 from a2si_core import acceptance, flow_tracking, frames, localization
 from a2si_core.map_flow import MapFlow
-from a2si_core.node_params import align_config, flow_config, pose_filter_config, tracking_config
+from a2si_core.node_params import (align_config, flow_config, pose_filter_config, tracking_config,
+                                   view_search_config)
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
+from a2si_core.view_search import MapViewSearch, ViewIndex
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
 # the view_matching switch as Registrar.register's view_match (None = the model config's).
@@ -102,6 +104,8 @@ class Localizer:
         self.flow = MapFlow(registrar, flow_config(self.p), background_checks,
                             align_config(self.p))
         self.flow_stale = False
+        # map mode: the global search by renderings of a coloured map (its index per map)
+        self.view_search = MapViewSearch(background=background_checks)
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -130,6 +134,7 @@ class Localizer:
             self.map_index = index
             if not same:
                 self.map_crops = None
+                self.view_search.forget()
                 # read by the inference thread without the lock: at worst one alignment
                 # renders the new map at the old one's spacing
                 self.flow.spacing = None
@@ -404,6 +409,8 @@ class Localizer:
             tracker.begin_search()
         with self.lock:
             self.accepted = None   # a relocalization is a re-initialisation, not a jump
+        if self._view_search_applies(colors):
+            return self._search_views(image, K, pts, colors, index, map_frame)
         if self.map_crops is None:
             try:
                 self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
@@ -418,6 +425,49 @@ class Localizer:
             return None, "", f"global search: none of {out.num_tried} map crops registered"
         return out.result, map_frame, (f" (global search, best of {out.num_tried} crops, "
                                        f"{out.seconds:.1f} s)")
+
+    def _view_search_applies(self, colors: np.ndarray | None) -> bool:
+        """The global search is the view search: a coloured map, view_search on and the view
+        step on (it registers at the hypotheses)."""
+        view = _SWITCH[self.p["view_matching"]]
+        if view is None:
+            view = self.registrar.cfg.view.enabled
+        return bool(colors is not None and self.p["view_search"] and view)
+
+    def _search_views(self, image, K, pts, colors, index, map_frame):
+        """The view search (a2si_core/view_search.py): hypotheses from the map's view index
+        (built first, once per map and camera), the image registered at the best two as at
+        any prior. Returns (result or None, map frame, note) as ``_register_map``."""
+        t0 = time.monotonic()
+        cfg = view_search_config(self.p)
+        size = image.shape[:2]
+        key = ViewIndex.cache_key(index.key, K, size, cfg)
+        matcher = self.registrar.view_matcher()
+
+        def build(progress):
+            return ViewIndex.build(pts, colors, K, size, matcher, cfg, key, map_index=index,
+                                   spacing=self.flow.spacing, progress=progress)
+        views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
+        if views is None:
+            return None, "", note
+        features = matcher.image_features(image)
+        hypotheses = views.retrieve(features.keypoints, features.descriptors, K)
+        searched = f"{views.num_views} views, {time.monotonic() - t0:.1f} s"
+        if not hypotheses:
+            return None, "", f"view search: no view of the map matched the image ({searched})"
+        res = None
+        for h in hypotheses[:2]:
+            idx, margin = self._crop(h.T_cam_from_map, K, image.shape, index, widen=False)
+            if len(idx) < self.p["min_cloud_points"]:
+                continue
+            res, frame, note = self._register_crop(
+                image, K, pts, colors, idx, h.T_cam_from_map, map_frame,
+                f"view search, view {h.view} of {searched}: {h.num_inliers} PnP inliers", margin)
+            if res.registered:
+                return res, frame, note
+        if res is None:
+            return None, "", f"view search: no hypothesis's crop holds {self.p['min_cloud_points']} points"
+        return res, map_frame, note
 
     def _crop(self, prior: np.ndarray, K: np.ndarray, shape: tuple, index,
               widen: bool = True) -> tuple[np.ndarray, float]:

@@ -16,6 +16,7 @@ from a2si_core.frames import OPTICAL_RPY
 from a2si_core.map_alignment import AlignConfig
 from a2si_core.pose_filter import PoseFilterConfig
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
+from a2si_core.view_search import ViewSearchConfig
 
 # The choices of a switch parameter. YAML, and so ROS's -p name:=value, reads on/off (and
 # true/false, yes/no) as booleans: ``normalize_value`` takes those as "on"/"off".
@@ -130,6 +131,19 @@ PARAMETERS: dict[str, tuple] = {
     "global_stride": (2.0, "global search crop-centre pitch (m)", (0.05, 1000.0), False),
     "global_max_crops": (50, "global search: at most this many crops (most populated)",
                          (1, 100_000), False),
+    "view_search": (True, "map mode, a map with colours and the view step on: the global "
+                    "search renders the map at candidate viewpoints once per map and camera "
+                    "(a2si_core/view_search.py; minutes for a room on a 2-core CPU, on a worker "
+                    "thread) and registers the image at the views that look like it; false = "
+                    "the network's crop search (global_crop_size ...), as for a colourless map",
+                    None, False),
+    "map_up": ([0.0, 0.0, 1.0], "map mode: the map frame's up axis (REP 103: z up), around "
+               "which the view search turns its viewpoints", None, False),
+    "view_search_max_views": (1000, "view search: at most this many viewpoints (each costs a "
+                              "rendering once, ~0.15 s here, and ~180 KB)", (1, 100_000), False),
+    "view_index_cache": ("", "folder where view search indices are kept between runs (keyed "
+                         "by the map's content, the camera and the settings); empty = none",
+                         None, False),
     "max_rejections": (5, "map mode: consecutive frames without an accepted pose while "
                        "TRACKING before the node is LOST (recovery, then the global search)",
                        (1, 1_000_000), False),
@@ -230,6 +244,11 @@ def check_value(name: str, value) -> str:
         return f"{name}={value!r} is not one of {list(spec)}"
     if name == "device" and not _DEVICE.match(value):
         return f"device={value!r} is not cpu, cuda or cuda:N"
+    if name == "map_up":
+        up = list(value) if isinstance(value, (list, tuple)) else []
+        if len(up) != 3 or not all(isinstance(c, (int, float)) for c in up) \
+                or sum(float(c) ** 2 for c in up) < 1e-12:
+            return f"map_up must be three numbers, not all zero, got {value!r}"
     if name == "base_from_camera_xyz_rpy":
         try:
             frames.xyz_rpy_to_matrix(value)
@@ -269,6 +288,12 @@ def align_config(values: dict) -> AlignConfig:
     """The map-mode alignment to the map's colours from the parameters."""
     return AlignConfig(enabled=values["map_alignment"],
                        interval=values["map_alignment_interval"])
+
+
+def view_search_config(values: dict) -> ViewSearchConfig:
+    """The map-mode view search's configuration from the parameters."""
+    return ViewSearchConfig(up=tuple(float(c) for c in values["map_up"]),
+                            max_views=values["view_search_max_views"])
 
 
 def pose_filter_config(values: dict) -> PoseFilterConfig:

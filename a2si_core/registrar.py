@@ -360,9 +360,13 @@ class Registrar:
             view_match = self.cfg.view.enabled
         if not view_match or colors is None:
             return None
+        return self._view_pool.submit(self.view_matcher().image_features, image)
+
+    def view_matcher(self) -> ViewMatcher:
+        """The view step's ViewMatcher with ``cfg.view`` (made again when that changed)."""
         if self._view_matcher is None or self._view_matcher.cfg != self.cfg.view:
             self._view_matcher = ViewMatcher(self.cfg.view, self.device)
-        return self._view_pool.submit(self._view_matcher.image_features, image)
+        return self._view_matcher
 
     def _view_step(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                    colors: np.ndarray, view_features, viewpoints: list[np.ndarray],

@@ -87,7 +87,8 @@ class ViewMatcher:
         # the image's keypoints are found on another thread than the rest (Registrar)
         self._load_lock = threading.Lock()
 
-    def _keypoints(self):
+    def keypoints(self):
+        """The ALIKED keypoint network (loaded on first use)."""
         with self._load_lock:
             if self._extractor is None:
                 # imported here: the module reads the wheel's files, which only this needs
@@ -103,7 +104,7 @@ class ViewMatcher:
         return self._lightglue
 
     def _features(self, image: np.ndarray) -> _Features:
-        keypoints, descriptors, _ = self._keypoints().extract(image, self.cfg.max_keypoints)
+        keypoints, descriptors, _ = self.keypoints().extract(image, self.cfg.max_keypoints)
         return _Features(torch.as_tensor(keypoints, dtype=torch.float32, device=self.device),
                          torch.as_tensor(descriptors, dtype=torch.float32, device=self.device),
                          image.shape[:2])
@@ -201,7 +202,7 @@ class ViewMatcher:
             return f"{len(matches)} matches with the rendering"
         at_render = rendered.keypoints[matches[:, 0]].cpu().numpy().astype(np.float64)
         at_image = features.keypoints[matches[:, 1]].cpu().numpy().astype(np.float64)
-        depth = _front_depth(view.depth, at_render, cfg.max_depth_spread)
+        depth = front_depth(view.depth, at_render, cfg.max_depth_spread)
         has_depth = depth > 0
         count = int(has_depth.sum())
         if count < cfg.min_inliers:
@@ -230,7 +231,7 @@ def _mutual_nearest(desc0: torch.Tensor, desc1: torch.Tensor, min_similarity: fl
     return (mutual_topk_mask(sim, 1) & (sim >= min_similarity)).nonzero()
 
 
-def _front_depth(depth: np.ndarray, pixels: np.ndarray, max_spread: float) -> np.ndarray:
+def front_depth(depth: np.ndarray, pixels: np.ndarray, max_spread: float) -> np.ndarray:
     """(M,) rendered depth at each pixel (nearest pixel), 0 where there is none or where its
     3x3 neighbourhood spreads by more than ``max_spread`` of it (an occluding edge)."""
     h, w = depth.shape

@@ -66,6 +66,12 @@ MAP_FRAME = "map"
 CAMERA_FRAME = "camera_color_optical_frame"
 CAMERA_BODY_FRAME = "camera_link"
 
+# The up direction of each dataset's world frame. Map bags publish the map in a z-up frame,
+# as REP 103 has it (the view search turns its viewpoints around the map's up, RViz shows it
+# upright): the real recordings' worlds are their first camera's frame (7-Scenes, RGB-D v2),
+# y down while that camera was held level (redkitchen's cameras: 12 deg from it on average);
+# a2si-synth's rooms are z up already.
+WORLD_UP = {"7scenes": (0.0, -1.0, 0.0), "rgbdv2": (0.0, -1.0, 0.0), "synthetic": (0.0, 0.0, 1.0)}
 # Native frame rates of the recordings (both Kinect v1 streams); synthetic scenes follow 7-Scenes.
 FRAME_RATES = {"7scenes": 30.0, "rgbdv2": 30.0, "synthetic": 30.0}
 DEFAULT_START_TIME_NS = 1_700_000_000 * 10**9  # a plausible wall-clock origin; 0 reads as "unset" to ROS tools
@@ -330,7 +336,9 @@ def fragment_frame_id(fragment) -> str:
 def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
                   rate_hz: float = 30.0, map_voxel: float = VOXEL_SIZE,
                   custom: dict[str, str] | None = None, progress: bool = True,
-                  map_frames: list | None = None) -> tuple[BagPlan, Iterator[BagImage]]:
+                  map_frames: list | None = None,
+                  world_up: tuple[float, float, float] = (0.0, 0.0, 1.0)
+                  ) -> tuple[BagPlan, Iterator[BagImage]]:
     """The bag of one reader ``Sequence`` (frames already selected): plan + lazy images.
 
     fragments: the frames are cut into 25-frame windows (``fragments.fragment_windows``); the
@@ -342,6 +350,8 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
     ``map_frames`` (map only): the frames of the same sequence the map is fused from instead
     (a map of another stretch of the trajectory than the images: views it was not made
     from).
+    ``world_up`` (map only): the world frame's up; the map and the camera poses are turned
+    so that it is the map frame's +z (``WORLD_UP``).
     Both carry each point's colour (the voxel's mean RGB) in an ``rgb`` field.
     """
     frames = list(seq.frames)
@@ -398,14 +408,33 @@ def plan_sequence(seq, clouds: str = "fragments", stride: int | None = None,
         color_parts.append(fused.colors.astype(np.float64))
     # Windows overlap in space: merge their voxels again, averaging the colours with the points.
     points, rgb = voxel_means(np.concatenate(parts), map_voxel, np.concatenate(color_parts))
-    map_cloud = np.ascontiguousarray(points, dtype=np.float32)
+    T_map_from_world = z_up_transform(world_up)
+    map_cloud = np.ascontiguousarray(transform_points(T_map_from_world, points), dtype=np.float32)
     map_colors = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
     picked = frames[::stride]
     custom["a2si.map_voxel_m"] = f"{map_voxel:g}"
+    custom["a2si.map_from_world"] = (f"turned so that the world's up {list(world_up)} is +z "
+                                     "(REP 103)")
     plan = BagPlan("map", rate_hz, len(picked), {}, map_cloud=map_cloud, map_colors=map_colors,
                    custom=custom)
-    return plan, (BagImage(f.index, f.load_color(), f.K, f.T_world_from_cam, MAP_FRAME)
-                  for f in picked)
+    return plan, (BagImage(f.index, f.load_color(), f.K, T_map_from_world @ f.T_world_from_cam,
+                           MAP_FRAME) for f in picked)
+
+
+def z_up_transform(up: tuple[float, float, float]) -> np.ndarray:
+    """(4, 4) the smallest rotation that takes the direction ``up`` to +z."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(up, z)
+    s, c = np.linalg.norm(axis), float(up @ z)
+    T = np.eye(4)
+    if s < 1e-12:
+        T[:3, :3] = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+        return T
+    k = axis / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    T[:3, :3] = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx
+    return T
 
 
 def open_sequence(dataset: str, root: str | Path, scene: str | None = None,
@@ -495,7 +524,8 @@ def convert(dataset: str, root: str | Path, out: str | Path, *, scene: str | Non
     plan, images = plan_sequence(seq, clouds, stride, rate, map_voxel,
                                  custom={"a2si.dataset": dataset,
                                          **({"a2si.map_frames": map_frames} if fused else {})},
-                                 progress=progress, map_frames=fused)
+                                 progress=progress, map_frames=fused,
+                                 world_up=WORLD_UP[dataset])
     return write_bag(out, plan, images, storage=storage, progress=progress)
 
 

@@ -150,6 +150,19 @@ register_node:
     # Crop centres are laid over the map's occupied cells only, so the cost is bounded by this
     # whatever the map's extent (a stray far point adds one candidate, not a grid).
     global_max_crops: 50
+    # Global search of a map with colours (and the view step on): the map is rendered at
+    # candidate viewpoints over its free space once per map and camera (on a worker thread;
+    # images meanwhile are rejected with "indexing the map's views"), and the image is
+    # registered at the views that look most like it (a2si_core/view_search.py). false = the
+    # network's crop search above, which is what a colourless map gets.
+    view_search: true
+    # The map frame's up axis: viewpoints turn around it, the camera upright (REP 103: z up).
+    map_up: [0.0, 0.0, 1.0]
+    # At most this many viewpoints (each a rendering once, ~0.15 s on this CPU, ~180 KB).
+    view_search_max_views: 1000
+    # Folder for view indices kept between runs (keyed by map content, camera, settings);
+    # empty = rebuilt each run.
+    view_index_cache: ""
     # ---------------------------------------------------------------- tracking (map mode)
     # Consecutive images without an accepted pose while TRACKING before the node is LOST;
     # ~/relocalize (std_srvs/Trigger) forces the global search (SEARCHING) at once.

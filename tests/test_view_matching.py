@@ -12,7 +12,7 @@ import torch
 
 from a2si_core.config import ModelConfig, ViewMatchConfig, apply_inference_overrides, make_config
 from a2si_core.registrar import Registrar
-from a2si_core.view_matching import ViewMatch, ViewMatcher, _front_depth, _mutual_nearest
+from a2si_core.view_matching import ViewMatch, ViewMatcher, front_depth, _mutual_nearest
 from tests.test_flow_tracking import K, _errors, _pose, _texture, _view
 from tests.test_map_alignment import _colored_plane
 
@@ -107,7 +107,7 @@ def test_front_depth_drops_holes_and_occluding_edges():
     depth[:, 6:] = 3.0                              # a step: an occluding edge at column 5/6
     depth[2, 2] = 0.0                               # a hole
     pixels = np.array([[3.0, 5.0], [5.0, 5.0], [2.0, 3.0], [8.0, 8.0], [3.4, 5.2]])
-    got = _front_depth(depth, pixels, 0.05)
+    got = front_depth(depth, pixels, 0.05)
     assert got.tolist() == [2.0, 0.0, 0.0, 3.0, 2.0]
 
 
