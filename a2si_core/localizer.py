@@ -33,7 +33,7 @@ from a2si_core.node_params import (align_config, flow_config, pose_filter_config
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
-from a2si_core.view_search import MapViewSearch, ViewIndex
+from a2si_core.view_index import MapViewSearch, ViewIndex
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
 # the view_matching switch as Registrar.register's view_match (None = the model config's).
@@ -314,9 +314,14 @@ class Localizer:
             if got is not None:
                 res, note = got, f" (the network: {refused}{note}){align_note}"
         if predicted is None and aligned is None and res.registered and \
-                self.flow.aligner.cfg.enabled and self.map_colors is not None:
-            # nothing judges a recovery or search: on a map with colours, one the alignment
-            # cannot confirm was a look-alike more often than not (docs/experiments.md)
+                self.flow.aligner.cfg.enabled and self.map_colors is not None and \
+                getattr(res, "pose_source", "") != "view":
+            # nothing judges a network pose at a recovery or search: on a map with colours,
+            # one the alignment cannot confirm was a look-alike more often than not
+            # (docs/experiments.md). A view-step pose is its own confirmation by the map's
+            # colours (its matches are to their rendering, by descriptors that tolerate the
+            # exposure changes the alignment's corner tracking does not: a map of other
+            # frames refused 6 of 6 correct view-search poses, 2-4 cm off)
             return res, None, note, "the map's colours do not confirm this re-initialisation"
         return res, aligned, note, ""
 
@@ -429,10 +434,10 @@ class Localizer:
     def _view_search_applies(self, colors: np.ndarray | None) -> bool:
         """The global search is the view search: a coloured map, view_search on and the view
         step on (it registers at the hypotheses)."""
+        if colors is None or not self.p["view_search"]:
+            return False
         view = _SWITCH[self.p["view_matching"]]
-        if view is None:
-            view = self.registrar.cfg.view.enabled
-        return bool(colors is not None and self.p["view_search"] and view)
+        return bool(self.registrar.cfg.view.enabled if view is None else view)
 
     def _search_views(self, image, K, pts, colors, index, map_frame):
         """The view search (a2si_core/view_search.py): hypotheses from the map's view index

@@ -10,16 +10,17 @@ network never saw it rarely finds the pose (MODEL_CARD.md), while the view step
    pitch ``position_step`` over the map's extent widened by ``expand`` (an RGB-D camera stands
    back from what it sees), at least ``clearance`` from every map point; at each, ``yaw_steps``
    headings around the map's ``up`` axis at each of ``pitches_deg``, the camera upright (its
-   image's down along -up). A pose is kept when enough surface (10 cm cells of the map) lies
-   in its view at ``depth_min``-``depth_max`` and little nearer; the kept poses, most surface
+   image's down along -up). A pose is kept when enough surface (20 cm cells of the map, not
+   hidden behind nearer ones) lies in its view at ``depth_min``-``depth_max`` and little
+   nearer; the kept poses, most surface
    first, are thinned so that none lies within ``nms_m`` and ``nms_deg`` of a better one, at
    most ``max_views``.
-2. ``ViewIndex.build``: each viewpoint's rendering (``novel_views.render_view`` of the map's
+2. ``view_index.ViewIndex.build``: each viewpoint's rendering (``novel_views.render_view`` of the map's
    points in its frustum, at the view step's scale) gets ALIKED keypoints, and each keypoint
    with a rendered depth its map point. Built once per map and camera (minutes for a kitchen
    on one core: the Localizer builds it on a worker thread), optionally cached on disk keyed by
    the map's content, the intrinsics and these settings.
-3. ``ViewIndex.retrieve``: the image's ALIKED descriptors against every view's first
+3. ``view_index.ViewIndex.retrieve``: the image's ALIKED descriptors against every view's first
    ``retrieval_keypoints``; a view scores its mutual nearest matches of cosine
    ``>= min_similarity`` (the strict cosine keeps chance matches, which every view has a few
    hundred of, out of the score). The ``top_views`` best views are then matched in full (mutual
@@ -34,40 +35,26 @@ images or ground truth.
 """
 from __future__ import annotations
 
-import hashlib
-import logging
-import os
-import tempfile
-import threading
-import time
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import asdict, dataclass
-from pathlib import Path
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
-from a2si_core.config import PnPConfig
-from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
-from a2si_core.geometry import invert_transform
-from a2si_core.localization import MapIndex, far_outliers
-from a2si_core.model.matching import mutual_topk_mask
-from a2si_core.pnp import solve_pnp
-from a2si_core.view_matching import ViewMatcher, front_depth
-
-log = logging.getLogger(__name__)
+from a2si_core.localization import far_outliers
 
 # Surface is counted in cells of this side (m): one sample per occupied cell, so a count is
 # an area, whatever the map's point density.
-_SURFACE_CELL_M = 0.1
+_SURFACE_CELL_M = 0.2
 # Candidate poses are scored per position against the surface cells within reach; this many
 # positions at most (a map whose free space needs more raises, naming the numbers).
 MAX_POSITIONS = 50_000
-# Bump when the index's contents change: cached indices of another version are rebuilt.
-_INDEX_VERSION = 1
+
+
+# Occlusion of the surface samples is judged on a coarse grid of the image (bins of ~1/16 of
+# its width): a sample counts as seen when it is within this of the nearest sample in its bin
+# (a wall hides the room behind it; a counter's front and top both show).
+_OCCLUSION_BINS = 16
+_OCCLUSION_SLACK_M = 0.3
 
 
 @dataclass(frozen=True)
@@ -90,7 +77,7 @@ class ViewSearchConfig:
     # nearer renderings are a few splats, farther ones too coarse) ...
     depth_min: float = 0.5
     depth_max: float = 3.5
-    # ... at least this much of it (m^2, counted in 10 cm cells: ~40 % of a 2 m view) ...
+    # ... at least this much of it (m^2, counted in 20 cm cells: ~40 % of a 2 m view) ...
     min_surface_m2: float = 1.5
     # ... and at most this share of what it sees nearer than depth_min (a wall at its nose).
     max_near_share: float = 0.2
@@ -199,6 +186,7 @@ def candidate_viewpoints(points: np.ndarray, K: np.ndarray, image_size: tuple[in
         u = cam[..., 0] / zs * K[0, 0] + K[0, 2]
         v = cam[..., 1] / zs * K[1, 1] + K[1, 2]
         in_view = (z > 0.05) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        in_view &= _unoccluded(u, v, z, in_view, h, w)
         seen = (in_view & (z >= cfg.depth_min) & (z <= cfg.depth_max)).sum(axis=1)
         nearer = (in_view & (z < cfg.depth_min)).sum(axis=1)
         for o in np.flatnonzero((seen >= min_cells)
@@ -225,248 +213,18 @@ def candidate_viewpoints(points: np.ndarray, K: np.ndarray, image_size: tuple[in
     return kept
 
 
-@dataclass
-class Hypothesis:
-    """A pose from the retrieval: ``T_cam_from_map``, its PnP inliers, which view gave it
-    and that view's retrieval score."""
-    T_cam_from_map: np.ndarray
-    num_inliers: int
-    view: int
-    score: int
-
-
-class ViewIndex:
-    """ALIKED keypoints of the map rendered at candidate viewpoints (module docstring).
-
-    Arrays (V views, L = max_keypoints):
-        T_map_from_view (V, 4, 4); descriptors (V, L, 128) float16, zero-padded;
-        points (V, L, 3) float32 map points of the keypoints; counts (V,) int64 valid rows.
-    """
-
-    def __init__(self, key: str, T_map_from_view: np.ndarray, descriptors: np.ndarray,
-                 points: np.ndarray, counts: np.ndarray, cfg: ViewSearchConfig):
-        self.key, self.cfg = key, cfg
-        self.T_map_from_view = T_map_from_view
-        self.descriptors = descriptors
-        self.points = points
-        self.counts = counts
-
-    @property
-    def num_views(self) -> int:
-        return len(self.counts)
-
-    @staticmethod
-    def cache_key(map_key: str, K: np.ndarray, image_size: tuple[int, int],
-                  cfg: ViewSearchConfig) -> str:
-        """What an index depends on: the map's content hash, the camera and the settings."""
-        h = hashlib.blake2b(digest_size=16)
-        h.update(f"{_INDEX_VERSION}|{map_key}|{np.round(np.asarray(K, np.float64), 4).tolist()}"
-                 f"|{tuple(image_size)}|{sorted(asdict(cfg).items())}".encode())
-        return h.hexdigest()
-
-    @classmethod
-    def build(cls, points: np.ndarray, colors: np.ndarray, K: np.ndarray,
-              image_size: tuple[int, int], matcher: ViewMatcher, cfg: ViewSearchConfig,
-              key: str, map_index: MapIndex | None = None, spacing: float | None = None,
-              progress: Callable[[int, int], None] | None = None,
-              show_progress: bool = False) -> "ViewIndex":
-        """Render the map at every candidate viewpoint and keep its keypoints.
-
-        Args:
-            points: (N, 3) map; colors: (N, 3) uint8 RGB per point.
-            K, image_size: the camera image's intrinsics and (H, W).
-            matcher: the ViewMatcher whose ALIKED extracts the keypoints.
-            key: ``cache_key`` of this index.
-            map_index: the map's MapIndex (each rendering draws only its frustum's points).
-            spacing: the map's point spacing (m); None = measured.
-            progress: called as ``progress(done, total)`` after each view.
-        """
-        from a2si_core.map_alignment import map_spacing
-        points = np.asarray(points, np.float32)
-        colors = np.asarray(colors, np.uint8)
-        map_index = map_index or MapIndex(points)
-        spacing = map_spacing(points) if spacing is None else float(spacing)
-        viewpoints = candidate_viewpoints(points, K, image_size, cfg)
-        K_small = scaled_intrinsics(K, cfg.scale)
-        size = (max(1, round(image_size[0] * cfg.scale)), max(1, round(image_size[1] * cfg.scale)))
-        L = cfg.max_keypoints
-        kept_T, descs, pts3, counts = [], [], [], []
-        steps = tqdm(viewpoints, desc="view search: indexing the map", unit="view",
-                     disable=not show_progress, leave=False)
-        for i, T in enumerate(steps):
-            idx = map_index.crop(invert_transform(T), K_small, size, 0.1, 2 * cfg.depth_max, 0.1)
-            if len(idx) >= 4:
-                cloud = ColoredCloud(points[idx], colors[idx], np.ones(len(idx), np.int64), spacing)
-                view = render_view(cloud, T, K_small, size, RenderConfig())
-                if view.coverage >= 0.3:
-                    keypoints, descriptors, _ = matcher.keypoints().extract(view.image, L)
-                    depth = front_depth(view.depth, keypoints.astype(np.float64),
-                                        matcher.cfg.max_depth_spread)
-                    has = depth > 0
-                    rays = np.c_[keypoints[has], np.ones(has.sum())] @ np.linalg.inv(K_small).T
-                    world = (rays * depth[has, None]) @ T[:3, :3].T + T[:3, 3]
-                    n = int(has.sum())
-                    d = np.zeros((L, descriptors.shape[1]), np.float16)
-                    p = np.zeros((L, 3), np.float32)
-                    d[:n], p[:n] = descriptors[has], world
-                    kept_T.append(T), descs.append(d), pts3.append(p), counts.append(n)
-            if progress is not None:
-                progress(i + 1, len(viewpoints))
-        if not kept_T:
-            return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
-                       np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)
-        return cls(key, np.array(kept_T), np.stack(descs), np.stack(pts3),
-                   np.array(counts, np.int64), cfg)
-
-    def save(self, path: str | Path) -> None:
-        """Write the index to ``path`` (.npz) atomically: a temporary file beside it, renamed."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp.npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez(tmp, key=np.array(self.key), T=self.T_map_from_view, D=self.descriptors,
-                     X=self.points, n=self.counts)
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-
-    @classmethod
-    def load(cls, path: str | Path, key: str, cfg: ViewSearchConfig) -> "ViewIndex | None":
-        """The index cached at ``path`` when it is this ``key``'s, else None (a missing,
-        unreadable or other index is rebuilt, never trusted)."""
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["key"]) != key:
-                    return None
-                return cls(key, z["T"], z["D"], z["X"], z["n"], cfg)
-        except (OSError, KeyError, ValueError) as exc:
-            log.info("view index cache %s not used: %s", path, exc)
-            return None
-
-    def retrieve(self, keypoints: torch.Tensor, descriptors: torch.Tensor, K: np.ndarray
-                 ) -> list[Hypothesis]:
-        """Step 3 of the module docstring.
-
-        Args:
-            keypoints: (Q, 2) the image's ALIKED keypoints at ``cfg.scale`` (x, y).
-            descriptors: (Q, 128) their unit descriptors.
-            K: (3, 3) intrinsics of the full-size image.
-        Returns:
-            hypotheses with at least ``min_inliers`` PnP inliers, most inliers first.
-        """
-        cfg = self.cfg
-        if self.num_views == 0 or len(descriptors) == 0:
-            return []
-        q = descriptors.float()
-        R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
-        scores = np.zeros(self.num_views, np.int64)
-        for s in range(0, self.num_views, 64):
-            d = torch.from_numpy(self.descriptors[s:s + 64, :R].astype(np.float32))
-            valid = torch.arange(R)[None] < torch.from_numpy(self.counts[s:s + 64])[:, None]
-            sim = torch.einsum("vrd,qd->vrq", d, q).masked_fill(~valid[..., None], -2.0)
-            best_q = sim.argmax(dim=2)                       # (v, R) each row's best query
-            best_r = sim.argmax(dim=1)                       # (v, Q) each query's best row
-            mutual = torch.gather(best_r, 1, best_q) == torch.arange(R)[None]
-            strong = sim.max(dim=2).values >= cfg.min_similarity
-            scores[s:s + 64] = (mutual & strong & valid).sum(dim=1).numpy()
-        hypotheses = []
-        pixels_all = (keypoints.cpu().numpy().astype(np.float64) + 0.5) / cfg.scale - 0.5
-        pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
-                            min_inliers=cfg.min_inliers, refine="cauchy",
-                            refine_scale=cfg.reprojection_px)
-        for v in np.argsort(-scores, kind="stable")[:cfg.top_views]:
-            n = int(self.counts[v])
-            d = torch.from_numpy(self.descriptors[v, :n].astype(np.float32))
-            pairs = mutual_topk_mask(d @ q.T, 1).nonzero().numpy()   # (M, 2) (row, query)
-            if len(pairs) < cfg.min_inliers:
-                continue
-            pnp = solve_pnp(pixels_all[pairs[:, 1]], self.points[v, pairs[:, 0]].astype(np.float64),
-                            K, pnp_cfg)
-            if pnp.registered:
-                hypotheses.append(Hypothesis(pnp.T_cam_from_cloud, pnp.num_inliers, int(v),
-                                             int(scores[v])))
-        hypotheses.sort(key=lambda h: -h.num_inliers)
-        return hypotheses
-
-
-def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
-                    cfg: ViewSearchConfig) -> tuple[ViewIndex, str]:
-    """The index from ``cache_dir`` (``<key>.npz``) when it holds it, else built (and saved
-    there when ``cache_dir`` is set). Returns (index, how it came: "cache" / "built")."""
-    path = Path(os.path.expanduser(cache_dir)) / f"{key}.npz" if cache_dir else None
-    if path is not None and path.exists():
-        index = ViewIndex.load(path, key, cfg)
-        if index is not None:
-            return index, "cache"
-    t0 = time.monotonic()
-    index = build()
-    if path is not None:
-        try:
-            index.save(path)
-        except OSError as exc:          # a read-only or full disk costs the cache, not the search
-            log.warning("view index not cached at %s: %s", path, exc)
-    log.info("view index: %d views in %.1f s", index.num_views, time.monotonic() - t0)
-    return index, "built"
-
-
-class MapViewSearch:
-    """The current map's view index for the Localizer: built once per map and camera, on a
-    worker thread when ``background`` (the node: images meanwhile get "indexing", the node
-    stays responsive) or in the call (offline evaluation), cached in ``cache_dir`` when set.
-    """
-
-    def __init__(self, background: bool):
-        self.background = background
-        self._lock = threading.Lock()
-        self._index: ViewIndex | None = None
-        self._pending: tuple[str, Future] | None = None     # (key, build) in progress
-        self._progress = (0, 0)
-        self._generation = 0                                  # bumped by forget()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-view-index") \
-            if background else None
-
-    def index(self, key: str, build: Callable[[Callable[[int, int], None]], ViewIndex],
-              cache_dir: str, cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
-        """(the index for ``key``, "") when it is ready, else (None, what is happening).
-        ``build(progress)`` makes it when neither memory nor the cache holds it."""
-        with self._lock:
-            if self._index is not None and self._index.key == key:
-                return self._index, ""
-            pending = self._pending if self._pending and self._pending[0] == key else None
-            generation = self._generation
-
-        def job() -> ViewIndex:
-            index, _ = cached_or_built(cache_dir, key, lambda: build(self._on_progress), cfg)
-            with self._lock:
-                if self._generation == generation:    # not forgotten meanwhile
-                    self._index = index
-            return index
-
-        if not self.background:
-            return job(), ""
-        if pending is None:
-            with self._lock:
-                self._progress = (0, 0)
-                self._pending = pending = (key, self._pool.submit(job))
-        future = pending[1]
-        if future.done():
-            with self._lock:
-                if self._pending is pending:
-                    self._pending = None
-            if future.exception() is not None:
-                return None, f"view search: indexing the map failed: {future.exception()}"
-            return future.result(), ""
-        done, total = self._progress
-        return None, (f"view search: indexing the map's views ({done} of {total})" if total
-                      else "view search: indexing the map's views (choosing viewpoints)")
-
-    def _on_progress(self, done: int, total: int) -> None:
-        self._progress = (done, total)
-
-    def forget(self) -> None:
-        """A new map: the index (and a build in progress, whose result is dropped) go."""
-        with self._lock:
-            self._index, self._pending = None, None
-            self._generation += 1
+def _unoccluded(u: np.ndarray, v: np.ndarray, z: np.ndarray, in_view: np.ndarray, h: int,
+                w: int) -> np.ndarray:
+    """(O, M) bool: the in-view samples within ``_OCCLUSION_SLACK_M`` of the nearest one in
+    their image bin (a z-buffer at the resolution of the surface samples)."""
+    bins_x = _OCCLUSION_BINS
+    bins_y = max(1, round(_OCCLUSION_BINS * h / w))
+    bx = np.clip((u * (bins_x / w)).astype(np.int64), 0, bins_x - 1)
+    by = np.clip((v * (bins_y / h)).astype(np.int64), 0, bins_y - 1)
+    views = np.arange(len(z))[:, None]
+    flat = (views * (bins_x * bins_y) + by * bins_x + bx)[in_view]
+    nearest = np.full(len(z) * bins_x * bins_y, np.inf)
+    np.minimum.at(nearest, flat, z[in_view])
+    front = np.zeros_like(in_view)
+    front[in_view] = z[in_view] <= nearest[flat] + _OCCLUSION_SLACK_M
+    return front

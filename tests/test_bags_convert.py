@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from a2si_core.data.fragments import fragment_windows, fuse_fragment
 from a2si_core.data.readers import open_reader
-from a2si_core.geometry import invert_transform
+from a2si_core.geometry import invert_transform, transform_points
 from bags import convert
 from bags.replay import inspect_bag, read_frames, read_static_transforms
 from _bags import write_tiny_7scenes
@@ -164,15 +164,20 @@ def test_map_mode_sqlite3_latched(tiny, tmp_path):
     seq = list(open_reader("7scenes", tiny, frames=(0, 30)).sequences())[0]
     got = list(read_frames(out))
     assert len(got) == 6
+    # the map frame is z up (REP 103): 7-Scenes' world (y down) turned about x
+    T_map_from_world = convert.z_up_transform(convert.WORLD_UP["7scenes"])
+    np.testing.assert_allclose(T_map_from_world[:3, :3] @ [0, -1, 0], [0, 0, 1], atol=1e-12)
     for g, f in zip(got, seq.frames[::5]):
         assert g.cloud_frame == "map"
-        np.testing.assert_allclose(g.T_cam_from_cloud_gt, invert_transform(f.T_world_from_cam),
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt,
+                                   invert_transform(T_map_from_world @ f.T_world_from_cam),
                                    atol=1e-12)
+    world = transform_points(invert_transform(T_map_from_world), got[0].points.astype(np.float64))
     # every map point lies on the wall seen by the frames: z_world in [1.85, 2.15]
     assert got[0].points.shape[0] > 1000
-    assert got[0].points[:, 2].min() > 1.8 and got[0].points[:, 2].max() < 2.2
+    assert world[:, 2].min() > 1.8 and world[:, 2].max() < 2.2
     # and has the wall's colour there (a texture of the world x, y; voxel means blur it a bit)
-    X, Y = got[0].points[:, 0].astype(np.float64), got[0].points[:, 1].astype(np.float64)
+    X, Y = world[:, 0], world[:, 1]
     texture = np.stack([127 + 120 * np.sin(9 * X), 127 + 120 * np.cos(7 * Y),
                         127 + 120 * np.sin(5 * (X + Y))], axis=1)
     assert got[0].colors.shape == got[0].points.shape
@@ -187,8 +192,10 @@ def test_a_map_of_other_frames_than_the_images(tiny, tmp_path):
     got = list(read_frames(out))
     seq = list(open_reader("7scenes", tiny, frames=(10, 20)).sequences())[0]
     assert len(got) == 2
+    T_map_from_world = convert.z_up_transform(convert.WORLD_UP["7scenes"])
     for g, f in zip(got, seq.frames[::5]):
-        np.testing.assert_allclose(g.T_cam_from_cloud_gt, invert_transform(f.T_world_from_cam),
+        np.testing.assert_allclose(g.T_cam_from_cloud_gt,
+                                   invert_transform(T_map_from_world @ f.T_world_from_cam),
                                    atol=1e-12)
     whole = tmp_path / "whole"
     convert.convert("7scenes", tiny, whole, clouds="map", stride=5, frames="0:30",
@@ -318,7 +325,10 @@ def test_rgbdv2_layout(tmp_path):
     assert info.custom["a2si.scene"] == "scene_11" and info.num_images == 3
     got = list(read_frames(out))
     np.testing.assert_array_equal(got[0].K, RGBDV2_K)
-    np.testing.assert_allclose(got[0].T_cam_from_cloud_gt, np.eye(4), atol=1e-9)  # frame 0 = world
+    # frame 0 is the world, its camera y down; the map frame turns that to z up
+    T_map_from_world = convert.z_up_transform(convert.WORLD_UP["rgbdv2"])
+    np.testing.assert_allclose(got[0].T_cam_from_cloud_gt, invert_transform(T_map_from_world),
+                               atol=1e-9)
 
 
 def test_real_redkitchen_fragment(shared_data, tmp_path):

@@ -1,0 +1,282 @@
+"""The view search's index of a map: ALIKED keypoints of its renderings at candidate
+viewpoints, the retrieval of the views that look like an image, its disk cache, and its
+lifecycle in the node (``MapViewSearch``). What it is for, and the steps: ``view_search``.
+"""
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import tempfile
+import threading
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from a2si_core.config import PnPConfig
+from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
+from a2si_core.geometry import invert_transform
+from a2si_core.localization import MapIndex
+from a2si_core.model.matching import mutual_topk_mask
+from a2si_core.pnp import solve_pnp
+from a2si_core.view_matching import ViewMatcher, front_depth
+from a2si_core.view_search import ViewSearchConfig, candidate_viewpoints
+
+log = logging.getLogger(__name__)
+
+# Bump when the index's contents change: cached indices of another version are rebuilt.
+_INDEX_VERSION = 1
+
+
+@dataclass
+class Hypothesis:
+    """A pose from the retrieval: ``T_cam_from_map``, its PnP inliers, which view gave it
+    and that view's retrieval score."""
+    T_cam_from_map: np.ndarray
+    num_inliers: int
+    view: int
+    score: int
+
+
+class ViewIndex:
+    """ALIKED keypoints of the map rendered at candidate viewpoints (``view_search``).
+
+    Arrays (V views, L = max_keypoints):
+        T_map_from_view (V, 4, 4); descriptors (V, L, 128) float16, zero-padded;
+        points (V, L, 3) float32 map points of the keypoints; counts (V,) int64 valid rows.
+    """
+
+    def __init__(self, key: str, T_map_from_view: np.ndarray, descriptors: np.ndarray,
+                 points: np.ndarray, counts: np.ndarray, cfg: ViewSearchConfig):
+        self.key, self.cfg = key, cfg
+        self.T_map_from_view = T_map_from_view
+        self.descriptors = descriptors
+        self.points = points
+        self.counts = counts
+
+    @property
+    def num_views(self) -> int:
+        """Views kept (renderings that covered enough of the image)."""
+        return len(self.counts)
+
+    @staticmethod
+    def cache_key(map_key: str, K: np.ndarray, image_size: tuple[int, int],
+                  cfg: ViewSearchConfig) -> str:
+        """What an index depends on: the map's content hash, the camera and the settings."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(f"{_INDEX_VERSION}|{map_key}|{np.round(np.asarray(K, np.float64), 4).tolist()}"
+                 f"|{tuple(image_size)}|{sorted(asdict(cfg).items())}".encode())
+        return h.hexdigest()
+
+    @classmethod
+    def build(cls, points: np.ndarray, colors: np.ndarray, K: np.ndarray,
+              image_size: tuple[int, int], matcher: ViewMatcher, cfg: ViewSearchConfig,
+              key: str, map_index: MapIndex | None = None, spacing: float | None = None,
+              progress: Callable[[int, int], None] | None = None,
+              show_progress: bool = False) -> "ViewIndex":
+        """Render the map at every candidate viewpoint and keep its keypoints.
+
+        Args:
+            points: (N, 3) map; colors: (N, 3) uint8 RGB per point.
+            K, image_size: the camera image's intrinsics and (H, W).
+            matcher: the ViewMatcher whose ALIKED extracts the keypoints.
+            key: ``cache_key`` of this index.
+            map_index: the map's MapIndex (each rendering draws only its frustum's points).
+            spacing: the map's point spacing (m); None = measured.
+            progress: called as ``progress(done, total)`` after each view.
+        """
+        from a2si_core.map_alignment import map_spacing
+        points = np.asarray(points, np.float32)
+        colors = np.asarray(colors, np.uint8)
+        map_index = map_index or MapIndex(points)
+        spacing = map_spacing(points) if spacing is None else float(spacing)
+        viewpoints = candidate_viewpoints(points, K, image_size, cfg)
+        K_small = scaled_intrinsics(K, cfg.scale)
+        size = (max(1, round(image_size[0] * cfg.scale)), max(1, round(image_size[1] * cfg.scale)))
+        L = cfg.max_keypoints
+        kept_T, descs, pts3, counts = [], [], [], []
+        steps = tqdm(viewpoints, desc="view search: indexing the map", unit="view",
+                     disable=not show_progress, leave=False)
+        for i, T in enumerate(steps):
+            idx = map_index.crop(invert_transform(T), K_small, size, 0.1, 2 * cfg.depth_max, 0.1)
+            if len(idx) >= 4:
+                cloud = ColoredCloud(points[idx], colors[idx], np.ones(len(idx), np.int64), spacing)
+                view = render_view(cloud, T, K_small, size, RenderConfig())
+                if view.coverage >= 0.3:
+                    keypoints, descriptors, _ = matcher.keypoints().extract(view.image, L)
+                    depth = front_depth(view.depth, keypoints.astype(np.float64),
+                                        matcher.cfg.max_depth_spread)
+                    has = depth > 0
+                    rays = np.c_[keypoints[has], np.ones(has.sum())] @ np.linalg.inv(K_small).T
+                    world = (rays * depth[has, None]) @ T[:3, :3].T + T[:3, 3]
+                    n = int(has.sum())
+                    d = np.zeros((L, descriptors.shape[1]), np.float16)
+                    p = np.zeros((L, 3), np.float32)
+                    d[:n], p[:n] = descriptors[has], world
+                    kept_T.append(T), descs.append(d), pts3.append(p), counts.append(n)
+            if progress is not None:
+                progress(i + 1, len(viewpoints))
+        if not kept_T:
+            return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
+                       np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)
+        return cls(key, np.array(kept_T), np.stack(descs), np.stack(pts3),
+                   np.array(counts, np.int64), cfg)
+
+    def save(self, path: str | Path) -> None:
+        """Write the index to ``path`` (.npz) atomically: a temporary file beside it, renamed."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp.npz", dir=path.parent)
+        os.close(fd)
+        try:
+            np.savez(tmp, key=np.array(self.key), T=self.T_map_from_view, D=self.descriptors,
+                     X=self.points, n=self.counts)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    @classmethod
+    def load(cls, path: str | Path, key: str, cfg: ViewSearchConfig) -> "ViewIndex | None":
+        """The index cached at ``path`` when it is this ``key``'s, else None (a missing,
+        unreadable or other index is rebuilt, never trusted)."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) != key:
+                    return None
+                return cls(key, z["T"], z["D"], z["X"], z["n"], cfg)
+        except (OSError, KeyError, ValueError) as exc:
+            log.info("view index cache %s not used: %s", path, exc)
+            return None
+
+    def retrieve(self, keypoints: torch.Tensor, descriptors: torch.Tensor, K: np.ndarray
+                 ) -> list[Hypothesis]:
+        """Step 3 of ``view_search``'s docstring.
+
+        Args:
+            keypoints: (Q, 2) the image's ALIKED keypoints at ``cfg.scale`` (x, y).
+            descriptors: (Q, 128) their unit descriptors.
+            K: (3, 3) intrinsics of the full-size image.
+        Returns:
+            hypotheses with at least ``min_inliers`` PnP inliers, most inliers first.
+        """
+        cfg = self.cfg
+        if self.num_views == 0 or len(descriptors) == 0:
+            return []
+        q = descriptors.float()
+        R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
+        scores = np.zeros(self.num_views, np.int64)
+        for s in range(0, self.num_views, 64):
+            d = torch.from_numpy(self.descriptors[s:s + 64, :R].astype(np.float32))
+            valid = torch.arange(R)[None] < torch.from_numpy(self.counts[s:s + 64])[:, None]
+            sim = torch.einsum("vrd,qd->vrq", d, q).masked_fill(~valid[..., None], -2.0)
+            best_q = sim.argmax(dim=2)                       # (v, R) each row's best query
+            best_r = sim.argmax(dim=1)                       # (v, Q) each query's best row
+            mutual = torch.gather(best_r, 1, best_q) == torch.arange(R)[None]
+            strong = sim.max(dim=2).values >= cfg.min_similarity
+            scores[s:s + 64] = (mutual & strong & valid).sum(dim=1).numpy()
+        hypotheses = []
+        pixels_all = (keypoints.cpu().numpy().astype(np.float64) + 0.5) / cfg.scale - 0.5
+        pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
+                            min_inliers=cfg.min_inliers, refine="cauchy",
+                            refine_scale=cfg.reprojection_px)
+        for v in np.argsort(-scores, kind="stable")[:cfg.top_views]:
+            n = int(self.counts[v])
+            d = torch.from_numpy(self.descriptors[v, :n].astype(np.float32))
+            pairs = mutual_topk_mask(d @ q.T, 1).nonzero().numpy()   # (M, 2) (row, query)
+            if len(pairs) < cfg.min_inliers:
+                continue
+            pnp = solve_pnp(pixels_all[pairs[:, 1]], self.points[v, pairs[:, 0]].astype(np.float64),
+                            K, pnp_cfg)
+            if pnp.registered:
+                hypotheses.append(Hypothesis(pnp.T_cam_from_cloud, pnp.num_inliers, int(v),
+                                             int(scores[v])))
+        hypotheses.sort(key=lambda h: -h.num_inliers)
+        return hypotheses
+
+
+def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
+                    cfg: ViewSearchConfig) -> tuple[ViewIndex, str]:
+    """The index from ``cache_dir`` (``<key>.npz``) when it holds it, else built (and saved
+    there when ``cache_dir`` is set). Returns (index, how it came: "cache" / "built")."""
+    path = Path(os.path.expanduser(cache_dir)) / f"{key}.npz" if cache_dir else None
+    if path is not None and path.exists():
+        index = ViewIndex.load(path, key, cfg)
+        if index is not None:
+            return index, "cache"
+    t0 = time.monotonic()
+    index = build()
+    if path is not None:
+        try:
+            index.save(path)
+        except OSError as exc:          # a read-only or full disk costs the cache, not the search
+            log.warning("view index not cached at %s: %s", path, exc)
+    log.info("view index: %d views in %.1f s", index.num_views, time.monotonic() - t0)
+    return index, "built"
+
+
+class MapViewSearch:
+    """The current map's view index for the Localizer: built once per map and camera, on a
+    worker thread when ``background`` (the node: images meanwhile get "indexing", the node
+    stays responsive) or in the call (offline evaluation), cached in ``cache_dir`` when set.
+    """
+
+    def __init__(self, background: bool):
+        self.background = background
+        self._lock = threading.Lock()
+        self._index: ViewIndex | None = None
+        self._pending: tuple[str, Future] | None = None     # (key, build) in progress
+        self._progress = (0, 0)
+        self._generation = 0                                  # bumped by forget()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-view-index") \
+            if background else None
+
+    def index(self, key: str, build: Callable[[Callable[[int, int], None]], ViewIndex],
+              cache_dir: str, cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
+        """(the index for ``key``, "") when it is ready, else (None, what is happening).
+        ``build(progress)`` makes it when neither memory nor the cache holds it."""
+        with self._lock:
+            if self._index is not None and self._index.key == key:
+                return self._index, ""
+            pending = self._pending if self._pending and self._pending[0] == key else None
+            generation = self._generation
+
+        def job() -> ViewIndex:
+            index, _ = cached_or_built(cache_dir, key, lambda: build(self._on_progress), cfg)
+            with self._lock:
+                if self._generation == generation:    # not forgotten meanwhile
+                    self._index = index
+            return index
+
+        if not self.background:
+            return job(), ""
+        if pending is None:
+            with self._lock:
+                self._progress = (0, 0)
+                self._pending = pending = (key, self._pool.submit(job))
+        future = pending[1]
+        if future.done():
+            with self._lock:
+                if self._pending is pending:
+                    self._pending = None
+            if future.exception() is not None:
+                return None, f"view search: indexing the map failed: {future.exception()}"
+            return future.result(), ""
+        done, total = self._progress
+        return None, (f"view search: indexing the map's views ({done} of {total})" if total
+                      else "view search: indexing the map's views (choosing viewpoints)")
+
+    def _on_progress(self, done: int, total: int) -> None:
+        self._progress = (done, total)
+
+    def forget(self) -> None:
+        """A new map: the index (and a build in progress, whose result is dropped) go."""
+        with self._lock:
+            self._index, self._pending = None, None
+            self._generation += 1

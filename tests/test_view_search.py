@@ -1,0 +1,228 @@
+"""The global view search (a2si_core/view_search.py, view_index.py): candidate viewpoints over
+a map's free space, upright about its up axis; the index of their renderings, retrieval of the
+views that look like an image, its disk cache and its lifecycle in the node."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from a2si_core.config import ViewMatchConfig
+from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view
+from a2si_core.geometry import invert_transform, make_transform
+from a2si_core.localization import MapIndex, pose_jump
+from a2si_core.view_index import MapViewSearch, ViewIndex, cached_or_built
+from a2si_core.view_search import ViewSearchConfig, candidate_viewpoints, upright_rotations
+
+K = np.array([[250.0, 0.0, 159.5], [0.0, 250.0, 119.5], [0.0, 0.0, 1.0]])
+SIZE = (240, 320)
+
+
+def box_room(spacing: float = 0.03, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A 4 x 4 x 2.5 m room (z up, floor at z = 0) of points every ``spacing`` on its six
+    faces, coloured by a random colour per 20 cm cell (corners for ALIKED everywhere)."""
+    g = np.arange(-2.0, 2.0 + 1e-9, spacing)
+    h = np.arange(0.0, 2.5 + 1e-9, spacing)
+    a, b = np.meshgrid(g, g, indexing="ij")
+    c, d = np.meshgrid(g, h, indexing="ij")
+    faces = [np.c_[a.ravel(), b.ravel(), np.zeros(a.size)],
+             np.c_[a.ravel(), b.ravel(), np.full(a.size, 2.5)]]
+    for fixed in (-2.0, 2.0):
+        faces.append(np.c_[np.full(c.size, fixed), c.ravel(), d.ravel()])
+        faces.append(np.c_[c.ravel(), np.full(c.size, fixed), d.ravel()])
+    points = np.concatenate(faces).astype(np.float32)
+    cells = np.floor(points / 0.2).astype(np.int64)
+    palette = np.random.default_rng(seed).integers(0, 256, (4096, 3), dtype=np.uint8)
+    key = (cells[:, 0] * 73856093 ^ cells[:, 1] * 19349663 ^ cells[:, 2] * 83492791) % 4096
+    return points, palette[key]
+
+
+def upright_pose(position, yaw_deg: float, pitch_deg: float) -> np.ndarray:
+    """T_map_from_cam of an upright camera (z up) at ``position``."""
+    R = upright_rotations(np.array([0.0, 0.0, 1.0]), 360, (pitch_deg,))[int(yaw_deg) % 360]
+    return make_transform(R, np.asarray(position, np.float64))
+
+
+def test_upright_rotations_turn_about_up_and_keep_the_image_upright():
+    up = np.array([0.0, -1.0, 0.0])                   # a y-down world, as 7-Scenes'
+    R = upright_rotations(up, 12, (0.0, -25.0))
+    assert R.shape == (24, 3, 3)
+    assert np.allclose(np.einsum("nij,nkj->nik", R, R), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    forward, right, down = R[:, :, 2], R[:, :, 0], R[:, :, 1]
+    assert np.allclose(right @ up, 0.0, atol=1e-12)                # no roll
+    assert np.allclose(forward @ up, np.tile(np.sin(np.deg2rad([0.0, -25.0])), 12))
+    assert np.all(down @ up < 0)                                   # the image's down is down
+    headings = forward[0::2] - np.outer(forward[0::2] @ up, up)
+    cos = np.sum(headings * np.roll(headings, -1, axis=0), axis=1)
+    assert np.allclose(cos, np.cos(np.deg2rad(30.0)))
+
+
+def test_candidates_lie_in_free_space_look_at_the_room_and_are_thinned():
+    points, _ = box_room(spacing=0.05)
+    cfg = ViewSearchConfig(max_views=400)
+    views = candidate_viewpoints(points, K, SIZE, cfg)
+    assert 50 < len(views) <= 400
+    from scipy.spatial import cKDTree
+    tree = cKDTree(points)
+    positions = np.array([T[:3, 3] for T in views])
+    assert np.all(tree.query(positions)[0] > cfg.clearance)
+    for T in views:                                    # upright about +z
+        assert abs(T[:3, 0] @ [0, 0, 1]) < 1e-9 and T[:3, 1] @ [0, 0, 1] < 0
+    # inside the room only: outside, the walls' backs are at the nose or nothing is in range
+    inside = (np.abs(positions[:, :2]) < 2.0).all(axis=1) & (positions[:, 2] > 0) & \
+        (positions[:, 2] < 2.5)
+    assert inside.mean() > 0.9
+    # no two kept views within nms_m and nms_deg of each other
+    forward = np.array([T[:3, 2] for T in views])
+    close = np.linalg.norm(positions[:, None] - positions[None], axis=2) < cfg.nms_m
+    turned = forward @ forward.T > np.cos(np.deg2rad(cfg.nms_deg))
+    assert not (close & turned & ~np.eye(len(views), dtype=bool)).any()
+    # a camera anywhere in the room has a candidate near it
+    truth = upright_pose([0.3, -0.2, 1.2], 20, -10)
+    near = min(pose_jump(truth, T)[0] + pose_jump(truth, T)[1] / 50 for T in views)
+    assert near < 0.8
+
+
+def test_a_map_too_large_for_the_position_budget_is_refused():
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(-300, 300, (20000, 2)), np.zeros(20000)]
+    with pytest.raises(ValueError, match="camera positions"):
+        candidate_viewpoints(floor, K, SIZE, ViewSearchConfig())
+
+
+def test_the_config_refuses_bad_values():
+    for bad in (dict(up=(0, 0, 0)), dict(depth_min=3.0, depth_max=2.0), dict(max_views=0),
+                dict(scale=1.5), dict(min_inliers=3), dict(pitches_deg=())):
+        with pytest.raises(ValueError):
+            ViewSearchConfig(**bad)
+
+
+@pytest.fixture(scope="module")
+def room_index(weights_installed):
+    """The box room's view index (scale 0.5 of 240 x 320 renderings, 200 views)."""
+    from a2si_core.view_matching import ViewMatcher
+    points, colors = box_room()
+    cfg = ViewSearchConfig(max_views=200)
+    matcher = ViewMatcher(ViewMatchConfig(enabled=True))
+    progress = []
+    index = ViewIndex.build(points, colors, K, SIZE, matcher, cfg, "room",
+                            progress=lambda done, total: progress.append((done, total)))
+    return points, colors, matcher, index, progress
+
+
+def test_the_index_holds_each_views_keypoints_on_the_map(room_index):
+    points, _, _, index, progress = room_index
+    assert 100 < index.num_views <= 200
+    assert progress[-1][0] == progress[-1][1] and len(progress) == progress[-1][1]
+    assert index.descriptors.dtype == np.float16 and index.descriptors.shape[1:] == (1024, 128)
+    from scipy.spatial import cKDTree
+    tree = cKDTree(points)
+    for v in range(0, index.num_views, 20):
+        n = index.counts[v]
+        assert n > 100
+        on_map = tree.query(index.points[v, :n])[0]
+        assert np.median(on_map) < 0.03                # lifted by the rendered depth
+        assert not index.descriptors[v, n:].any()      # padding stays zero
+
+
+def test_retrieval_finds_the_camera_of_an_image_of_the_room(room_index):
+    points, colors, matcher, index, _ = room_index
+    cloud = ColoredCloud(points, colors, np.ones(len(points), np.int64), 0.03)
+    for position, yaw, pitch in (([0.3, -0.2, 1.2], 20, -10), ([-0.9, 0.8, 1.5], 250, -20)):
+        T_map_from_cam = upright_pose(position, yaw, pitch)
+        image = render_view(cloud, T_map_from_cam, K, SIZE, RenderConfig()).image
+        features = matcher.image_features(image)
+        hypotheses = index.retrieve(features.keypoints, features.descriptors, K)
+        assert hypotheses, "no view of the room matched its own image"
+        best = hypotheses[0]
+        assert [h.num_inliers for h in hypotheses] == sorted(
+            (h.num_inliers for h in hypotheses), reverse=True)
+        truth = invert_transform(T_map_from_cam)
+        metres, degrees = pose_jump(best.T_cam_from_map, truth)
+        assert metres < 0.25 and degrees < 5.0       # a seed for the view step ...
+        out = matcher.register(image, K, points, colors, [best.T_cam_from_map])
+        metres, degrees = pose_jump(out.T_cam_from_cloud, truth)
+        assert out.matched and metres < 0.03 and degrees < 1.0   # ... which it refines
+
+
+def test_an_image_of_something_else_gets_no_confident_hypothesis(room_index):
+    _, _, matcher, index, _ = room_index
+    rng = np.random.default_rng(5)
+    image = np.repeat(np.repeat(rng.integers(0, 256, (24, 32, 3), dtype=np.uint8), 10, 0), 10, 1)
+    features = matcher.image_features(image)
+    for h in index.retrieve(features.keypoints, features.descriptors, K):
+        assert h.num_inliers < 40       # chance PnP support only; the view step then refuses
+
+
+def test_the_cache_round_trips_and_never_trusts_another_index(tmp_path):
+    cfg = ViewSearchConfig()
+    rng = np.random.default_rng(1)
+    index = ViewIndex("abc", rng.normal(size=(3, 4, 4)), rng.normal(size=(3, 8, 128)).astype(np.float16),
+                      rng.normal(size=(3, 8, 3)).astype(np.float32), np.array([8, 5, 0]), cfg)
+    built = []
+
+    def build():
+        built.append(1)
+        return index
+    got, how = cached_or_built(str(tmp_path), "abc", build, cfg)
+    assert how == "built" and got is index and built == [1]
+    assert [p.name for p in tmp_path.iterdir()] == ["abc.npz"]          # nothing half-written
+    again, how = cached_or_built(str(tmp_path), "abc", build, cfg)
+    assert how == "cache" and built == [1]
+    for name in ("T_map_from_view", "descriptors", "points", "counts"):
+        assert np.array_equal(getattr(again, name), getattr(index, name))
+    assert ViewIndex.load(tmp_path / "abc.npz", "other", cfg) is None
+    (tmp_path / "bad.npz").write_bytes(b"not an npz")
+    assert ViewIndex.load(tmp_path / "bad.npz", "bad", cfg) is None
+    # the key changes with the map, the camera and the settings
+    base = ViewIndex.cache_key("map", K, SIZE, cfg)
+    assert base == ViewIndex.cache_key("map", K.copy(), SIZE, ViewSearchConfig())
+    assert len({base, ViewIndex.cache_key("map2", K, SIZE, cfg),
+                ViewIndex.cache_key("map", 2 * K, SIZE, cfg),
+                ViewIndex.cache_key("map", K, (480, 640), cfg),
+                ViewIndex.cache_key("map", K, SIZE, ViewSearchConfig(max_views=5))}) == 5
+
+
+def _tiny_index(key: str) -> ViewIndex:
+    return ViewIndex(key, np.zeros((0, 4, 4)), np.zeros((0, 8, 128), np.float16),
+                     np.zeros((0, 8, 3), np.float32), np.zeros(0, np.int64), ViewSearchConfig())
+
+
+def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
+    search = MapViewSearch(background=True)
+    cfg = ViewSearchConfig()
+    release = []
+
+    def slow_build(progress):
+        progress(1, 4)
+        while not release:
+            time.sleep(0.01)
+        return _tiny_index("k1")
+    index, note = search.index("k1", slow_build, "", cfg)
+    assert index is None and "indexing the map's views" in note
+    time.sleep(0.05)
+    assert "(1 of 4)" in search.index("k1", slow_build, "", cfg)[1]
+    release.append(1)
+    for _ in range(200):
+        index, note = search.index("k1", slow_build, "", cfg)
+        if index is not None:
+            break
+        time.sleep(0.01)
+    assert index is not None and index.key == "k1" and note == ""
+    search.forget()                                   # a new map: built again
+    assert search.index("k1", lambda p: _tiny_index("k1"), "", cfg)[0] is None
+
+    def failing(progress):
+        raise RuntimeError("disk on fire")
+    offline = MapViewSearch(background=False)
+    assert offline.index("k2", lambda p: _tiny_index("k2"), "", cfg)[0].key == "k2"
+    failed = MapViewSearch(background=True)
+    failed.index("k3", failing, "", cfg)
+    for _ in range(200):
+        index, note = failed.index("k3", failing, "", cfg)
+        if "failed" in note:
+            break
+        time.sleep(0.01)
+    assert index is None and "indexing the map failed: disk on fire" in note
