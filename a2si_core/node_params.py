@@ -140,7 +140,7 @@ PARAMETERS: dict[str, tuple] = {
     "map_up": ([0.0, 0.0, 1.0], "map mode: the map frame's up axis (REP 103: z up), around "
                "which the view search turns its viewpoints", None, False),
     "view_search_max_views": (1000, "view search: at most this many viewpoints (each costs a "
-                              "rendering once, ~0.15 s here, and ~180 KB)", (1, 100_000), False),
+                              "rendering once, ~0.2 s here, and ~270 KB)", (1, 100_000), False),
     "view_index_cache": ("", "folder where view search indices are kept between runs (keyed "
                          "by the map's content, the camera and the settings); empty = none",
                          None, False),

@@ -23,6 +23,7 @@ from a2si_core.config import PnPConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import MapIndex
+from a2si_core.map_alignment import map_spacing
 from a2si_core.model.matching import mutual_topk_mask
 from a2si_core.pnp import solve_pnp
 from a2si_core.view_matching import ViewMatcher, front_depth
@@ -91,7 +92,6 @@ class ViewIndex:
             spacing: the map's point spacing (m); None = measured.
             progress: called as ``progress(done, total)`` after each view.
         """
-        from a2si_core.map_alignment import map_spacing
         points = np.asarray(points, np.float32)
         colors = np.asarray(colors, np.uint8)
         map_index = map_index or MapIndex(points)
@@ -119,7 +119,10 @@ class ViewIndex:
                     d = np.zeros((L, descriptors.shape[1]), np.float16)
                     p = np.zeros((L, 3), np.float32)
                     d[:n], p[:n] = descriptors[has], world
-                    kept_T.append(T), descs.append(d), pts3.append(p), counts.append(n)
+                    kept_T.append(T)
+                    descs.append(d)
+                    pts3.append(p)
+                    counts.append(n)
             if progress is not None:
                 progress(i + 1, len(viewpoints))
         if not kept_T:

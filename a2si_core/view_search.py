@@ -83,7 +83,7 @@ class ViewSearchConfig:
     max_near_share: float = 0.2
     # Thinning: a viewpoint within both of these of a better one is dropped; at most
     # max_views are kept (each costs a rendering and its keypoints once, ~0.15 s here, and
-    # ~180 KB of index).
+    # ~270 KB of index (1,024 float16 descriptors and their points)).
     nms_m: float = 0.25
     nms_deg: float = 15.0
     max_views: int = 1000

@@ -60,6 +60,7 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     if live and any(initial_pose_error):
         raise ValueError("a rough initial pose is offline only: live, it would go to "
                          "/initialpose with a covariance, which the replay does not send yet")
+    node_args = legacy_map_up(inspect_bag(bag).custom, node_args)
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -90,6 +91,20 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     print_summary(summary)
     print(f"  per-frame CSV {csv_path}\n  plots {traj} {errors}\n  summary {json_path}")
     return summary
+
+
+def legacy_map_up(custom: dict, node_args: list[str] | None) -> list[str] | None:
+    """``node_args`` with ``map_up`` for a map bag that a2si-bag-convert wrote before it
+    turned maps z up (2026-12-24): a real recording's map is then in its first camera's frame,
+    y down (``convert.WORLD_UP``), and the view search needs that up axis. Unchanged when the
+    bag says how its map frame was made, is no such bag, or the caller sets map_up."""
+    from bags.convert import WORLD_UP
+    args = list(node_args or [])
+    dataset = custom.get("a2si.dataset", "")
+    if custom.get("a2si.clouds") != "map" or "a2si.map_from_world" in custom or \
+            dataset not in WORLD_UP or any(a.startswith("map_up:=") for a in args):
+        return node_args
+    return args + ["-p", f"map_up:={list(WORLD_UP[dataset])}"]
 
 
 def main(argv: list[str] | None = None) -> int:

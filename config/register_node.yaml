@@ -158,7 +158,7 @@ register_node:
     view_search: true
     # The map frame's up axis: viewpoints turn around it, the camera upright (REP 103: z up).
     map_up: [0.0, 0.0, 1.0]
-    # At most this many viewpoints (each a rendering once, ~0.15 s on this CPU, ~180 KB).
+    # At most this many viewpoints (each a rendering once, ~0.2 s on this CPU, ~270 KB).
     view_search_max_views: 1000
     # Folder for view indices kept between runs (keyed by map content, camera, settings);
     # empty = rebuilt each run.

@@ -287,3 +287,18 @@ def test_offline_fragment_mode_takes_the_camera_prior_from_tf_static(tiny_bag, m
         want = tree.lookup(f.image_frame, f.cloud_frame)[0]
         np.testing.assert_allclose(prior, want, atol=1e-12)
 
+
+
+def test_a_map_bag_from_before_the_z_up_maps_gets_its_up_axis():
+    """Map bags converted before maps were turned z up (no a2si.map_from_world) keep a real
+    recording's y-down world: the evaluation tells the node's view search so; newer bags,
+    fragment bags and a caller's own map_up are left alone."""
+    from bags.evaluate import legacy_map_up
+    old = {"a2si.clouds": "map", "a2si.dataset": "7scenes"}
+    assert legacy_map_up(old, None) == ["-p", "map_up:=[0.0, -1.0, 0.0]"]
+    assert legacy_map_up(old, ["-p", "mode:=map"])[-2:] == ["-p", "map_up:=[0.0, -1.0, 0.0]"]
+    assert legacy_map_up(old, ["-p", "map_up:=[0, 0, 1]"]) == ["-p", "map_up:=[0, 0, 1]"]
+    new = {**old, "a2si.map_from_world": "turned so that the world's up [0.0, -1.0, 0.0] is +z"}
+    assert legacy_map_up(new, None) is None
+    assert legacy_map_up({"a2si.clouds": "fragments", "a2si.dataset": "7scenes"}, None) is None
+    assert legacy_map_up({"a2si.clouds": "map"}, None) is None       # not from a2si-bag-convert

@@ -3,6 +3,7 @@ what an offline evaluator drives. A stand-in registrar returns chosen results, s
 checks the gate, the outcome kinds and the map-mode state the node relies on."""
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -242,3 +243,61 @@ def test_a_view_step_pose_is_judged_by_the_view_steps_inliers():
     out = loc.localize(IMAGE, K, 2 * SECOND, cloud, "world")
     assert out.status == REJECTED and "5 inliers < min_inliers 20" in out.message
 
+
+
+def test_without_a_prior_a_coloured_map_is_searched_by_its_views(monkeypatch):
+    """A coloured map, view_search on and the view step on: the global search is the view
+    search. The node builds the view index on a worker (images meanwhile are told so), then
+    registers the image at the best hypothesis, as at a prior (its crop, the view step
+    first); view_search off, or a colourless map, gets the network's crop search."""
+    from a2si_core import view_index
+    from a2si_core.view_index import Hypothesis
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-6, 6, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    colors = np.full((3000, 3), 128, np.uint8)
+    T_hyp = make_transform(np.eye(3), [0.05, 0.0, 0.0])
+    release = []
+
+    class Index:
+        key, num_views = None, 7
+
+        def retrieve(self, keypoints, descriptors, K_):
+            return [Hypothesis(T_hyp, 80, 3, 20)]
+
+    def build(points, colors_, K_, size, matcher, cfg, key, **kw):
+        while not release:
+            time.sleep(0.01)
+        index = Index()
+        index.key = key
+        return index
+    monkeypatch.setattr(view_index.ViewIndex, "build", staticmethod(build))
+    features = SimpleNamespace(keypoints=None, descriptors=None)
+    view = result(0.05)
+    view.pose_source, view.view_inliers = "view", 90
+    reg = Registrar(view)
+    reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
+    reg.view_matcher = lambda: SimpleNamespace(image_features=lambda image: features)
+    p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False}
+    loc = Localizer(reg, p, map_mode=True, background_checks=True)
+    loc.set_map(wall, colors, "map")
+    first = loc.localize(IMAGE, K, SECOND)
+    assert first.status == NOT_REGISTERED and "indexing the map's views" in first.message
+    assert reg.calls == []                       # nothing registered while indexing
+    release.append(1)
+    for n in range(200):
+        out = loc.localize(IMAGE, K, (2 + n) * SECOND)
+        if "indexing" not in out.message:
+            break
+        time.sleep(0.01)
+    assert out.status == REGISTERED and "view search, view 3 of 7 views" in out.message
+    points, prior = reg.calls[0]
+    assert np.allclose(prior, T_hyp) and len(points) < len(wall)   # the crop at the hypothesis
+    assert reg.view_first == [True]
+    # view_search off: the network's crop search, as for a colourless map
+    for search, map_colors in ((False, colors), (True, None)):
+        reg = Registrar(*[result(0.0, inliers=1)] * 8)
+        reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
+        loc = Localizer(reg, {**p, "view_search": search, "global_max_crops": 2}, map_mode=True)
+        loc.set_map(wall, map_colors, "map")
+        out = loc.localize(IMAGE, K, SECOND)
+        assert "global search, best of" in out.message and reg.hypothesis_flags[0] is False

@@ -80,9 +80,9 @@ def test_candidates_lie_in_free_space_look_at_the_room_and_are_thinned():
     turned = forward @ forward.T > np.cos(np.deg2rad(cfg.nms_deg))
     assert not (close & turned & ~np.eye(len(views), dtype=bool)).any()
     # a camera anywhere in the room has a candidate near it
-    truth = upright_pose([0.3, -0.2, 1.2], 20, -10)
-    near = min(pose_jump(truth, T)[0] + pose_jump(truth, T)[1] / 50 for T in views)
-    assert near < 0.8
+    truth = invert_transform(upright_pose([0.3, -0.2, 1.2], 20, -10))
+    jumps = [pose_jump(truth, invert_transform(T)) for T in views]
+    assert min(m for m, deg in jumps if deg < 20) < 0.6
 
 
 def test_a_map_too_large_for_the_position_budget_is_refused():
@@ -226,3 +226,14 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
             break
         time.sleep(0.01)
     assert index is None and "indexing the map failed: disk on fire" in note
+
+
+def test_the_node_parameters_give_the_search_its_up_axis():
+    from a2si_core.node_params import check_value, defaults, view_search_config
+    assert check_value("map_up", [0.0, -1.0, 0.0]) == ""
+    for bad in ([0.0, 0.0, 0.0], [1.0, 2.0], "z"):
+        assert "map_up must be three numbers" in check_value("map_up", bad)
+    cfg = view_search_config({**defaults(), "map_up": [0.0, -1.0, 0.0],
+                              "view_search_max_views": 12})
+    assert cfg.up == (0.0, -1.0, 0.0) and cfg.max_views == 12
+    assert view_search_config(defaults()).up == (0.0, 0.0, 1.0)      # REP 103
