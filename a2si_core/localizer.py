@@ -450,8 +450,9 @@ class Localizer:
         matcher = self.registrar.view_matcher()
 
         def build(progress):
+            # two workers: nothing else runs while the search waits for its index
             return ViewIndex.build(pts, colors, K, size, matcher, cfg, key, map_index=index,
-                                   spacing=self.flow.spacing, progress=progress)
+                                   spacing=self.flow.spacing, progress=progress, workers=2)
         views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
         if views is None:
             return None, "", note

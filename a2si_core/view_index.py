@@ -80,7 +80,7 @@ class ViewIndex:
               image_size: tuple[int, int], matcher: ViewMatcher, cfg: ViewSearchConfig,
               key: str, map_index: MapIndex | None = None, spacing: float | None = None,
               progress: Callable[[int, int], None] | None = None,
-              show_progress: bool = False) -> "ViewIndex":
+              show_progress: bool = False, workers: int = 1) -> "ViewIndex":
         """Render the map at every candidate viewpoint and keep its keypoints.
 
         Args:
@@ -91,6 +91,8 @@ class ViewIndex:
             map_index: the map's MapIndex (each rendering draws only its frustum's points).
             spacing: the map's point spacing (m); None = measured.
             progress: called as ``progress(done, total)`` after each view.
+            workers: threads rendering and extracting views side by side (the same index
+                whatever their number).
         """
         points = np.asarray(points, np.float32)
         colors = np.asarray(colors, np.uint8)
@@ -100,31 +102,44 @@ class ViewIndex:
         K_small = scaled_intrinsics(K, cfg.scale)
         size = (max(1, round(image_size[0] * cfg.scale)), max(1, round(image_size[1] * cfg.scale)))
         L = cfg.max_keypoints
-        kept_T, descs, pts3, counts = [], [], [], []
-        steps = tqdm(viewpoints, desc="view search: indexing the map", unit="view",
-                     disable=not show_progress, leave=False)
-        for i, T in enumerate(steps):
+
+        def one_view(T: np.ndarray):
+            """(descriptors (L, 128) float16, points (L, 3), count) of the rendering at T, or
+            None when it covers too little of the image."""
             idx = map_index.crop(invert_transform(T), K_small, size, 0.1, 2 * cfg.depth_max, 0.1)
-            if len(idx) >= 4:
-                cloud = ColoredCloud(points[idx], colors[idx], np.ones(len(idx), np.int64), spacing)
-                view = render_view(cloud, T, K_small, size, RenderConfig())
-                if view.coverage >= 0.3:
-                    keypoints, descriptors, _ = matcher.keypoints().extract(view.image, L)
-                    depth = front_depth(view.depth, keypoints.astype(np.float64),
-                                        matcher.cfg.max_depth_spread)
-                    has = depth > 0
-                    rays = np.c_[keypoints[has], np.ones(has.sum())] @ np.linalg.inv(K_small).T
-                    world = (rays * depth[has, None]) @ T[:3, :3].T + T[:3, 3]
-                    n = int(has.sum())
-                    d = np.zeros((L, descriptors.shape[1]), np.float16)
-                    p = np.zeros((L, 3), np.float32)
-                    d[:n], p[:n] = descriptors[has], world
+            if len(idx) < 4:
+                return None
+            cloud = ColoredCloud(points[idx], colors[idx], np.ones(len(idx), np.int64), spacing)
+            view = render_view(cloud, T, K_small, size, RenderConfig())
+            if view.coverage < 0.3:
+                return None
+            keypoints, descriptors, _ = matcher.keypoints().extract(view.image, L)
+            depth = front_depth(view.depth, keypoints.astype(np.float64),
+                                matcher.cfg.max_depth_spread)
+            has = depth > 0
+            rays = np.c_[keypoints[has], np.ones(has.sum())] @ np.linalg.inv(K_small).T
+            n = int(has.sum())
+            d = np.zeros((L, descriptors.shape[1]), np.float16)
+            p = np.zeros((L, 3), np.float32)
+            d[:n] = descriptors[has]
+            p[:n] = (rays * depth[has, None]) @ T[:3, :3].T + T[:3, 3]
+            return d, p, n
+
+        kept_T, descs, pts3, counts = [], [], [], []
+        # torch and numpy release the GIL in their kernels: a second thread uses a second core
+        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+            results = pool.map(one_view, viewpoints)
+            for i, (T, got) in enumerate(tqdm(zip(viewpoints, results), total=len(viewpoints),
+                                              desc="view search: indexing the map",
+                                              unit="view", disable=not show_progress,
+                                              leave=False)):
+                if got is not None:
                     kept_T.append(T)
-                    descs.append(d)
-                    pts3.append(p)
-                    counts.append(n)
-            if progress is not None:
-                progress(i + 1, len(viewpoints))
+                    descs.append(got[0])
+                    pts3.append(got[1])
+                    counts.append(got[2])
+                if progress is not None:
+                    progress(i + 1, len(viewpoints))
         if not kept_T:
             return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
                        np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)

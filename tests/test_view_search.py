@@ -237,3 +237,13 @@ def test_the_node_parameters_give_the_search_its_up_axis():
                               "view_search_max_views": 12})
     assert cfg.up == (0.0, -1.0, 0.0) and cfg.max_views == 12
     assert view_search_config(defaults()).up == (0.0, 0.0, 1.0)      # REP 103
+
+
+def test_two_workers_build_the_same_index(room_index):
+    points, colors, matcher, _, _ = room_index
+    cfg = ViewSearchConfig(max_views=12)
+    one = ViewIndex.build(points, colors, K, SIZE, matcher, cfg, "a")
+    two = ViewIndex.build(points, colors, K, SIZE, matcher, cfg, "a", workers=2)
+    assert one.num_views == two.num_views > 0
+    for name in ("T_map_from_view", "descriptors", "points", "counts"):
+        assert np.array_equal(getattr(one, name), getattr(two, name)), name
