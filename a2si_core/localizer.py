@@ -472,7 +472,8 @@ class Localizer:
             if res.registered:
                 return res, frame, note
         if res is None:
-            return None, "", f"view search: no hypothesis's crop holds {self.p['min_cloud_points']} points"
+            return None, "", (f"view search: no hypothesis's crop holds "
+                              f"{self.p['min_cloud_points']} points")
         return res, map_frame, note
 
     def _crop(self, prior: np.ndarray, K: np.ndarray, shape: tuple, index,

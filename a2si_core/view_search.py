@@ -15,11 +15,11 @@ network never saw it rarely finds the pose (MODEL_CARD.md), while the view step
    nearer; the kept poses, most surface
    first, are thinned so that none lies within ``nms_m`` and ``nms_deg`` of a better one, at
    most ``max_views``.
-2. ``view_index.ViewIndex.build``: each viewpoint's rendering (``novel_views.render_view`` of the map's
-   points in its frustum, at the view step's scale) gets ALIKED keypoints, and each keypoint
-   with a rendered depth its map point. Built once per map and camera (minutes for a kitchen
-   on one core: the Localizer builds it on a worker thread), optionally cached on disk keyed by
-   the map's content, the intrinsics and these settings.
+2. ``view_index.ViewIndex.build``: each viewpoint's rendering (``novel_views.render_view``
+   of the map's points in its frustum, at the view step's scale) gets ALIKED keypoints, and
+   each keypoint with a rendered depth its map point. Built once per map and camera (minutes
+   for a kitchen on this 2-core CPU: the Localizer builds it on worker threads), optionally
+   cached on disk keyed by the map's content, the intrinsics and these settings.
 3. ``view_index.ViewIndex.retrieve``: the image's ALIKED descriptors against every view's first
    ``retrieval_keypoints``; a view scores its mutual nearest matches of cosine
    ``>= min_similarity`` (the strict cosine keeps chance matches, which every view has a few
@@ -136,7 +136,8 @@ def upright_rotations(up: np.ndarray, yaw_steps: int, pitches_deg: tuple[float, 
     for k in range(yaw_steps):
         yaw = 2 * np.pi * k / yaw_steps
         for pitch in np.deg2rad(np.asarray(pitches_deg, np.float64)):
-            forward = np.cos(pitch) * (np.cos(yaw) * east + np.sin(yaw) * north) + np.sin(pitch) * up
+            heading = np.cos(yaw) * east + np.sin(yaw) * north
+            forward = np.cos(pitch) * heading + np.sin(pitch) * up
             right = np.cross(forward, up)
             right /= np.linalg.norm(right)
             out.append(np.stack([right, np.cross(forward, right), forward], axis=1))

@@ -71,7 +71,8 @@ CAMERA_BODY_FRAME = "camera_link"
 # upright): the real recordings' worlds are their first camera's frame (7-Scenes, RGB-D v2),
 # y down while that camera was held level (redkitchen's cameras: 12 deg from it on average);
 # a2si-synth's rooms are z up already.
-WORLD_UP = {"7scenes": (0.0, -1.0, 0.0), "rgbdv2": (0.0, -1.0, 0.0), "synthetic": (0.0, 0.0, 1.0)}
+WORLD_UP = {"7scenes": (0.0, -1.0, 0.0), "rgbdv2": (0.0, -1.0, 0.0),
+            "synthetic": (0.0, 0.0, 1.0)}
 # Native frame rates of the recordings (both Kinect v1 streams); synthetic scenes follow 7-Scenes.
 FRAME_RATES = {"7scenes": 30.0, "rgbdv2": 30.0, "synthetic": 30.0}
 DEFAULT_START_TIME_NS = 1_700_000_000 * 10**9  # a plausible wall-clock origin; 0 reads as "unset" to ROS tools

@@ -28,6 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("bag")
     p.add_argument("--every", type=int, default=10, help="search every N-th image")
     p.add_argument("--max-views", type=int, default=None, help="view_search_max_views")
+    p.add_argument("--workers", type=int, default=2, help="index threads (the node's: 2)")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     from bags.replay import inspect_bag, read_frames
@@ -60,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=len(viewpoints), desc="indexing", unit="view")
     index = ViewIndex.build(points, colors, K, size, matcher, cfg, map_content_hash(points),
                             map_index=MapIndex(points),
-                            progress=lambda done, total: bar.update(done - bar.n))
+                            progress=lambda done, total: bar.update(done - bar.n),
+                            workers=a.workers)
     bar.close()
     build_s = time.perf_counter() - t0
     mb = (index.descriptors.nbytes + index.points.nbytes) / 2 ** 20
@@ -79,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     near = [s for s in searches if s["best_error_m_deg"] and s["best_error_m_deg"][0] < 0.3]
     print(json.dumps({
         "bag": a.bag, "map_points": int(len(points)), "image_size": list(size),
+        "workers": a.workers,
         "viewpoints_chosen": len(viewpoints), "choose_s": round(choose_s, 1),
         "views_kept": index.num_views, "build_s": round(build_s, 1),
         "index_mb": round(mb, 1),

@@ -159,7 +159,8 @@ def test_an_image_of_something_else_gets_no_confident_hypothesis(room_index):
 def test_the_cache_round_trips_and_never_trusts_another_index(tmp_path):
     cfg = ViewSearchConfig()
     rng = np.random.default_rng(1)
-    index = ViewIndex("abc", rng.normal(size=(3, 4, 4)), rng.normal(size=(3, 8, 128)).astype(np.float16),
+    index = ViewIndex("abc", rng.normal(size=(3, 4, 4)),
+                      rng.normal(size=(3, 8, 128)).astype(np.float16),
                       rng.normal(size=(3, 8, 3)).astype(np.float32), np.array([8, 5, 0]), cfg)
     built = []
 
