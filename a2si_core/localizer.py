@@ -33,7 +33,8 @@ from a2si_core.node_params import (align_config, flow_config, pose_filter_config
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import search_map
 from a2si_core.tracking import Tracker, TrackingState
-from a2si_core.view_index import MapViewSearch, ViewIndex
+from a2si_core.map_view_search import MapViewSearch
+from a2si_core.view_index import ViewIndex
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
 # the view_matching switch as Registrar.register's view_match (None = the model config's).
@@ -118,6 +119,10 @@ class Localizer:
         self.smoother.cfg = pose_filter_config(new)
         self.flow.cfg = flow_config(new)
         self.flow.aligner.cfg = align_config(new)
+
+    def close(self) -> None:
+        """Stop background work that outlives an image (the view index's build)."""
+        self.view_search.close()
 
     def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
@@ -449,10 +454,11 @@ class Localizer:
         key = ViewIndex.cache_key(index.key, K, size, cfg)
         matcher = self.registrar.view_matcher()
 
-        def build(progress):
+        def build(progress, cancelled):
             # two workers: nothing else runs while the search waits for its index
             return ViewIndex.build(pts, colors, K, size, matcher, cfg, key, map_index=index,
-                                   spacing=self.flow.spacing, progress=progress, workers=2)
+                                   spacing=self.flow.spacing, progress=progress, workers=2,
+                                   cancelled=cancelled)
         views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
         if views is None:
             return None, "", note

@@ -1,16 +1,17 @@
 """The view search's index of a map: ALIKED keypoints of its renderings at candidate
-viewpoints, the retrieval of the views that look like an image, its disk cache, and its
-lifecycle in the node (``MapViewSearch``). What it is for, and the steps: ``view_search``.
+viewpoints, the retrieval of the views that look like an image, and its disk cache (its
+lifecycle in the node: ``map_view_search``). What it is for, and the steps: ``view_search``.
 """
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 import os
 import tempfile
 import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -33,6 +34,9 @@ log = logging.getLogger(__name__)
 
 # Bump when the index's contents change: cached indices of another version are rebuilt.
 _INDEX_VERSION = 1
+# Views scored per matrix product in the retrieval: (16 x 256, 128) @ (128, 1024) keeps the
+# similarity block (16 MB) near the cache; 64 was ~20 % slower here.
+_CHUNK_VIEWS = 16
 
 
 @dataclass
@@ -80,7 +84,8 @@ class ViewIndex:
               image_size: tuple[int, int], matcher: ViewMatcher, cfg: ViewSearchConfig,
               key: str, map_index: MapIndex | None = None, spacing: float | None = None,
               progress: Callable[[int, int], None] | None = None,
-              show_progress: bool = False, workers: int = 1) -> "ViewIndex":
+              show_progress: bool = False, workers: int = 1,
+              cancelled: Callable[[], bool] | None = None) -> "ViewIndex":
         """Render the map at every candidate viewpoint and keep its keypoints.
 
         Args:
@@ -93,6 +98,9 @@ class ViewIndex:
             progress: called as ``progress(done, total)`` after each view.
             workers: threads rendering and extracting views side by side (the same index
                 whatever their number).
+            cancelled: polled between views; True stops the build (``Cancelled``).
+        Raises:
+            Cancelled: ``cancelled()`` turned True.
         """
         points = np.asarray(points, np.float32)
         colors = np.asarray(colors, np.uint8)
@@ -126,13 +134,15 @@ class ViewIndex:
             return d, p, n
 
         kept_T, descs, pts3, counts = [], [], [], []
-        # torch and numpy release the GIL in their kernels: a second thread uses a second core
-        with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-            results = pool.map(one_view, viewpoints)
+        results = _in_order(one_view, viewpoints, workers,
+                            stop=cancelled if cancelled is not None else (lambda: False))
+        try:
             for i, (T, got) in enumerate(tqdm(zip(viewpoints, results), total=len(viewpoints),
                                               desc="view search: indexing the map",
                                               unit="view", disable=not show_progress,
                                               leave=False)):
+                if cancelled is not None and cancelled():
+                    raise Cancelled("the map was replaced")
                 if got is not None:
                     kept_T.append(T)
                     descs.append(got[0])
@@ -140,6 +150,10 @@ class ViewIndex:
                     counts.append(got[2])
                 if progress is not None:
                     progress(i + 1, len(viewpoints))
+        finally:
+            results.close()                        # the workers stop and are joined
+        if cancelled is not None and cancelled():
+            raise Cancelled("the map was replaced")
         if not kept_T:
             return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
                        np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)
@@ -173,6 +187,35 @@ class ViewIndex:
             log.info("view index cache %s not used: %s", path, exc)
             return None
 
+    def scores(self, descriptors: torch.Tensor) -> np.ndarray:
+        """(V,) each view's retrieval score: mutual nearest matches between its first
+        ``retrieval_keypoints`` rows and the image's (Q, 128) unit ``descriptors`` with a
+        cosine of at least ``min_similarity``."""
+        cfg = self.cfg
+        q = descriptors.float()
+        R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
+        if self.num_views == 0:
+            return np.zeros(0, np.int64)
+
+        def score(start: int) -> np.ndarray:
+            """(v,) strong mutual matches of views start .. start + v with the image."""
+            d = torch.from_numpy(self.descriptors[start:start + _CHUNK_VIEWS, :R]
+                                 .astype(np.float32))
+            v = len(d)
+            # padding rows are zero: similarity 0 < min_similarity, so they never count, and
+            # a query whose best row is padding has no strong match that could be mutual
+            sim = (d.reshape(v * R, -1) @ q.T).reshape(v, R, -1)      # (v, R, Q)
+            best, best_q = sim.max(dim=2)                    # (v, R) each row's best query
+            best_r = sim.argmax(dim=1)                       # (v, Q) each query's best row
+            mutual = torch.gather(best_r, 1, best_q) == torch.arange(R)[None]
+            counts = torch.from_numpy(self.counts[start:start + v])
+            valid = torch.arange(R)[None] < counts[:, None]
+            return (mutual & (best >= cfg.min_similarity) & valid).sum(dim=1).numpy()
+        # the matrix products release the GIL: chunks on two threads use two cores
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            return np.concatenate(list(pool.map(score, range(0, self.num_views,
+                                                               _CHUNK_VIEWS))))
+
     def retrieve(self, keypoints: torch.Tensor, descriptors: torch.Tensor, K: np.ndarray
                  ) -> list[Hypothesis]:
         """Step 3 of ``view_search``'s docstring.
@@ -188,17 +231,7 @@ class ViewIndex:
         if self.num_views == 0 or len(descriptors) == 0:
             return []
         q = descriptors.float()
-        R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
-        scores = np.zeros(self.num_views, np.int64)
-        for s in range(0, self.num_views, 64):
-            d = torch.from_numpy(self.descriptors[s:s + 64, :R].astype(np.float32))
-            valid = torch.arange(R)[None] < torch.from_numpy(self.counts[s:s + 64])[:, None]
-            sim = torch.einsum("vrd,qd->vrq", d, q).masked_fill(~valid[..., None], -2.0)
-            best_q = sim.argmax(dim=2)                       # (v, R) each row's best query
-            best_r = sim.argmax(dim=1)                       # (v, Q) each query's best row
-            mutual = torch.gather(best_r, 1, best_q) == torch.arange(R)[None]
-            strong = sim.max(dim=2).values >= cfg.min_similarity
-            scores[s:s + 64] = (mutual & strong & valid).sum(dim=1).numpy()
+        scores = self.scores(q)
         hypotheses = []
         pixels_all = (keypoints.cpu().numpy().astype(np.float64) + 0.5) / cfg.scale - 0.5
         pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
@@ -217,6 +250,50 @@ class ViewIndex:
                                              int(scores[v])))
         hypotheses.sort(key=lambda h: -h.num_inliers)
         return hypotheses
+
+
+def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool]):
+    """``fn(item)`` of every item, yielded in order, computed by ``workers`` daemon threads
+    (torch and numpy release the GIL in their kernels: a second thread uses a second core).
+    Daemon threads, not an executor's: an interpreter shutting down does not wait for them;
+    they stop taking items once ``stop()`` is True or the consumer is gone."""
+    if workers <= 1:
+        yield from map(fn, items)
+        return
+    results: list = [None] * len(items)
+    ready = [threading.Event() for _ in items]
+    counter = itertools.count()
+    gone = threading.Event()
+
+    def run() -> None:
+        while not (gone.is_set() or stop()):
+            i = next(counter)                      # atomic under the GIL
+            if i >= len(items):
+                return
+            try:
+                results[i] = (True, fn(items[i]))
+            except BaseException as exc:           # re-raised in the consumer
+                results[i] = (False, exc)
+            ready[i].set()
+        for event in ready:                        # stopped: release a waiting consumer
+            event.set()
+    threads = [threading.Thread(target=run, name="a2si-view-index-worker", daemon=True)
+               for _ in range(workers)]
+    for thread in threads:
+        thread.start()
+    try:
+        for i in range(len(items)):
+            ready[i].wait()
+            if results[i] is None:                 # stopped before this item
+                return
+            ok, value = results[i]
+            if not ok:
+                raise value
+            yield value
+    finally:
+        gone.set()
+        for thread in threads:                     # each ends after its item (< 1 s)
+            thread.join()
 
 
 def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
@@ -239,62 +316,5 @@ def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
     return index, "built"
 
 
-class MapViewSearch:
-    """The current map's view index for the Localizer: built once per map and camera, on a
-    worker thread when ``background`` (the node: images meanwhile get "indexing", the node
-    stays responsive) or in the call (offline evaluation), cached in ``cache_dir`` when set.
-    """
-
-    def __init__(self, background: bool):
-        self.background = background
-        self._lock = threading.Lock()
-        self._index: ViewIndex | None = None
-        self._pending: tuple[str, Future] | None = None     # (key, build) in progress
-        self._progress = (0, 0)
-        self._generation = 0                                  # bumped by forget()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="a2si-view-index") \
-            if background else None
-
-    def index(self, key: str, build: Callable[[Callable[[int, int], None]], ViewIndex],
-              cache_dir: str, cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
-        """(the index for ``key``, "") when it is ready, else (None, what is happening).
-        ``build(progress)`` makes it when neither memory nor the cache holds it."""
-        with self._lock:
-            if self._index is not None and self._index.key == key:
-                return self._index, ""
-            pending = self._pending if self._pending and self._pending[0] == key else None
-            generation = self._generation
-
-        def job() -> ViewIndex:
-            index, _ = cached_or_built(cache_dir, key, lambda: build(self._on_progress), cfg)
-            with self._lock:
-                if self._generation == generation:    # not forgotten meanwhile
-                    self._index = index
-            return index
-
-        if not self.background:
-            return job(), ""
-        if pending is None:
-            with self._lock:
-                self._progress = (0, 0)
-                self._pending = pending = (key, self._pool.submit(job))
-        future = pending[1]
-        if future.done():
-            with self._lock:
-                if self._pending is pending:
-                    self._pending = None
-            if future.exception() is not None:
-                return None, f"view search: indexing the map failed: {future.exception()}"
-            return future.result(), ""
-        done, total = self._progress
-        return None, (f"view search: indexing the map's views ({done} of {total})" if total
-                      else "view search: indexing the map's views (choosing viewpoints)")
-
-    def _on_progress(self, done: int, total: int) -> None:
-        self._progress = (done, total)
-
-    def forget(self) -> None:
-        """A new map: the index (and a build in progress, whose result is dropped) go."""
-        with self._lock:
-            self._index, self._pending = None, None
-            self._generation += 1
+class Cancelled(Exception):
+    """An index build stopped because its map was replaced (``MapViewSearch.forget``)."""

@@ -117,6 +117,9 @@ class ViewSearchConfig:
                      "top_views", "iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.min_similarity <= 1:
+            # > 0: the index's zero padding (similarity 0) must never count as a match
+            raise ValueError(f"min_similarity must be in (0, 1], got {self.min_similarity}")
         if self.min_inliers < 4 or not self.pitches_deg:
             raise ValueError("min_inliers must be >= 4 and pitches_deg non-empty")
         if not self.scale <= 1:

@@ -179,10 +179,13 @@ class LifecycleMixin:
         return super().destroy_node()
 
     def _stop_inference(self) -> None:
-        """A running inference finishes (the thread is joined), then no other starts."""
+        """A running inference finishes (the thread is joined), then no other starts; a view
+        index being built stops."""
         if getattr(self, "wake", None) is not None:
             self.wake.stop()
             self.wake = None
+        if getattr(self, "localizer", None) is not None:
+            self.localizer.close()     # a view index being built stops too
 
     def _release(self) -> None:
         """Destroy what configure made (whatever part of it exists), inference first: it

@@ -33,7 +33,6 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from bags.replay import inspect_bag, read_frames
     from a2si_core.config import ViewMatchConfig
-    from a2si_core.geometry import invert_transform
     from a2si_core.localization import MapIndex, far_outliers, map_content_hash, pose_jump
     from a2si_core.view_index import ViewIndex
     from a2si_core.view_matching import ViewMatcher

@@ -116,4 +116,7 @@ def test_live_map_mode_starts_from_the_initial_pose(ros_env, tiny_map_bag, tmp_p
         node_args=["-p", "mode:=map", "-p", "min_inliers:=0"])
     log = Path(extras["node_log"]).read_text(errors="replace")
     assert extras["initial_pose"] == "none"
-    assert "prior pose received" not in log and "global search" in log, log
+    # the map has colours: the global search is the view search, which starts by indexing
+    # the map's views (in the background: the node still stops at once, exit code 0)
+    assert "prior pose received" not in log and "view search" in log, log
+    assert extras["node_exit_code"] == 0, log

@@ -274,8 +274,10 @@ def test_a_search_result_must_align_on_a_map_with_colours(pose, with_colors, acc
     texture = _texture()
     points, colors = _colored_plane(texture)
     T = _pose(1.0, [0.05, 0.0, 0.0]) if pose == "near" else _pose(0.0, [0.9, 0.0, 0.0])
+    # the network's crop search (a coloured map's global search is otherwise the view search,
+    # whose poses confirm themselves: tests/test_ros_localizer.py)
     p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 2,
-         "flow_tracking": True, "map_alignment": True}
+         "flow_tracking": True, "map_alignment": True, "view_search": False}
     loc = Localizer(_Always(T), p, map_mode=True)
     loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
     out = loc.localize(np.dstack([texture] * 3), K, SECOND)          # no prior: the search

@@ -11,8 +11,9 @@ import pytest
 from a2si_core.config import ViewMatchConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view
 from a2si_core.geometry import invert_transform, make_transform
-from a2si_core.localization import MapIndex, pose_jump
-from a2si_core.view_index import MapViewSearch, ViewIndex, cached_or_built
+from a2si_core.localization import pose_jump
+from a2si_core.map_view_search import MapViewSearch
+from a2si_core.view_index import ViewIndex, cached_or_built
 from a2si_core.view_search import ViewSearchConfig, candidate_viewpoints, upright_rotations
 
 K = np.array([[250.0, 0.0, 159.5], [0.0, 250.0, 119.5], [0.0, 0.0, 1.0]])
@@ -196,15 +197,19 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
     cfg = ViewSearchConfig()
     release = []
 
-    def slow_build(progress):
+    def slow_build(progress, cancelled):
         progress(1, 4)
         while not release:
             time.sleep(0.01)
         return _tiny_index("k1")
     index, note = search.index("k1", slow_build, "", cfg)
     assert index is None and "indexing the map's views" in note
-    time.sleep(0.05)
-    assert "(1 of 4)" in search.index("k1", slow_build, "", cfg)[1]
+    for _ in range(500):
+        note = search.index("k1", slow_build, "", cfg)[1]
+        if "(1 of 4)" in note:
+            break
+        time.sleep(0.01)
+    assert "(1 of 4)" in note
     release.append(1)
     for _ in range(200):
         index, note = search.index("k1", slow_build, "", cfg)
@@ -213,12 +218,21 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
         time.sleep(0.01)
     assert index is not None and index.key == "k1" and note == ""
     search.forget()                                   # a new map: built again
-    assert search.index("k1", lambda p: _tiny_index("k1"), "", cfg)[0] is None
+    rebuilt = []
 
-    def failing(progress):
+    def again(progress, cancelled):
+        rebuilt.append(1)
+        return _tiny_index("k1")
+    for _ in range(200):
+        if search.index("k1", again, "", cfg)[0] is not None:
+            break
+        time.sleep(0.01)
+    assert rebuilt == [1]
+
+    def failing(progress, cancelled):
         raise RuntimeError("disk on fire")
     offline = MapViewSearch(background=False)
-    assert offline.index("k2", lambda p: _tiny_index("k2"), "", cfg)[0].key == "k2"
+    assert offline.index("k2", lambda p, c: _tiny_index("k2"), "", cfg)[0].key == "k2"
     failed = MapViewSearch(background=True)
     failed.index("k3", failing, "", cfg)
     for _ in range(200):
@@ -248,3 +262,76 @@ def test_two_workers_build_the_same_index(room_index):
     assert one.num_views == two.num_views > 0
     for name in ("T_map_from_view", "descriptors", "points", "counts"):
         assert np.array_equal(getattr(one, name), getattr(two, name)), name
+
+
+def test_retrieval_scores_are_the_strong_mutual_matches_of_each_view():
+    """The chunked, threaded score equals the plain definition with the padding masked out
+    (the form it was evaluated in), on views with any number of valid rows."""
+    import torch
+    rng = np.random.default_rng(3)
+    cfg = ViewSearchConfig(retrieval_keypoints=40, min_similarity=0.5)
+    counts = rng.integers(0, 64, 37)
+    counts[0], counts[1] = 0, 64
+    query = torch.nn.functional.normalize(torch.from_numpy(rng.normal(size=(50, 16))).float(),
+                                          dim=1)
+    descriptors = np.zeros((37, 64, 16), np.float16)
+    for v, n in enumerate(counts):
+        rows = rng.normal(size=(n, 16))
+        rows[: n // 2] = query[rng.integers(0, 50, n // 2)].numpy() + 0.3 * rows[: n // 2]
+        descriptors[v, :n] = rows / np.linalg.norm(rows, axis=1, keepdims=True)
+    index = ViewIndex("s", np.zeros((37, 4, 4)), descriptors, np.zeros((37, 64, 3), np.float32),
+                      counts, cfg)
+    want = []
+    for v, n in enumerate(counts):
+        d = torch.from_numpy(descriptors[v, :min(n, 40)].astype(np.float32))
+        if len(d) == 0:
+            want.append(0)
+            continue
+        sim = d @ query.T
+        mutual = sim.argmax(dim=0)[sim.argmax(dim=1)] == torch.arange(len(d))
+        want.append(int((mutual & (sim.max(dim=1).values >= 0.5)).sum()))
+    assert index.scores(query).tolist() == want and max(want) > 5
+
+
+
+def test_a_new_map_stops_the_build_in_progress(room_index):
+    """forget() (a new map) cancels the running build at its next view: its thread ends
+    without finishing, and nothing it made becomes the index."""
+    points, colors, matcher, _, _ = room_index
+    search = MapViewSearch(background=True)
+    cfg = ViewSearchConfig(max_views=200)
+    views_done = []
+
+    def build(progress, cancelled):
+        def counted(done, total):
+            views_done.append(done)
+            progress(done, total)
+        return ViewIndex.build(points, colors, K, SIZE, matcher, cfg, "k", progress=counted,
+                               workers=2, cancelled=cancelled)
+    assert search.index("k", build, "", cfg)[0] is None
+    for _ in range(500):
+        if views_done:
+            break
+        time.sleep(0.01)
+    pending = search._pending
+    search.forget()
+    assert pending.done.wait(timeout=30) and isinstance(pending.error, Exception)
+    assert "replaced" in str(pending.error) and len(views_done) < 100
+    assert search._index is None
+
+
+def test_the_in_order_workers_keep_the_order_and_stop_when_told():
+    from a2si_core.view_index import _in_order
+    assert list(_in_order(lambda x: x * x, list(range(50)), 2, lambda: False)) == \
+        [x * x for x in range(50)]
+    stop = []
+
+    def slow(x):
+        if x == 3:
+            stop.append(1)
+        time.sleep(0.01)
+        return x
+    got = list(_in_order(slow, list(range(200)), 2, lambda: bool(stop)))
+    assert got == list(range(len(got))) and len(got) < 20
+    with pytest.raises(ZeroDivisionError):
+        list(_in_order(lambda x: 1 // (x - 5), list(range(10)), 2, lambda: False))

@@ -1,0 +1,100 @@
+"""The view index's lifecycle in the Localizer (``MapViewSearch``): built once per map and
+camera, in the background in the node (a daemon thread it stops before it goes), in the
+call offline; what the index is and how it searches: ``view_search``, ``view_index``.
+"""
+from __future__ import annotations
+
+import threading
+from typing import Callable
+
+from a2si_core.view_index import ViewIndex, cached_or_built
+from a2si_core.view_search import ViewSearchConfig
+
+
+class _Build:
+    """One background build: a daemon thread (a node shutting down never waits for it) and
+    its outcome."""
+
+    def __init__(self, key: str, job: Callable[["_Build"], ViewIndex]):
+        self.key = key
+        self.cancelled = threading.Event()
+        self.done = threading.Event()
+        self.index: ViewIndex | None = None
+        self.error: BaseException | None = None
+        self.progress = (0, 0)
+
+        def run():
+            try:
+                self.index = job(self)
+            except BaseException as exc:       # reported by the next index() call
+                self.error = exc
+            finally:
+                self.done.set()
+        threading.Thread(target=run, name="a2si-view-index", daemon=True).start()
+
+
+class MapViewSearch:
+    """The current map's view index for the Localizer: built once per map and camera, on a
+    daemon thread when ``background`` (the node: images meanwhile get "indexing", the node
+    stays responsive and stops at once) or in the call (offline evaluation), cached in
+    ``cache_dir`` when set.
+    """
+
+    def __init__(self, background: bool):
+        self.background = background
+        self._lock = threading.Lock()
+        self._index: ViewIndex | None = None
+        self._pending: _Build | None = None
+
+    def index(self, key: str, build: Callable[..., ViewIndex], cache_dir: str,
+              cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
+        """(the index for ``key``, "") when it is ready, else (None, what is happening).
+        ``build(progress, cancelled)`` makes it when neither memory nor the cache holds it
+        (``ViewIndex.build``'s callbacks)."""
+        with self._lock:
+            if self._index is not None and self._index.key == key:
+                return self._index, ""
+            pending = self._pending if self._pending and self._pending.key == key else None
+        if not self.background:
+            index, _ = cached_or_built(cache_dir, key, lambda: build(None, None), cfg)
+            with self._lock:
+                self._index = index
+            return index, ""
+        if pending is None:
+            def job(this: _Build) -> ViewIndex:
+                def progress(done: int, total: int) -> None:
+                    this.progress = (done, total)
+                return cached_or_built(cache_dir, key,
+                                       lambda: build(progress, this.cancelled.is_set), cfg)[0]
+            with self._lock:
+                if self._pending is not None:           # another camera's: no longer wanted
+                    self._pending.cancelled.set()
+                self._pending = pending = _Build(key, job)
+        if pending.done.is_set():
+            with self._lock:
+                if self._pending is pending:
+                    self._pending = None
+                    if pending.index is not None:
+                        self._index = pending.index
+            if pending.error is not None:
+                return None, f"view search: indexing the map failed: {pending.error}"
+            return pending.index, ""
+        done, total = pending.progress
+        return None, (f"view search: indexing the map's views ({done} of {total})" if total
+                      else "view search: indexing the map's views (choosing viewpoints)")
+
+    def forget(self) -> None:
+        """A new map: the index goes, and a build in progress stops at its next view."""
+        with self._lock:
+            if self._pending is not None:
+                self._pending.cancelled.set()
+            self._index, self._pending = None, None
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Stop a build in progress and wait for it (its current view, < 1 s): the node
+        calls this before it goes, so no thread of it runs while Python shuts down."""
+        with self._lock:
+            pending = self._pending
+        self.forget()
+        if pending is not None:
+            pending.done.wait(timeout_s)
