@@ -29,6 +29,7 @@ from pathlib import Path
 
 from bags.convert import convert
 from bags.evaluate import REPO, ros_environment, run_evaluation
+from bags.evaluate_offline import build_view_index
 
 SHARED_DATA = Path(os.environ.get("A2SI_SHARED_DATA", REPO.parent / "shared" / "data"))
 SHIPPED = REPO / "a2si_core" / "weights" / "a2si_live.pt"
@@ -81,8 +82,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="fragment mode (each image with its local cloud) on frames 450-599 "
                         "instead of map mode on the far-view frames 300-449")
     p.add_argument("--search", action="store_true",
-                   help="map mode: start without a pose (the node searches the map) instead "
-                        "of at the first image's true pose")
+                   help="map mode: start without a pose (the node searches the map by its "
+                        "views) instead of at the first image's true pose; the map's view "
+                        "index is built first, offline (minutes the first time, then kept "
+                        "in OUT_DIR/view_index), so that the live node loads it at once")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
                    help="a synthetic room in fragment mode even when the real frames are there")
@@ -110,9 +113,15 @@ def main(argv: list[str] | None = None) -> int:
         bag, what = build_input(work, a.synthetic, map_mode)
         print(f"[a2si-demo] input: {what}\n[a2si-demo] bag: {bag}\n[a2si-demo] model: {model}")
         rate = a.rate or (MAP_RATE if map_mode else DEMO_RATE)
+        node_args = ["-p", "mode:=map"] if map_mode else None
+        if a.search:
+            node_args += ["-p", f"view_index_cache:={work / 'view_index'}"]
+            print("[a2si-demo] --search: the map's view index first (offline; minutes on a "
+                  "2-core CPU the first time, kept for the next run) ...")
+            outcome = build_view_index(bag, node_args, checkpoint)
+            print(f"[a2si-demo] view index ready; offline search of the first image: {outcome}")
         summary = run_evaluation(bag, work / "live.json", live=True, rate=rate,
-                                 checkpoint=checkpoint, out_dir=work,
-                                 node_args=["-p", "mode:=map"] if map_mode else None,
+                                 checkpoint=checkpoint, out_dir=work, node_args=node_args,
                                  initial_pose=map_mode and not a.search)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-demo: error: {exc}", file=sys.stderr)

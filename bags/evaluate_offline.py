@@ -128,3 +128,28 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
                                     "" if ok else out.message,
                                     map_from_cloud(static, f.cloud_frame)))
     return records
+
+
+def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | None = None,
+                     device: str = "cpu") -> str:
+    """Search the first image of a coloured map bag from nothing, offline, with the node's
+    parameters, so that the map's view index is built (``view_index_cache`` must name a
+    folder, where it is kept) before a live replay: the node then loads it in about a second
+    instead of indexing for minutes while the replay runs. Returns the search's outcome."""
+    params = node_parameters(node_args)
+    if not params["view_index_cache"]:
+        raise ValueError("build_view_index needs -p view_index_cache:=FOLDER")
+    from a2si_core.registrar import Registrar
+    info = inspect_bag(bag)
+    if info.clouds != "map":
+        raise ValueError(f"bag '{bag}' has no map: the view index is map mode's")
+    first = next(iter(read_frames(bag, info)), None)
+    if first is None or first.colors is None:
+        raise ValueError(f"bag '{bag}' has no image or its map no colours")
+    params["mode"] = "map"
+    reg = Registrar.from_checkpoint(checkpoint, device=device)
+    localizer = Localizer(reg, params, map_mode=True)
+    far = far_outliers(first.points)           # the node's map callback drops them too
+    localizer.set_map(first.points[~far], first.colors[~far], first.cloud_frame)
+    out = localizer.localize(first.image, first.K, first.stamp_ns)
+    return out.message

@@ -120,3 +120,18 @@ def test_live_map_mode_starts_from_the_initial_pose(ros_env, tiny_map_bag, tmp_p
     # the map's views (in the background: the node still stops at once, exit code 0)
     assert "prior pose received" not in log and "view search" in log, log
     assert extras["node_exit_code"] == 0, log
+
+
+def test_the_view_index_can_be_built_before_a_live_replay(tiny_map_bag, tmp_path,
+                                                           weights_installed):
+    """a2si-demo --search: the first image searched offline with the node's parameters
+    leaves the map's view index in view_index_cache, where the live node finds it."""
+    from bags.evaluate_offline import build_view_index
+    cache = tmp_path / "views"
+    args = ["-p", "mode:=map", "-p", f"view_index_cache:={cache}",
+            "-p", "view_search_max_views:=20"]
+    outcome = build_view_index(tiny_map_bag, args)
+    assert "view search" in outcome and "indexing" not in outcome, outcome
+    assert len(list(cache.glob("*.npz"))) == 1
+    with pytest.raises(ValueError, match="view_index_cache"):
+        build_view_index(tiny_map_bag, ["-p", "mode:=map"])
