@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="map mode: start without a pose (the node searches the map by its "
                         "views) instead of at the first image's true pose; the map's view "
                         "index is built first, offline (minutes the first time, then kept "
-                        "in OUT_DIR/view_index), so that the live node loads it at once")
+                        "in OUT_DIR/view_index), so that the live node loads it at once; a "
+                        "search takes seconds, so --rate 0.25 lets the 5-s clip show it")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
                    help="a synthetic room in fragment mode even when the real frames are there")
