@@ -34,6 +34,12 @@ log = logging.getLogger(__name__)
 
 # Bump when the index's contents change: cached indices of another version are rebuilt.
 _INDEX_VERSION = 1
+# A view renders the map's points up to this many depth_max away (what lies behind its
+# surfaces, for the z-buffer), with this frustum margin; it is kept when its rendering covers
+# at least this share of the image (less is a view past the map's edge).
+_RENDER_DEPTH_FACTOR = 2.0
+_RENDER_MARGIN = 0.1
+_MIN_COVERAGE = 0.3
 # Views scored per matrix product in the retrieval: (16 x 256, 128) @ (128, 1024) keeps the
 # similarity block (16 MB) near the cache; 64 was ~20 % slower here.
 _CHUNK_VIEWS = 16
@@ -114,12 +120,13 @@ class ViewIndex:
         def one_view(T: np.ndarray):
             """(descriptors (L, 128) float16, points (L, 3), count) of the rendering at T, or
             None when it covers too little of the image."""
-            idx = map_index.crop(invert_transform(T), K_small, size, 0.1, 2 * cfg.depth_max, 0.1)
+            idx = map_index.crop(invert_transform(T), K_small, size, 0.1,
+                                 _RENDER_DEPTH_FACTOR * cfg.depth_max, _RENDER_MARGIN)
             if len(idx) < 4:
                 return None
             cloud = ColoredCloud(points[idx], colors[idx], np.ones(len(idx), np.int64), spacing)
             view = render_view(cloud, T, K_small, size, RenderConfig())
-            if view.coverage < 0.3:
+            if view.coverage < _MIN_COVERAGE:
                 return None
             keypoints, descriptors, _ = matcher.keypoints().extract(view.image, L)
             depth = front_depth(view.depth, keypoints.astype(np.float64),

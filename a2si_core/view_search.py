@@ -55,6 +55,9 @@ MAX_POSITIONS = 50_000
 # (a wall hides the room behind it; a counter's front and top both show).
 _OCCLUSION_BINS = 16
 _OCCLUSION_SLACK_M = 0.3
+# A position scores the surface samples within this many depth_max of it: a frustum's far
+# corners at depth_max lie within 1.2-1.8 depth_max for fields of view up to ~110 deg.
+_REACH = 1.8
 
 
 @dataclass(frozen=True)
@@ -180,7 +183,7 @@ def candidate_viewpoints(points: np.ndarray, K: np.ndarray, image_size: tuple[in
     min_cells = cfg.min_surface_m2 / _SURFACE_CELL_M ** 2
     scored = []                                               # (cells seen, T_map_from_cam)
     for position, near in zip(positions,
-                              surface_tree.query_ball_point(positions, cfg.depth_max * 1.8)):
+                              surface_tree.query_ball_point(positions, cfg.depth_max * _REACH)):
         if len(near) < min_cells:
             continue
         local = surface[near] - position                      # (M, 3)
