@@ -41,7 +41,8 @@ _RENDER_DEPTH_FACTOR = 2.0
 _RENDER_MARGIN = 0.1
 _MIN_COVERAGE = 0.3
 # Views scored per matrix product in the retrieval: (16 x 256, 128) @ (128, 1024) keeps the
-# similarity block (16 MB) near the cache; 64 was ~20 % slower here.
+# similarity block (16 MB) near the cache; 1,000 views score in 1.3-1.5 s on two threads
+# here, 1.5-1.7 s in blocks of 64.
 _CHUNK_VIEWS = 16
 
 
