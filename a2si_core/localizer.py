@@ -420,7 +420,11 @@ class Localizer:
         with self.lock:
             self.accepted = None   # a relocalization is a re-initialisation, not a jump
         if self._view_search_applies(colors):
-            return self._search_views(image, K, pts, colors, index, map_frame)
+            out = self._search_views(image, K, pts, colors, index, map_frame)
+            if out is not None:
+                return out
+            # the map's views could not be indexed (too large for the position budget):
+            # the network's crop search instead
         if self.map_crops is None:
             try:
                 self.map_crops = localization.grid_crops(pts, p["global_crop_size"],
@@ -447,7 +451,8 @@ class Localizer:
     def _search_views(self, image, K, pts, colors, index, map_frame):
         """The view search (a2si_core/view_search.py): hypotheses from the map's view index
         (built first, once per map and camera), the image registered at the best two as at
-        any prior. Returns (result or None, map frame, note) as ``_register_map``."""
+        any prior. Returns (result or None, map frame, note) as ``_register_map``, or None
+        when the map's views could not be indexed (the caller searches with the network)."""
         t0 = time.monotonic()
         cfg = view_search_config(self.p)
         size = image.shape[:2]
@@ -460,6 +465,8 @@ class Localizer:
                                    spacing=self.flow.spacing, progress=progress, workers=2,
                                    cancelled=cancelled)
         views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
+        if views is None and self.view_search.failed(key):
+            return None
         if views is None:
             return None, "", note
         features = matcher.image_features(image)

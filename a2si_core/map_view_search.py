@@ -45,6 +45,14 @@ class MapViewSearch:
         self._lock = threading.Lock()
         self._index: ViewIndex | None = None
         self._pending: _Build | None = None
+        # (key, why) of the index that could not be built: not tried again for this map
+        self._failed: tuple[str, str] | None = None
+
+    def failed(self, key: str) -> str:
+        """Why the index for ``key`` could not be built ('' when it was not tried or worked);
+        such a map is not indexed again until a new map comes (``forget``)."""
+        with self._lock:
+            return self._failed[1] if self._failed and self._failed[0] == key else ""
 
     def index(self, key: str, build: Callable[..., ViewIndex], cache_dir: str,
               cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
@@ -54,9 +62,16 @@ class MapViewSearch:
         with self._lock:
             if self._index is not None and self._index.key == key:
                 return self._index, ""
+            if self._failed and self._failed[0] == key:
+                return None, self._failed[1]
             pending = self._pending if self._pending and self._pending.key == key else None
         if not self.background:
-            index, _ = cached_or_built(cache_dir, key, lambda: build(None, None), cfg)
+            try:
+                index, _ = cached_or_built(cache_dir, key, lambda: build(None, None), cfg)
+            except ValueError as exc:              # a map the search cannot afford
+                with self._lock:
+                    self._failed = (key, f"view search: indexing the map failed: {exc}")
+                return None, self._failed[1]
             with self._lock:
                 self._index = index
             return index, ""
@@ -77,7 +92,11 @@ class MapViewSearch:
                     if pending.index is not None:
                         self._index = pending.index
             if pending.error is not None:
-                return None, f"view search: indexing the map failed: {pending.error}"
+                why = f"view search: indexing the map failed: {pending.error}"
+                with self._lock:
+                    if not pending.cancelled.is_set():
+                        self._failed = (key, why)
+                return None, why
             return pending.index, ""
         done, total = pending.progress
         return None, (f"view search: indexing the map's views ({done} of {total})" if total
@@ -88,7 +107,7 @@ class MapViewSearch:
         with self._lock:
             if self._pending is not None:
                 self._pending.cancelled.set()
-            self._index, self._pending = None, None
+            self._index, self._pending, self._failed = None, None, None
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop a build in progress and wait for it (its current view, < 1 s): the node

@@ -301,3 +301,28 @@ def test_without_a_prior_a_coloured_map_is_searched_by_its_views(monkeypatch):
         loc.set_map(wall, map_colors, "map")
         out = loc.localize(IMAGE, K, SECOND)
         assert "global search, best of" in out.message and reg.hypothesis_flags[0] is False
+
+
+def test_a_map_whose_views_cannot_be_indexed_is_searched_by_the_network(monkeypatch):
+    """A map too large for the view search's position budget: the index fails once (not
+    again for this map) and the network's crop search runs instead."""
+    from a2si_core import view_index
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-6, 6, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    builds = []
+
+    def build(*args, **kw):
+        builds.append(1)
+        raise ValueError("the map's extent needs 80000 camera positions")
+    monkeypatch.setattr(view_index.ViewIndex, "build", staticmethod(build))
+    reg = Registrar(*[result(0.0, inliers=1)] * 8)
+    reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
+    reg.view_matcher = lambda: SimpleNamespace(image_features=lambda image: None)
+    p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False,
+         "global_max_crops": 2}
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, np.full((3000, 3), 128, np.uint8), "map")
+    for n in (1, 2):
+        out = loc.localize(IMAGE, K, n * SECOND)
+        assert "global search, best of" in out.message, out.message
+    assert builds == [1]

@@ -241,6 +241,11 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
             break
         time.sleep(0.01)
     assert index is None and "indexing the map failed: disk on fire" in note
+    # not tried again for this map: the same answer at once, until a new map comes
+    assert failed.index("k3", lambda p, c: _tiny_index("k3"), "", cfg) == (None, note)
+    assert failed.failed("k3") == note and failed.failed("other") == ""
+    failed.forget()
+    assert failed.failed("k3") == ""
 
 
 def test_the_node_parameters_give_the_search_its_up_axis():
