@@ -67,6 +67,16 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray, stride: int = 1
     return pts, np.stack([us, vs], axis=1)
 
 
+def lift_pixels(pixels: np.ndarray, depth: np.ndarray, K: np.ndarray,
+                T_frame_from_cam: np.ndarray) -> np.ndarray:
+    """(N,2) pixels (u, v) of camera ``K`` at (N,) z-depths -> (N,3) float64 points in the
+    frame ``T_frame_from_cam`` takes that camera's coordinates into."""
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    rays = np.c_[pixels, np.ones(len(pixels))] @ np.linalg.inv(K).T
+    T = np.asarray(T_frame_from_cam, dtype=np.float64)
+    return (rays * np.asarray(depth, dtype=np.float64)[:, None]) @ T[:3, :3].T + T[:3, 3]
+
+
 def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """Geodesic angle between two rotations, in degrees."""
     c = (np.trace(R_a.T @ R_b) - 1.0) / 2.0

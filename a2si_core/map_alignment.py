@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from a2si_core.config import PnPConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
-from a2si_core.geometry import invert_transform
+from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import pose_jump
 from a2si_core.pnp import solve_pnp
 
@@ -221,8 +221,7 @@ class MapAligner:
         followed = int(has_depth.sum())
         if followed < cfg.min_inliers:
             return f"{followed} of {len(corners)} corners of the map's rendering followed"
-        rays = np.c_[corners[good][has_depth], np.ones(followed)] @ np.linalg.inv(K_small).T
-        world = (rays * depth[has_depth, None]) @ T_map_from_cam[:3, :3].T + T_map_from_cam[:3, 3]
+        world = lift_pixels(corners[good][has_depth], depth[has_depth], K_small, T_map_from_cam)
         # pixel centres stay aligned between the scales (as scaled_intrinsics keeps them)
         pixels = (ahead[good][has_depth].astype(np.float64) + 0.5) / cfg.scale - 0.5
         pnp = solve_pnp(pixels, world, K,

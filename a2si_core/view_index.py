@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from a2si_core.config import PnPConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
-from a2si_core.geometry import invert_transform
+from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import MapIndex
 from a2si_core.map_alignment import map_spacing
 from a2si_core.model.matching import mutual_topk_mask
@@ -133,12 +133,11 @@ class ViewIndex:
             depth = front_depth(view.depth, keypoints.astype(np.float64),
                                 matcher.cfg.max_depth_spread)
             has = depth > 0
-            rays = np.c_[keypoints[has], np.ones(has.sum())] @ np.linalg.inv(K_small).T
             n = int(has.sum())
             d = np.zeros((L, descriptors.shape[1]), np.float16)
             p = np.zeros((L, 3), np.float32)
             d[:n] = descriptors[has]
-            p[:n] = (rays * depth[has, None]) @ T[:3, :3].T + T[:3, 3]
+            p[:n] = lift_pixels(keypoints[has], depth[has], K_small, T)
             return d, p, n
 
         kept_T, descs, pts3, counts = [], [], [], []

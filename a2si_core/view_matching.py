@@ -42,7 +42,7 @@ import torch
 
 from a2si_core.config import PnPConfig, ViewMatchConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
-from a2si_core.geometry import invert_transform
+from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import map_spacing
 from a2si_core.model.matching import mutual_topk_mask
@@ -192,8 +192,9 @@ class ViewMatcher:
                     f"(< {100 * cfg.min_coverage:.0f} %)")
         rendered = self._features(view.image)
         if cfg.matcher == "lightglue":
-            matches, _ = self._matcher().match(rendered.keypoints, rendered.descriptors, rendered.size,
-                                       features.keypoints, features.descriptors, features.size)
+            matches, _ = self._matcher().match(rendered.keypoints, rendered.descriptors,
+                                               rendered.size, features.keypoints,
+                                               features.descriptors, features.size)
         else:
             matches = _mutual_nearest(rendered.descriptors, features.descriptors,
                                       cfg.min_similarity)
@@ -207,9 +208,7 @@ class ViewMatcher:
         count = int(has_depth.sum())
         if count < cfg.min_inliers:
             return f"{count} of {len(matches)} matches with a rendered depth"
-        rays = np.c_[at_render[has_depth], np.ones(count)] @ np.linalg.inv(K_small).T
-        world = ((rays * depth[has_depth, None]) @ T_cloud_from_cam[:3, :3].T
-                 + T_cloud_from_cam[:3, 3])
+        world = lift_pixels(at_render[has_depth], depth[has_depth], K_small, T_cloud_from_cam)
         # pixel centres stay aligned between the scales (as scaled_intrinsics keeps them)
         pixels = (at_image[has_depth] + 0.5) / cfg.scale - 0.5
         pnp = solve_pnp(pixels, world, K,

@@ -340,3 +340,13 @@ def test_the_in_order_workers_keep_the_order_and_stop_when_told():
     assert got == list(range(len(got))) and len(got) < 20
     with pytest.raises(ZeroDivisionError):
         list(_in_order(lambda x: 1 // (x - 5), list(range(10)), 2, lambda: False))
+
+
+def test_lifted_pixels_project_back_to_where_they_came_from():
+    from a2si_core.geometry import lift_pixels, project, transform_points
+    rng = np.random.default_rng(2)
+    pixels, depth = rng.uniform(0, 300, (20, 2)), rng.uniform(0.5, 4.0, 20)
+    T_map_from_cam = upright_pose([0.3, -1.0, 1.4], 40, -20)
+    points = lift_pixels(pixels, depth, K, T_map_from_cam)
+    uv, z = project(K, transform_points(invert_transform(T_map_from_cam), points))
+    assert np.allclose(uv, pixels) and np.allclose(z, depth)
