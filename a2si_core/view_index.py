@@ -29,11 +29,12 @@ from a2si_core.model.matching import mutual_topk_mask
 from a2si_core.pnp import solve_pnp
 from a2si_core.view_matching import ViewMatcher, front_depth
 from a2si_core.view_search import ViewSearchConfig, candidate_viewpoints
+from a2si_core.view_vocabulary import Vocabulary
 
 log = logging.getLogger(__name__)
 
 # Bump when the index's contents change: cached indices of another version are rebuilt.
-_INDEX_VERSION = 1
+_INDEX_VERSION = 2
 # A view renders the map's points up to this many depth_max away (what lies behind its
 # surfaces, for the z-buffer), with this frustum margin; it is kept when its rendering covers
 # at least this share of the image (less is a view past the map's edge).
@@ -62,28 +63,40 @@ class ViewIndex:
     Arrays (V views, L = max_keypoints):
         T_map_from_view (V, 4, 4); descriptors (V, L, 128) float16, zero-padded;
         points (V, L, 3) float32 map points of the keypoints; counts (V,) int64 valid rows.
+    ``vocabulary``: the visual words of these descriptors (``view_vocabulary``), learnt here
+    when not given.
     """
 
     def __init__(self, key: str, T_map_from_view: np.ndarray, descriptors: np.ndarray,
-                 points: np.ndarray, counts: np.ndarray, cfg: ViewSearchConfig):
+                 points: np.ndarray, counts: np.ndarray, cfg: ViewSearchConfig,
+                 vocabulary: Vocabulary | None = None):
         self.key, self.cfg = key, cfg
         self.T_map_from_view = T_map_from_view
         self.descriptors = descriptors
         self.points = points
         self.counts = counts
+        self.vocabulary = (Vocabulary.build(descriptors, counts, cfg.vocabulary_words)
+                           if vocabulary is None else vocabulary)
 
     @property
     def num_views(self) -> int:
         """Views kept (renderings that covered enough of the image)."""
         return len(self.counts)
 
+    # Settings that only the retrieval reads: an index built under other values serves.
+    _RETRIEVAL_ONLY = ("prefilter_views", "retrieval_keypoints", "min_similarity", "top_views",
+                       "reprojection_px", "iterations", "min_inliers")
+
     @staticmethod
     def cache_key(map_key: str, K: np.ndarray, image_size: tuple[int, int],
                   cfg: ViewSearchConfig) -> str:
-        """What an index depends on: the map's content hash, the camera and the settings."""
+        """What an index depends on: the map's content hash, the camera and the settings that
+        build it."""
+        built_by = sorted((name, value) for name, value in asdict(cfg).items()
+                          if name not in ViewIndex._RETRIEVAL_ONLY)
         h = hashlib.blake2b(digest_size=16)
         h.update(f"{_INDEX_VERSION}|{map_key}|{np.round(np.asarray(K, np.float64), 4).tolist()}"
-                 f"|{tuple(image_size)}|{sorted(asdict(cfg).items())}".encode())
+                 f"|{tuple(image_size)}|{built_by}".encode())
         return h.hexdigest()
 
     @classmethod
@@ -174,8 +187,10 @@ class ViewIndex:
         fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp.npz", dir=path.parent)
         os.close(fd)
         try:
+            vocab = self.vocabulary
             np.savez(tmp, key=np.array(self.key), T=self.T_map_from_view, D=self.descriptors,
-                     X=self.points, n=self.counts)
+                     X=self.points, n=self.counts, words=vocab.words, idf=vocab.idf,
+                     view_vectors=vocab.view_vectors)
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -189,25 +204,27 @@ class ViewIndex:
             with np.load(path, allow_pickle=False) as z:
                 if str(z["key"]) != key:
                     return None
-                return cls(key, z["T"], z["D"], z["X"], z["n"], cfg)
+                return cls(key, z["T"], z["D"], z["X"], z["n"], cfg,
+                           Vocabulary(z["words"], z["idf"], z["view_vectors"]))
         except (OSError, KeyError, ValueError) as exc:
             log.info("view index cache %s not used: %s", path, exc)
             return None
 
-    def scores(self, descriptors: torch.Tensor) -> np.ndarray:
-        """(V,) each view's retrieval score: mutual nearest matches between its first
+    def scores(self, descriptors: torch.Tensor, views: np.ndarray | None = None) -> np.ndarray:
+        """(len(views),) each view's retrieval score: mutual nearest matches between its first
         ``retrieval_keypoints`` rows and the image's (Q, 128) unit ``descriptors`` with a
-        cosine of at least ``min_similarity``."""
+        cosine of at least ``min_similarity``. ``views``: which (default: all, in order)."""
         cfg = self.cfg
         q = descriptors.float()
         R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
-        if self.num_views == 0:
+        views = np.arange(self.num_views) if views is None else np.asarray(views, np.int64)
+        if len(views) == 0:
             return np.zeros(0, np.int64)
 
         def score(start: int) -> np.ndarray:
-            """(v,) strong mutual matches of views start .. start + v with the image."""
-            d = torch.from_numpy(self.descriptors[start:start + _CHUNK_VIEWS, :R]
-                                 .astype(np.float32))
+            """(v,) strong mutual matches of views[start:start + v] with the image."""
+            chunk = views[start:start + _CHUNK_VIEWS]
+            d = torch.from_numpy(self.descriptors[chunk, :R].astype(np.float32))
             v = len(d)
             # padding rows are zero: similarity 0 < min_similarity, so they never count, and
             # a query whose best row is padding has no strong match that could be mutual
@@ -215,13 +232,12 @@ class ViewIndex:
             best, best_q = sim.max(dim=2)                    # (v, R) each row's best query
             best_r = sim.argmax(dim=1)                       # (v, Q) each query's best row
             mutual = torch.gather(best_r, 1, best_q) == torch.arange(R)[None]
-            counts = torch.from_numpy(self.counts[start:start + v])
+            counts = torch.from_numpy(self.counts[chunk])
             valid = torch.arange(R)[None] < counts[:, None]
             return (mutual & (best >= cfg.min_similarity) & valid).sum(dim=1).numpy()
         # the matrix products release the GIL: chunks on two threads use two cores
         with ThreadPoolExecutor(max_workers=2) as pool:
-            return np.concatenate(list(pool.map(score, range(0, self.num_views,
-                                                               _CHUNK_VIEWS))))
+            return np.concatenate(list(pool.map(score, range(0, len(views), _CHUNK_VIEWS))))
 
     def retrieve(self, keypoints: torch.Tensor, descriptors: torch.Tensor, K: np.ndarray
                  ) -> list[Hypothesis]:
@@ -238,13 +254,16 @@ class ViewIndex:
         if self.num_views == 0 or len(descriptors) == 0:
             return []
         q = descriptors.float()
-        scores = self.scores(q)
+        # the vocabulary's best ranked views, in index order (ties as without the prefilter)
+        views = np.sort(self.vocabulary.rank(q)[:cfg.prefilter_views])
+        scores = self.scores(q, views)
         hypotheses = []
         pixels_all = (keypoints.cpu().numpy().astype(np.float64) + 0.5) / cfg.scale - 0.5
         pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
                             min_inliers=cfg.min_inliers, refine="cauchy",
                             refine_scale=cfg.reprojection_px)
-        for v in np.argsort(-scores, kind="stable")[:cfg.top_views]:
+        for i in np.argsort(-scores, kind="stable")[:cfg.top_views]:
+            v = int(views[i])
             n = int(self.counts[v])
             d = torch.from_numpy(self.descriptors[v, :n].astype(np.float32))
             pairs = mutual_topk_mask(d @ q.T, 1).nonzero().numpy()   # (M, 2) (row, query)
@@ -253,8 +272,8 @@ class ViewIndex:
             pnp = solve_pnp(pixels_all[pairs[:, 1]], self.points[v, pairs[:, 0]].astype(np.float64),
                             K, pnp_cfg)
             if pnp.registered:
-                hypotheses.append(Hypothesis(pnp.T_cam_from_cloud, pnp.num_inliers, int(v),
-                                             int(scores[v])))
+                hypotheses.append(Hypothesis(pnp.T_cam_from_cloud, pnp.num_inliers, v,
+                                             int(scores[i])))
         hypotheses.sort(key=lambda h: -h.num_inliers)
         return hypotheses
 

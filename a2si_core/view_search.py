@@ -20,8 +20,10 @@ network never saw it rarely finds the pose (MODEL_CARD.md), while the view step
    each keypoint with a rendered depth its map point. Built once per map and camera (minutes
    for a kitchen on this 2-core CPU: the Localizer builds it on worker threads), optionally
    cached on disk keyed by the map's content, the intrinsics and these settings.
-3. ``view_index.ViewIndex.retrieve``: the image's ALIKED descriptors against every view's first
-   ``retrieval_keypoints``; a view scores its mutual nearest matches of cosine
+3. ``view_index.ViewIndex.retrieve``: a bag of visual words (``view_vocabulary``, learnt from
+   the index's own descriptors) ranks every view in milliseconds; the ``prefilter_views`` best
+   ranked are then scored, the image's ALIKED descriptors against each view's first
+   ``retrieval_keypoints``: a view scores its mutual nearest matches of cosine
    ``>= min_similarity`` (the strict cosine keeps chance matches, which every view has a few
    hundred of, out of the score). The ``top_views`` best views are then matched in full (mutual
    nearest over all their keypoints) and PnP-RANSAC over those 2-D-3-D matches gives each a
@@ -93,8 +95,12 @@ class ViewSearchConfig:
     # Rendering scale (the view step's) and keypoints per rendering.
     scale: float = 0.5
     max_keypoints: int = 1024
-    # Retrieval: each view's first (strongest) keypoints scored against the image, and the
+    # Retrieval: a bag of this many visual words (view_vocabulary, learnt from the index's
+    # descriptors) ranks every view, and the prefilter_views best ranked are scored by their
+    # matches; the score: each view's first (strongest) keypoints against the image, and the
     # cosine a mutual nearest match needs to count.
+    vocabulary_words: int = 2048
+    prefilter_views: int = 100
     retrieval_keypoints: int = 256
     min_similarity: float = 0.75
     # The best views matched in full, PnP over their matches (pixels of the image) and the
@@ -116,8 +122,8 @@ class ViewSearchConfig:
             raise ValueError(f"depth_max {self.depth_max} must exceed depth_min {self.depth_min}")
         if self.expand < 0 or self.min_surface_m2 < 0 or not 0 <= self.max_near_share <= 1:
             raise ValueError("expand and min_surface_m2 must be >= 0, max_near_share in [0, 1]")
-        for name in ("yaw_steps", "max_views", "max_keypoints", "retrieval_keypoints",
-                     "top_views", "iterations"):
+        for name in ("yaw_steps", "max_views", "max_keypoints", "vocabulary_words",
+                     "prefilter_views", "retrieval_keypoints", "top_views", "iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.min_similarity <= 1:

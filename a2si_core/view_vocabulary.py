@@ -1,0 +1,109 @@
+"""A visual vocabulary of a view index's ALIKED descriptors: bag-of-words retrieval.
+
+Why: the view search scores every view of a map by its strong mutual matches with the image
+(``ViewIndex.scores``), which costs a (256 x 1,024) similarity block per view: ~1.4 s for
+1,000 views on this 2-core CPU, most of a search. A bag of visual words (Sivic and Zisserman,
+"Video Google", 2003; DBoW in ORB-SLAM) ranks all views in milliseconds, and only the best
+ranked ones are then scored by their matches (``ViewSearchConfig.prefilter_views``).
+
+The words are learnt per index, from its own descriptors (spherical k-means, seeded): the map
+brings its vocabulary, and nothing trained elsewhere is needed. A view is the tf-idf weighted
+histogram of its keypoints' words, L2-normalised; an image is ranked against the views by the
+cosine of its own histogram with theirs.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+# Descriptors the k-means learns from (a seeded sample of the index's) and its rounds: more
+# changed no view's rank that mattered on the tune set, and these take a few seconds here.
+_FIT_SAMPLES = 50_000
+_FIT_ROUNDS = 10
+# Descriptors assigned to words per matrix product (a (4,096 x 128) @ (128 x words) block).
+_ASSIGN_BLOCK = 4096
+
+
+def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
+    """(W, D) float32 unit word centres of (N, D) unit ``descriptors`` by spherical k-means
+    (W = min(num_words, N)); the same descriptors and seed give the same words."""
+    X = torch.from_numpy(np.asarray(descriptors, np.float32))
+    if len(X) == 0:
+        return np.zeros((0, X.shape[1]), np.float32)
+    g = torch.Generator().manual_seed(seed)
+    if len(X) > _FIT_SAMPLES:
+        X = X[torch.randperm(len(X), generator=g)[:_FIT_SAMPLES]]
+    centres = _seed_centres(X, min(num_words, len(X)), g)
+    for _ in range(_FIT_ROUNDS):
+        assigned = _assign(X, centres)
+        sums = torch.zeros_like(centres).index_add_(0, assigned, X)
+        filled = sums.norm(dim=1) > 0          # a word nothing chose keeps its centre
+        centres[filled] = torch.nn.functional.normalize(sums[filled], dim=1)
+    return centres.numpy()
+
+
+def _seed_centres(X: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
+    """k rows of X by k-means++ seeding (each next centre drawn with probability growing with
+    its distance to the nearest chosen one), so no two clusters start as one word."""
+    chosen = [int(torch.randint(len(X), (1,), generator=g))]
+    nearest = 1.0 - X @ X[chosen[0]]                  # 1 - cosine: half the squared distance
+    for _ in range(k - 1):
+        weights = nearest.clamp_min(0)
+        i = int(torch.multinomial(weights, 1, generator=g)) if weights.sum() > 0 else \
+            int(torch.randint(len(X), (1,), generator=g))
+        chosen.append(i)
+        nearest = torch.minimum(nearest, 1.0 - X @ X[i])
+    return X[chosen].clone()
+
+
+def _assign(X: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """(N,) the nearest centre (largest cosine) of each row of X."""
+    return torch.cat([(X[s:s + _ASSIGN_BLOCK] @ centres.T).argmax(dim=1)
+                      for s in range(0, len(X), _ASSIGN_BLOCK)]) if len(X) else \
+        torch.zeros(0, dtype=torch.long)
+
+
+class Vocabulary:
+    """Visual words and the views' tf-idf vectors.
+
+    Arrays (W words, V views): ``words`` (W, D) float32 unit centres; ``idf`` (W,) float32;
+    ``view_vectors`` (V, W) float32, each view's L2-normalised tf-idf histogram.
+    """
+
+    def __init__(self, words: np.ndarray, idf: np.ndarray, view_vectors: np.ndarray):
+        self.words, self.idf, self.view_vectors = words, idf, view_vectors
+        self._words_t = torch.from_numpy(np.asarray(words, np.float32))
+
+    @classmethod
+    def build(cls, descriptors: np.ndarray, counts: np.ndarray, num_words: int,
+              seed: int = 0) -> "Vocabulary":
+        """Words of (V, L, D) padded view ``descriptors`` (``counts`` (V,) valid rows each)
+        and every view's vector."""
+        V, L, D = descriptors.shape
+        valid = np.arange(L)[None] < np.asarray(counts)[:, None]
+        words = fit_words(descriptors[valid].astype(np.float32), num_words, seed)
+        vocab = cls(words, np.zeros(len(words), np.float32), np.zeros((V, len(words)), np.float32))
+        hist = np.stack([vocab.histogram(descriptors[v, :counts[v]]) for v in range(V)]) \
+            if V else np.zeros((0, len(words)), np.float32)
+        # idf: a word in every view says nothing about which view; +1 keeps it finite
+        vocab.idf = np.log((V + 1) / ((hist > 0).sum(axis=0) + 1)).astype(np.float32)
+        vocab.view_vectors = _unit_rows(hist * vocab.idf)
+        return vocab
+
+    def histogram(self, descriptors) -> np.ndarray:
+        """(W,) float32 word counts of (Q, D) descriptors (numpy or torch)."""
+        X = torch.as_tensor(np.asarray(descriptors, np.float32)
+                            if isinstance(descriptors, np.ndarray) else descriptors.float())
+        return np.bincount(_assign(X, self._words_t).numpy(),
+                           minlength=len(self.words)).astype(np.float32)
+
+    def rank(self, descriptors) -> np.ndarray:
+        """(V,) the views, most similar to the image's (Q, D) ``descriptors`` first."""
+        q = _unit_rows((self.histogram(descriptors) * self.idf)[None])[0]
+        return np.argsort(-(self.view_vectors @ q), kind="stable")
+
+
+def _unit_rows(a: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length (all-zero rows stay zero)."""
+    norm = np.linalg.norm(a, axis=1, keepdims=True)
+    return (a / np.where(norm > 0, norm, 1.0)).astype(np.float32)
