@@ -13,15 +13,20 @@ cosine of its own histogram with theirs.
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import torch
 
-# Descriptors the k-means learns from (a seeded sample of the index's) and its rounds: more
-# changed no view's rank that mattered on the tune set, and these take a few seconds here.
+# Descriptors the k-means learns from (a seeded sample of the index's), how many of them
+# draw its first centres (k-means++ seeding is sequential: one pass per word) and its rounds.
 _FIT_SAMPLES = 50_000
+_SEED_SAMPLES = 16_000
 _FIT_ROUNDS = 10
-# Descriptors assigned to words per matrix product (a (4,096 x 128) @ (128 x words) block).
+# Descriptors assigned to words per matrix product (a (4,096 x 128) @ (128 x words) block),
+# and the threads sharing the blocks (the products release the GIL: two use two cores).
 _ASSIGN_BLOCK = 4096
+_ASSIGN_THREADS = 2
 
 
 def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
@@ -31,9 +36,9 @@ def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndar
     if len(X) == 0:
         return np.zeros((0, X.shape[1]), np.float32)
     g = torch.Generator().manual_seed(seed)
-    if len(X) > _FIT_SAMPLES:
-        X = X[torch.randperm(len(X), generator=g)[:_FIT_SAMPLES]]
-    centres = _seed_centres(X, min(num_words, len(X)), g)
+    X = X[torch.randperm(len(X), generator=g)[:_FIT_SAMPLES]]
+    k = min(num_words, len(X))
+    centres = _seed_centres(X[:max(_SEED_SAMPLES, k)], k, g)
     for _ in range(_FIT_ROUNDS):
         assigned = _assign(X, centres)
         sums = torch.zeros_like(centres).index_add_(0, assigned, X)
@@ -56,11 +61,22 @@ def _seed_centres(X: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
     return X[chosen].clone()
 
 
-def _assign(X: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-    """(N,) the nearest centre (largest cosine) of each row of X."""
-    return torch.cat([(X[s:s + _ASSIGN_BLOCK] @ centres.T).argmax(dim=1)
-                      for s in range(0, len(X), _ASSIGN_BLOCK)]) if len(X) else \
-        torch.zeros(0, dtype=torch.long)
+def _assign(X, centres: torch.Tensor) -> torch.Tensor:
+    """(N,) the nearest centre (largest cosine) of each row of X ((N, D) torch, or numpy of
+    any float type, converted a block at a time)."""
+    if len(X) == 0:
+        return torch.zeros(0, dtype=torch.long)
+
+    def block(start: int) -> torch.Tensor:
+        rows = X[start:start + _ASSIGN_BLOCK]
+        rows = torch.from_numpy(rows.astype(np.float32)) if isinstance(rows, np.ndarray) \
+            else rows.float()
+        return (rows @ centres.T).argmax(dim=1)
+    starts = range(0, len(X), _ASSIGN_BLOCK)
+    if len(starts) == 1:
+        return block(0)
+    with ThreadPoolExecutor(max_workers=_ASSIGN_THREADS) as pool:
+        return torch.cat(list(pool.map(block, starts)))
 
 
 class Vocabulary:
@@ -81,20 +97,19 @@ class Vocabulary:
         and every view's vector."""
         V, L, D = descriptors.shape
         valid = np.arange(L)[None] < np.asarray(counts)[:, None]
-        words = fit_words(descriptors[valid].astype(np.float32), num_words, seed)
-        vocab = cls(words, np.zeros(len(words), np.float32), np.zeros((V, len(words)), np.float32))
-        hist = np.stack([vocab.histogram(descriptors[v, :counts[v]]) for v in range(V)]) \
-            if V else np.zeros((0, len(words)), np.float32)
+        rows = descriptors[valid]                           # (M, D) in view order
+        words = fit_words(rows.astype(np.float32), num_words, seed)
+        hist = np.zeros((V, len(words)), np.float32)
+        if len(words):
+            np.add.at(hist, (np.nonzero(valid)[0], _assign(rows, torch.from_numpy(words)).numpy()),
+                      1.0)
         # idf: a word in every view says nothing about which view; +1 keeps it finite
-        vocab.idf = np.log((V + 1) / ((hist > 0).sum(axis=0) + 1)).astype(np.float32)
-        vocab.view_vectors = _unit_rows(hist * vocab.idf)
-        return vocab
+        idf = np.log((V + 1) / ((hist > 0).sum(axis=0) + 1)).astype(np.float32)
+        return cls(words, idf, _unit_rows(hist * idf))
 
     def histogram(self, descriptors) -> np.ndarray:
         """(W,) float32 word counts of (Q, D) descriptors (numpy or torch)."""
-        X = torch.as_tensor(np.asarray(descriptors, np.float32)
-                            if isinstance(descriptors, np.ndarray) else descriptors.float())
-        return np.bincount(_assign(X, self._words_t).numpy(),
+        return np.bincount(_assign(descriptors, self._words_t).numpy(),
                            minlength=len(self.words)).astype(np.float32)
 
     def rank(self, descriptors) -> np.ndarray:

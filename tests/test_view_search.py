@@ -175,6 +175,8 @@ def test_the_cache_round_trips_and_never_trusts_another_index(tmp_path):
     assert how == "cache" and built == [1]
     for name in ("T_map_from_view", "descriptors", "points", "counts"):
         assert np.array_equal(getattr(again, name), getattr(index, name))
+    for name in ("words", "idf", "view_vectors"):                     # the vocabulary too
+        assert np.array_equal(getattr(again.vocabulary, name), getattr(index.vocabulary, name))
     assert ViewIndex.load(tmp_path / "abc.npz", "other", cfg) is None
     (tmp_path / "bad.npz").write_bytes(b"not an npz")
     assert ViewIndex.load(tmp_path / "bad.npz", "bad", cfg) is None
@@ -184,7 +186,11 @@ def test_the_cache_round_trips_and_never_trusts_another_index(tmp_path):
     assert len({base, ViewIndex.cache_key("map2", K, SIZE, cfg),
                 ViewIndex.cache_key("map", 2 * K, SIZE, cfg),
                 ViewIndex.cache_key("map", K, (480, 640), cfg),
-                ViewIndex.cache_key("map", K, SIZE, ViewSearchConfig(max_views=5))}) == 5
+                ViewIndex.cache_key("map", K, SIZE, ViewSearchConfig(max_views=5)),
+                ViewIndex.cache_key("map", K, SIZE, ViewSearchConfig(vocabulary_words=9))}) == 6
+    # ... but not with what only the retrieval reads: one index serves them all
+    assert base == ViewIndex.cache_key("map", K, SIZE, ViewSearchConfig(prefilter_views=7,
+                                                                         top_views=2))
 
 
 def _tiny_index(key: str) -> ViewIndex:
@@ -296,6 +302,31 @@ def test_retrieval_scores_are_the_strong_mutual_matches_of_each_view():
         mutual = sim.argmax(dim=0)[sim.argmax(dim=1)] == torch.arange(len(d))
         want.append(int((mutual & (sim.max(dim=1).values >= 0.5)).sum()))
     assert index.scores(query).tolist() == want and max(want) > 5
+    some = np.array([30, 2, 17, 1])                  # the prefilter's views: the same scores
+    assert index.scores(query, some).tolist() == [want[v] for v in some]
+
+
+def test_the_prefilter_keeps_the_views_that_score_best(room_index):
+    """Images of the room retrieve the same best views whether the vocabulary's prefilter
+    passes a tenth of the views or every view is scored."""
+    points, colors, matcher, index, _ = room_index
+    import dataclasses
+    cloud = ColoredCloud(points, colors, np.ones(len(points), np.int64), 0.03)
+    every = ViewIndex(index.key, index.T_map_from_view, index.descriptors, index.points,
+                      index.counts, dataclasses.replace(index.cfg, prefilter_views=10 ** 6),
+                      index.vocabulary)
+    tenth = ViewIndex(index.key, index.T_map_from_view, index.descriptors, index.points,
+                      index.counts, dataclasses.replace(index.cfg,
+                                                        prefilter_views=index.num_views // 10),
+                      index.vocabulary)
+    for position, yaw, pitch in (([0.3, -0.2, 1.2], 20, -10), ([-0.9, 0.8, 1.5], 250, -20),
+                                 ([1.0, 1.0, 1.0], 135, 0)):
+        image = render_view(cloud, upright_pose(position, yaw, pitch), K, SIZE,
+                            RenderConfig()).image
+        features = matcher.image_features(image)
+        full = every.retrieve(features.keypoints, features.descriptors, K)
+        fast = tenth.retrieve(features.keypoints, features.descriptors, K)
+        assert full and fast and fast[0].view == full[0].view
 
 
 
