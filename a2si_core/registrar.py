@@ -46,7 +46,6 @@ result type of ``register``.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import time
@@ -66,7 +65,7 @@ from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image,
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pose_solver import PoseSolver
 from a2si_core.tracking import TrackingConfig
-from a2si_core.view_matching import ViewMatch, ViewMatcher
+from a2si_core.view_matching import ViewMatch, ViewMatcher, content_digest
 
 log = logging.getLogger(__name__)
 
@@ -109,15 +108,6 @@ class ImageCache:
     (compared by content) recomputes and replaces it, so a stale cache is never used."""
     key: bytes | None = None
     value: tuple | None = None       # (network image, K_net, scale, image features)
-
-
-def _image_key(image: np.ndarray, K: np.ndarray) -> bytes:
-    h = hashlib.blake2b(digest_size=16)
-    for a in (image, K):
-        a = np.ascontiguousarray(a)
-        h.update(str((a.shape, a.dtype.str)).encode())
-        h.update(a.tobytes())
-    return h.digest()
 
 
 class Registrar:
@@ -266,7 +256,7 @@ class Registrar:
             if first.matched:
                 return _view_result(first, to_prior, removed, num_far, t0)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
-        key = None if image_cache is None else _image_key(image, K)
+        key = None if image_cache is None else content_digest(image, K)
         cached = image_cache is not None and image_cache.key == key
         if cached:
             img, K_net, scale, image_features = image_cache.value

@@ -31,6 +31,7 @@ keypoints and matching run at ``cfg.scale`` of the image (pixel centres kept ali
 """
 from __future__ import annotations
 
+import hashlib
 import logging
 import threading
 import time
@@ -86,6 +87,10 @@ class ViewMatcher:
         self._extractor = self._lightglue = None
         # the image's keypoints are found on another thread than the rest (Registrar)
         self._load_lock = threading.Lock()
+        # the last camera image's features, by content: a searched image is matched to the
+        # map's views and then registered at their poses, each wanting the same keypoints
+        self._last: tuple[bytes, _Features] | None = None
+        self._last_lock = threading.Lock()
 
     def keypoints(self):
         """The ALIKED keypoint network (loaded on first use)."""
@@ -112,11 +117,19 @@ class ViewMatcher:
     def image_features(self, image: np.ndarray) -> _Features:
         """ALIKED keypoints of the camera image at ``cfg.scale``: what ``register`` computes
         first, separate so that a caller can compute it beside other work (the Registrar
-        runs it beside the network). ``image``: (H, W, 3) uint8 RGB or (H, W) uint8 gray."""
+        runs it beside the network). ``image``: (H, W, 3) uint8 RGB or (H, W) uint8 gray.
+        The same image again (compared by content) gets the features computed last time."""
+        key = content_digest(image)
+        with self._last_lock:
+            if self._last is not None and self._last[0] == key:
+                return self._last[1]
         rgb = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
         height, width = rgb.shape[:2]
         size = (max(1, round(height * self.cfg.scale)), max(1, round(width * self.cfg.scale)))
-        return self._features(cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA))
+        features = self._features(cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA))
+        with self._last_lock:
+            self._last = (key, features)
+        return features
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray, viewpoints: list[np.ndarray],
@@ -247,3 +260,14 @@ def front_depth(depth: np.ndarray, pixels: np.ndarray, max_spread: float) -> np.
 
 def _ms(t0: float) -> float:
     return 1000.0 * (time.perf_counter() - t0)
+
+
+def content_digest(*arrays: np.ndarray) -> bytes:
+    """A digest of arrays' shapes, types and contents (~1 ms for a 480 x 640 x 3 image): two
+    calls agree exactly when every array is equal."""
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(str((a.shape, a.dtype.str)).encode())
+        h.update(a.tobytes())
+    return h.digest()

@@ -53,6 +53,25 @@ def test_a_view_far_from_the_viewpoint_is_posed_by_the_matches(plane, matcher):
 
 
 @needs_wheel
+def test_the_same_image_again_reuses_its_keypoints(plane, monkeypatch):
+    """A searched image is matched to the map's views and then registered at their poses:
+    its keypoints are found once, and another image (or a changed pixel) gets its own."""
+    texture, _, _ = plane
+    image = _rgb(_view(texture, _pose(3.0, [0.05, 0.0, 0.0])))
+    matcher = ViewMatcher(ViewMatchConfig(enabled=True, max_keypoints=256))
+    extracted = []
+    real = matcher._features
+    monkeypatch.setattr(matcher, "_features", lambda im: extracted.append(1) or real(im))
+    first = matcher.image_features(image)
+    assert matcher.image_features(image.copy()) is first and len(extracted) == 1
+    changed = image.copy()
+    changed[0, 0, 0] ^= 1
+    other = matcher.image_features(changed)
+    assert other is not first and len(extracted) == 2
+    assert torch.equal(matcher.image_features(image).descriptors, first.descriptors)
+
+
+@needs_wheel
 def test_viewpoints_are_tried_in_order_and_useless_ones_say_why(plane):
     texture, points, colors = plane
     T_true = _pose(3.0, [0.05, 0.0, 0.0])
