@@ -12,7 +12,7 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 440 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 520 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
 a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
 localization).

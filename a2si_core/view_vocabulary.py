@@ -30,13 +30,15 @@ _ASSIGN_THREADS = 2
 
 
 def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
-    """(W, D) float32 unit word centres of (N, D) unit ``descriptors`` by spherical k-means
-    (W = min(num_words, N)); the same descriptors and seed give the same words."""
-    X = torch.from_numpy(np.asarray(descriptors, np.float32))
-    if len(X) == 0:
-        return np.zeros((0, X.shape[1]), np.float32)
+    """(W, D) float32 unit word centres of (N, D) unit ``descriptors`` (any float type) by
+    spherical k-means (W = min(num_words, N)); the same descriptors and seed give the same
+    words."""
+    if len(descriptors) == 0:
+        return np.zeros((0, descriptors.shape[1]), np.float32)
     g = torch.Generator().manual_seed(seed)
-    X = X[torch.randperm(len(X), generator=g)[:_FIT_SAMPLES]]
+    # the sample alone in float32: all of an index's descriptors would be ~350 MB more
+    sample = torch.randperm(len(descriptors), generator=g)[:_FIT_SAMPLES].numpy()
+    X = torch.from_numpy(np.asarray(descriptors[sample], np.float32))
     k = min(num_words, len(X))
     centres = _seed_centres(X[:max(_SEED_SAMPLES, k)], k, g)
     for _ in range(_FIT_ROUNDS):
@@ -98,7 +100,7 @@ class Vocabulary:
         V, L, D = descriptors.shape
         valid = np.arange(L)[None] < np.asarray(counts)[:, None]
         rows = descriptors[valid]                           # (M, D) in view order
-        words = fit_words(rows.astype(np.float32), num_words, seed)
+        words = fit_words(rows, num_words, seed)
         hist = np.zeros((V, len(words)), np.float32)
         if len(words):
             np.add.at(hist, (np.nonzero(valid)[0], _assign(rows, torch.from_numpy(words)).numpy()),
