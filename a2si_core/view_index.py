@@ -118,7 +118,8 @@ class ViewIndex:
             progress: called as ``progress(done, total)`` after each view.
             workers: threads rendering and extracting views side by side (the same index
                 whatever their number).
-            cancelled: polled between views; True stops the build (``Cancelled``).
+            cancelled: polled between views and the vocabulary's steps; True stops the build
+                (``Cancelled``).
         Raises:
             Cancelled: ``cancelled()`` turned True.
         """
@@ -153,6 +154,9 @@ class ViewIndex:
             p[:n] = lift_pixels(keypoints[has], depth[has], K_small, T)
             return d, p, n
 
+        def check() -> None:
+            if cancelled is not None and cancelled():
+                raise Cancelled("the map was replaced")
         kept_T, descs, pts3, counts = [], [], [], []
         results = _in_order(one_view, viewpoints, workers,
                             stop=cancelled if cancelled is not None else (lambda: False))
@@ -161,8 +165,7 @@ class ViewIndex:
                                               desc="view search: indexing the map",
                                               unit="view", disable=not show_progress,
                                               leave=False)):
-                if cancelled is not None and cancelled():
-                    raise Cancelled("the map was replaced")
+                check()
                 if got is not None:
                     kept_T.append(T)
                     descs.append(got[0])
@@ -172,13 +175,14 @@ class ViewIndex:
                     progress(i + 1, len(viewpoints))
         finally:
             results.close()                        # the workers stop and are joined
-        if cancelled is not None and cancelled():
-            raise Cancelled("the map was replaced")
+        check()
         if not kept_T:
             return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
                        np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)
-        return cls(key, np.array(kept_T), np.stack(descs), np.stack(pts3),
-                   np.array(counts, np.int64), cfg)
+        descriptors, counts = np.stack(descs), np.array(counts, np.int64)
+        # the vocabulary (~15 s for a kitchen) stops as the views do when the map is replaced
+        vocabulary = Vocabulary.build(descriptors, counts, cfg.vocabulary_words, check=check)
+        return cls(key, np.array(kept_T), descriptors, np.stack(pts3), counts, cfg, vocabulary)
 
     def save(self, path: str | Path) -> None:
         """Write the index to ``path`` (.npz) atomically: a temporary file beside it, renamed."""

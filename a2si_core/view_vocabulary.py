@@ -14,6 +14,7 @@ cosine of its own histogram with theirs.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from typing import Callable
 
 import numpy as np
 import torch
@@ -29,10 +30,16 @@ _ASSIGN_BLOCK = 4096
 _ASSIGN_THREADS = 2
 
 
-def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndarray:
+def _go_on() -> None:
+    """The default ``check``: never stops."""
+
+
+def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0,
+              check: Callable[[], None] = _go_on) -> np.ndarray:
     """(W, D) float32 unit word centres of (N, D) unit ``descriptors`` (any float type) by
     spherical k-means (W = min(num_words, N)); the same descriptors and seed give the same
-    words."""
+    words. ``check`` is called between steps (a fraction of a second apart); whatever it
+    raises stops the fit."""
     if len(descriptors) == 0:
         return np.zeros((0, descriptors.shape[1]), np.float32)
     g = torch.Generator().manual_seed(seed)
@@ -40,21 +47,24 @@ def fit_words(descriptors: np.ndarray, num_words: int, seed: int = 0) -> np.ndar
     sample = torch.randperm(len(descriptors), generator=g)[:_FIT_SAMPLES].numpy()
     X = torch.from_numpy(np.asarray(descriptors[sample], np.float32))
     k = min(num_words, len(X))
-    centres = _seed_centres(X[:max(_SEED_SAMPLES, k)], k, g)
+    centres = _seed_centres(X[:max(_SEED_SAMPLES, k)], k, g, check)
     for _ in range(_FIT_ROUNDS):
-        assigned = _assign(X, centres)
+        assigned = _assign(X, centres, check)
         sums = torch.zeros_like(centres).index_add_(0, assigned, X)
         filled = sums.norm(dim=1) > 0          # a word nothing chose keeps its centre
         centres[filled] = torch.nn.functional.normalize(sums[filled], dim=1)
     return centres.numpy()
 
 
-def _seed_centres(X: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
+def _seed_centres(X: torch.Tensor, k: int, g: torch.Generator, check: Callable[[], None]
+                  ) -> torch.Tensor:
     """k rows of X by k-means++ seeding (each next centre drawn with probability growing with
     its distance to the nearest chosen one), so no two clusters start as one word."""
     chosen = [int(torch.randint(len(X), (1,), generator=g))]
     nearest = 1.0 - X @ X[chosen[0]]                  # 1 - cosine: half the squared distance
-    for _ in range(k - 1):
+    for j in range(k - 1):
+        if j % 64 == 0:
+            check()
         weights = nearest.clamp_min(0)
         i = int(torch.multinomial(weights, 1, generator=g)) if weights.sum() > 0 else \
             int(torch.randint(len(X), (1,), generator=g))
@@ -63,13 +73,14 @@ def _seed_centres(X: torch.Tensor, k: int, g: torch.Generator) -> torch.Tensor:
     return X[chosen].clone()
 
 
-def _assign(X, centres: torch.Tensor) -> torch.Tensor:
+def _assign(X, centres: torch.Tensor, check: Callable[[], None] = _go_on) -> torch.Tensor:
     """(N,) the nearest centre (largest cosine) of each row of X ((N, D) torch, or numpy of
-    any float type, converted a block at a time)."""
+    any float type, converted a block at a time); ``check`` before each block."""
     if len(X) == 0:
         return torch.zeros(0, dtype=torch.long)
 
     def block(start: int) -> torch.Tensor:
+        check()
         rows = X[start:start + _ASSIGN_BLOCK]
         rows = torch.from_numpy(rows.astype(np.float32)) if isinstance(rows, np.ndarray) \
             else rows.float()
@@ -94,17 +105,18 @@ class Vocabulary:
 
     @classmethod
     def build(cls, descriptors: np.ndarray, counts: np.ndarray, num_words: int,
-              seed: int = 0) -> "Vocabulary":
+              seed: int = 0, check: Callable[[], None] = _go_on) -> "Vocabulary":
         """Words of (V, L, D) padded view ``descriptors`` (``counts`` (V,) valid rows each)
-        and every view's vector."""
+        and every view's vector (``check``: as ``fit_words``'s; ~15 s for a kitchen's
+        index here)."""
         V, L, D = descriptors.shape
         valid = np.arange(L)[None] < np.asarray(counts)[:, None]
         rows = descriptors[valid]                           # (M, D) in view order
-        words = fit_words(rows, num_words, seed)
+        words = fit_words(rows, num_words, seed, check)
         hist = np.zeros((V, len(words)), np.float32)
         if len(words):
-            np.add.at(hist, (np.nonzero(valid)[0], _assign(rows, torch.from_numpy(words)).numpy()),
-                      1.0)
+            np.add.at(hist, (np.nonzero(valid)[0],
+                             _assign(rows, torch.from_numpy(words), check).numpy()), 1.0)
         # idf: a word in every view says nothing about which view; +1 keeps it finite
         idf = np.log((V + 1) / ((hist > 0).sum(axis=0) + 1)).astype(np.float32)
         return cls(words, idf, _unit_rows(hist * idf))

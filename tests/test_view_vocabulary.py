@@ -3,6 +3,7 @@ index's descriptors rank the views that share the image's descriptors first."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from a2si_core.view_vocabulary import Vocabulary, fit_words
@@ -52,3 +53,23 @@ def test_views_sharing_the_images_descriptors_rank_first():
         assert order[0] == v and sorted(order.tolist()) == list(range(V))
     # the histogram counts every descriptor once
     assert vocab.histogram(descriptors[0, :counts[0]]).sum() == counts[0]
+
+
+def test_a_check_that_raises_stops_the_build():
+    """The index's build passes its cancellation as ``check``: a replaced map stops the
+    vocabulary between its steps, not after it."""
+    rng = np.random.default_rng(2)
+    descriptors = unit(rng.normal(size=(20, 300, 32))).astype(np.float16)
+    calls = []
+
+    class Stop(Exception):
+        pass
+
+    def check():
+        calls.append(1)
+        if len(calls) == 3:
+            raise Stop
+
+    with pytest.raises(Stop):
+        Vocabulary.build(descriptors, np.full(20, 300), 256, check=check)
+    assert len(calls) == 3
