@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 from typing import Callable
 
-from a2si_core.view_index import ViewIndex, cached_or_built
+from a2si_core.view_index import ViewIndex, cache_path, cached_or_built
 from a2si_core.view_search import ViewSearchConfig
 
 
@@ -22,6 +22,7 @@ class _Build:
         self.index: ViewIndex | None = None
         self.error: BaseException | None = None
         self.progress = (0, 0)
+        self.loading = False       # reading the index from the cache, not building it
 
         def run():
             try:
@@ -78,7 +79,10 @@ class MapViewSearch:
         if pending is None:
             def job(this: _Build) -> ViewIndex:
                 def progress(done: int, total: int) -> None:
+                    this.loading = False            # the cached file was not this index's
                     this.progress = (done, total)
+                path = cache_path(cache_dir, key)
+                this.loading = path is not None and path.exists()
                 return cached_or_built(cache_dir, key,
                                        lambda: build(progress, this.cancelled.is_set), cfg)[0]
             with self._lock:
@@ -99,6 +103,8 @@ class MapViewSearch:
                 return None, why
             return pending.index, ""
         done, total = pending.progress
+        if pending.loading:
+            return None, "view search: loading the map's view index from the cache"
         return None, (f"view search: indexing the map's views ({done} of {total})" if total
                       else "view search: indexing the map's views (choosing viewpoints)")
 

@@ -326,11 +326,16 @@ def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool])
             thread.join()
 
 
+def cache_path(cache_dir: str, key: str) -> Path | None:
+    """Where ``cached_or_built`` keeps the index ``key`` in ``cache_dir`` (None: no cache)."""
+    return Path(os.path.expanduser(cache_dir)) / f"{key}.npz" if cache_dir else None
+
+
 def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
                     cfg: ViewSearchConfig) -> tuple[ViewIndex, str]:
     """The index from ``cache_dir`` (``<key>.npz``) when it holds it, else built (and saved
     there when ``cache_dir`` is set). Returns (index, how it came: "cache" / "built")."""
-    path = Path(os.path.expanduser(cache_dir)) / f"{key}.npz" if cache_dir else None
+    path = cache_path(cache_dir, key)
     if path is not None and path.exists():
         index = ViewIndex.load(path, key, cfg)
         if index is not None:

@@ -254,6 +254,32 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
     assert failed.failed("k3") == ""
 
 
+def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch):
+    """Reading a cached index takes a second or two for a kitchen: the images meanwhile are
+    told so, not that viewpoints are being chosen."""
+    cfg = ViewSearchConfig()
+    _tiny_index("k").save(tmp_path / "k.npz")
+    release = []
+    real_load = ViewIndex.load
+
+    def slow_load(path, key, cfg):
+        while not release:
+            time.sleep(0.01)
+        return real_load(path, key, cfg)
+    monkeypatch.setattr(ViewIndex, "load", staticmethod(slow_load))
+    search = MapViewSearch(background=True)
+    never = lambda progress, cancelled: pytest.fail("built although cached")   # noqa: E731
+    index, note = search.index("k", never, str(tmp_path), cfg)
+    assert index is None and "loading the map's view index from the cache" in note
+    release.append(1)
+    for _ in range(300):
+        index, note = search.index("k", never, str(tmp_path), cfg)
+        if index is not None:
+            break
+        time.sleep(0.01)
+    assert index is not None and index.key == "k" and note == ""
+
+
 def test_the_node_parameters_give_the_search_its_up_axis():
     from a2si_core.node_params import check_value, defaults, view_search_config
     assert check_value("map_up", [0.0, -1.0, 0.0]) == ""
