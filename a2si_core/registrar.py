@@ -12,8 +12,8 @@ Stages (``res.timings_ms``): "preprocess" (validation, grayscale, resize), "poin
 ``pnp.guided`` only), "verify" (their dense agreement, with ``pnp.global_hypothesis`` or
 ``tracking.prior_use="hypothesis"``), "direct" (guided re-matching from the prior, with
 ``tracking.prior_use="direct"``), "view" (the view step, ``cfg.view`` with a coloured cloud;
-"view_features_wait": how long it waited for the image's keypoints, found on a worker
-thread beside the network) and "total" (wall time of the whole call). The point pyramid is built on a worker thread while
+the image's keypoints are found on a worker thread beside the network and the first
+rendering) and "total" (wall time of the whole call). The point pyramid is built on a worker thread while
 the image backbone runs, so on a multi-core machine "point_pyramid" overlaps
 "image_backbone"/"phase" and the stages sum to more than "total".
 Pixels come back in the caller's
@@ -362,13 +362,11 @@ class Registrar:
                    colors: np.ndarray, view_features, viewpoints: list[np.ndarray],
                    timings: dict[str, float]) -> ViewMatch:
         """The view step's ``ViewMatch`` from ``viewpoints`` (tried in order), with the image's
-        keypoints from the ``view_features`` future."""
-        t0 = time.perf_counter()
-        features = view_features.result()
-        timings["view_features_wait"] = 1000.0 * (time.perf_counter() - t0)
+        keypoints from the ``view_features`` future (the first rendering's are found while
+        it runs)."""
         colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
         view = self._view_matcher.register(image, K, points, colors, viewpoints,
-                                           features=features)
+                                           features=view_features)
         timings["view"] = view.ms
         return view
 

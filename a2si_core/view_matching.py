@@ -35,6 +35,7 @@ import hashlib
 import logging
 import threading
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import cv2
@@ -124,16 +125,20 @@ class ViewMatcher:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
         rgb = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-        height, width = rgb.shape[:2]
-        size = (max(1, round(height * self.cfg.scale)), max(1, round(width * self.cfg.scale)))
+        size = self._scaled_size(rgb.shape)
         features = self._features(cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA))
         with self._last_lock:
             self._last = (key, features)
         return features
 
+    def _scaled_size(self, shape: tuple) -> tuple[int, int]:
+        """(H, W) of an image of ``shape`` at ``cfg.scale``: the size its keypoints and the
+        renderings have."""
+        return (max(1, round(shape[0] * self.cfg.scale)), max(1, round(shape[1] * self.cfg.scale)))
+
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray, viewpoints: list[np.ndarray],
-                 spacing: float | None = None, features: _Features | None = None
+                 spacing: float | None = None, features: _Features | Future | None = None
                  ) -> ViewMatch:
         """The pose of ``image`` against the coloured cloud, from renderings at ``viewpoints``.
 
@@ -145,7 +150,9 @@ class ViewMatcher:
                 are tried (module docstring).
             spacing: the cloud's point spacing in metres (the splat size); None = measured
                 (``map_alignment.map_spacing``).
-            features: ``image_features(image)`` when already computed (of this image).
+            features: ``image_features(image)`` when already computed (of this image), or a
+                Future of it being computed on another thread: the first rendering and its
+                keypoints are made meanwhile (two cores each run one ALIKED).
         Returns:
             the first viewpoint's ``ViewMatch`` that gives a pose (``all_viewpoints``: the one
             with the most PnP inliers), or an unmatched one whose reason names each
@@ -165,13 +172,14 @@ class ViewMatcher:
         cloud = ColoredCloud(points, colors, np.ones(len(points), np.int64), spacing)
         if features is None:
             features = self.image_features(image)
+        size = self._scaled_size(image.shape)
         K_small = scaled_intrinsics(K, cfg.scale)
         best, reasons = None, []
         for index, viewpoint in enumerate(viewpoints):
             T = np.asarray(viewpoint, np.float64)
             outcome = None
             for _ in range(cfg.rounds):
-                step = self._round(features, K, K_small, T, cloud)
+                step = self._round(features, K, K_small, size, T, cloud)
                 if isinstance(step, str):
                     break
                 if outcome is not None and step[3] < outcome[3]:
@@ -193,17 +201,19 @@ class ViewMatcher:
         (T, pixels, world, count), index = best
         return ViewMatch(True, T, count, pixels, world, "", _ms(t0), index)
 
-    def _round(self, features: _Features, K: np.ndarray, K_small: np.ndarray, T: np.ndarray,
-               cloud: ColoredCloud):
-        """One render -> match -> PnP round at ``T``: (pose, (M, 2) inlier image pixels, (M, 3)
-        their cloud points, M), or the reason it failed (str)."""
+    def _round(self, features: _Features | Future, K: np.ndarray, K_small: np.ndarray,
+               size: tuple[int, int], T: np.ndarray, cloud: ColoredCloud):
+        """One render -> match -> PnP round at ``T`` (``size``: the image's at cfg.scale):
+        (pose, (M, 2) inlier image pixels, (M, 3) their cloud points, M), or the reason it
+        failed (str)."""
         cfg = self.cfg
         T_cloud_from_cam = invert_transform(T)
-        view = render_view(cloud, T_cloud_from_cam, K_small, features.size, RenderConfig())
+        view = render_view(cloud, T_cloud_from_cam, K_small, size, RenderConfig())
         if view.coverage < cfg.min_coverage:
             return (f"the rendering covers {100 * view.coverage:.0f} % of the image "
                     f"(< {100 * cfg.min_coverage:.0f} %)")
         rendered = self._features(view.image)
+        features = features.result() if isinstance(features, Future) else features
         if cfg.matcher == "lightglue":
             matches, _ = self._matcher().match(rendered.keypoints, rendered.descriptors,
                                                rendered.size, features.keypoints,

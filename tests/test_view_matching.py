@@ -72,6 +72,24 @@ def test_the_same_image_again_reuses_its_keypoints(plane, monkeypatch):
 
 
 @needs_wheel
+def test_keypoints_still_being_found_on_another_thread_give_the_same_pose(plane):
+    """The Registrar hands the image's keypoints over as a Future of its worker thread; the
+    first rendering's are found meanwhile, and the pose is the one computed in line."""
+    from concurrent.futures import ThreadPoolExecutor
+    texture, points, colors = plane
+    image = _rgb(_view(texture, _pose(8.0, [0.25, -0.05, 0.1])))
+    cfg = ViewMatchConfig(enabled=True, max_keypoints=512)
+    inline = ViewMatcher(cfg).register(image, K, points, colors, [np.eye(4)], spacing=0.01)
+    matcher = ViewMatcher(cfg)
+    with ThreadPoolExecutor(1) as pool:
+        later = pool.submit(matcher.image_features, image)
+        out = matcher.register(image, K, points, colors, [np.eye(4)], spacing=0.01,
+                               features=later)
+    assert inline.matched and out.matched and out.num_inliers == inline.num_inliers
+    assert np.allclose(out.T_cam_from_cloud, inline.T_cam_from_cloud)
+
+
+@needs_wheel
 def test_viewpoints_are_tried_in_order_and_useless_ones_say_why(plane):
     texture, points, colors = plane
     T_true = _pose(3.0, [0.05, 0.0, 0.0])
@@ -158,7 +176,8 @@ class _FakeMatcher:
         return "features of " + str(image.shape)
 
     def register(self, image, K, points, colors, viewpoints, spacing=None, features=None):
-        assert features == "features of " + str(image.shape)
+        # the image's keypoints, as a Future of the Registrar's worker thread
+        assert features.result() == "features of " + str(image.shape)
         self.viewpoints = [np.asarray(v) for v in viewpoints]
         self.calls.append(self.viewpoints)
         return dataclasses.replace(self.result)
