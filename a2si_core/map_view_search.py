@@ -15,14 +15,14 @@ class _Build:
     """One background build: a daemon thread (a node shutting down never waits for it) and
     its outcome."""
 
-    def __init__(self, key: str, job: Callable[["_Build"], ViewIndex]):
+    def __init__(self, key: str, job: Callable[["_Build"], ViewIndex], loading: bool):
         self.key = key
         self.cancelled = threading.Event()
         self.done = threading.Event()
         self.index: ViewIndex | None = None
         self.error: BaseException | None = None
         self.progress = (0, 0)
-        self.loading = False       # reading the index from the cache, not building it
+        self.loading = loading     # reading the index from the cache, not building it
 
         def run():
             try:
@@ -81,14 +81,13 @@ class MapViewSearch:
                 def progress(done: int, total: int) -> None:
                     this.loading = False            # the cached file was not this index's
                     this.progress = (done, total)
-                path = cache_path(cache_dir, key)
-                this.loading = path is not None and path.exists()
                 return cached_or_built(cache_dir, key,
                                        lambda: build(progress, this.cancelled.is_set), cfg)[0]
             with self._lock:
                 if self._pending is not None:           # another camera's: no longer wanted
                     self._pending.cancelled.set()
-                self._pending = pending = _Build(key, job)
+                path = cache_path(cache_dir, key)       # known before the thread starts
+                self._pending = pending = _Build(key, job, path is not None and path.exists())
         if pending.done.is_set():
             with self._lock:
                 if self._pending is pending:

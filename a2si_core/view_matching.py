@@ -90,7 +90,7 @@ class ViewMatcher:
         self._load_lock = threading.Lock()
         # the last camera image's features, by content: a searched image is matched to the
         # map's views and then registered at their poses, each wanting the same keypoints
-        self._last: tuple[bytes, _Features] | None = None
+        self._last: tuple[tuple, _Features] | None = None
         self._last_lock = threading.Lock()
 
     def keypoints(self):
@@ -120,7 +120,7 @@ class ViewMatcher:
         first, separate so that a caller can compute it beside other work (the Registrar
         runs it beside the network). ``image``: (H, W, 3) uint8 RGB or (H, W) uint8 gray.
         The same image again (compared by content) gets the features computed last time."""
-        key = content_digest(image)
+        key = (content_digest(image), self.cfg)         # the settings make the features too
         with self._last_lock:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]

@@ -98,7 +98,9 @@ class ViewSearchConfig:
     # Retrieval: a bag of this many visual words (view_vocabulary, learnt from the index's
     # descriptors) ranks every view, and the prefilter_views best ranked are scored by their
     # matches; the score: each view's first (strongest) keypoints against the image, and the
-    # cosine a mutual nearest match needs to count.
+    # cosine a mutual nearest match needs to count. 2,048 words and 100 views: chosen on the
+    # kitchen_other tune bag, where the best-scored view always ranked within the first 35
+    # (docs/experiments.md, 2026-12-24 seventh session).
     vocabulary_words: int = 2048
     prefilter_views: int = 100
     retrieval_keypoints: int = 256

@@ -95,7 +95,8 @@ def test_a_map_too_large_for_the_position_budget_is_refused():
 
 def test_the_config_refuses_bad_values():
     for bad in (dict(up=(0, 0, 0)), dict(depth_min=3.0, depth_max=2.0), dict(max_views=0),
-                dict(scale=1.5), dict(min_inliers=3), dict(pitches_deg=())):
+                dict(scale=1.5), dict(min_inliers=3), dict(pitches_deg=()),
+                dict(vocabulary_words=0), dict(prefilter_views=0)):
         with pytest.raises(ValueError):
             ViewSearchConfig(**bad)
 
