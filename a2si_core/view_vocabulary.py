@@ -127,7 +127,10 @@ class Vocabulary:
                            minlength=len(self.words)).astype(np.float32)
 
     def rank(self, descriptors) -> np.ndarray:
-        """(V,) the views, most similar to the image's (Q, D) ``descriptors`` first."""
+        """(V,) the views, most similar to the image's (Q, D) ``descriptors`` first (in index
+        order when there are no words: an index whose views have no keypoints)."""
+        if len(self.words) == 0:
+            return np.arange(len(self.view_vectors))
         q = _unit_rows((self.histogram(descriptors) * self.idf)[None])[0]
         return np.argsort(-(self.view_vectors @ q), kind="stable")
 

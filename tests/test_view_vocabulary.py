@@ -73,3 +73,12 @@ def test_a_check_that_raises_stops_the_build():
     with pytest.raises(Stop):
         Vocabulary.build(descriptors, np.full(20, 300), 256, check=check)
     assert len(calls) == 3
+
+
+def test_views_without_keypoints_give_an_order_not_an_error():
+    """A textureless map's renderings may have no keypoints at all: no words, and the views
+    come back in index order (their scores then decide)."""
+    vocab = Vocabulary.build(np.zeros((4, 8, 32), np.float16), np.zeros(4, np.int64), 16)
+    assert vocab.words.shape == (0, 32)
+    query = torch.nn.functional.normalize(torch.randn(10, 32), dim=1)
+    assert vocab.rank(query).tolist() == [0, 1, 2, 3]
