@@ -219,7 +219,7 @@ class ViewIndex:
         ``retrieval_keypoints`` rows and the image's (Q, 128) unit ``descriptors`` with a
         cosine of at least ``min_similarity``. ``views``: which (default: all, in order)."""
         cfg = self.cfg
-        q = descriptors.float()
+        q = descriptors.float().cpu()
         R = min(cfg.retrieval_keypoints, self.descriptors.shape[1])
         views = np.arange(self.num_views) if views is None else np.asarray(views, np.int64)
         if len(views) == 0:
@@ -257,7 +257,7 @@ class ViewIndex:
         cfg = self.cfg
         if self.num_views == 0 or len(descriptors) == 0:
             return []
-        q = descriptors.float()
+        q = descriptors.float().cpu()                # the index is in host memory
         # the vocabulary's best ranked views, in index order (ties as without the prefilter)
         views = np.sort(self.vocabulary.rank(q)[:cfg.prefilter_views])
         scores = self.scores(q, views)
