@@ -354,6 +354,12 @@ def test_the_prefilter_keeps_the_views_that_score_best(room_index):
         full = every.retrieve(features.keypoints, features.descriptors, K)
         fast = tenth.retrieve(features.keypoints, features.descriptors, K)
         assert full and fast and fast[0].view == full[0].view
+    # and the prefilter is what is scored: a tenth of the views, not all of them
+    scored = []
+    real_scores = tenth.scores
+    tenth.scores = lambda q, views=None: scored.append(len(views)) or real_scores(q, views)
+    tenth.retrieve(features.keypoints, features.descriptors, K)
+    assert scored == [index.num_views // 10]
 
 
 
