@@ -31,7 +31,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from a2si_core.config import PnPConfig
-from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
+from a2si_core.data.novel_views import (ColoredCloud, RenderConfig, render_view, scaled_intrinsics,
+                                        scaled_size)
 from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import pose_jump
 from a2si_core.pnp import solve_pnp
@@ -170,8 +171,7 @@ class MapAligner:
             raise ValueError(f"alignment needs one colour per point, got {len(points)} points "
                              f"and {len(colors)} colours")
         cloud = ColoredCloud(points, colors, np.ones(len(points), np.int64), float(spacing))
-        height, width = gray.shape[:2]
-        size = (max(1, round(height * cfg.scale)), max(1, round(width * cfg.scale)))
+        size = scaled_size(gray.shape, cfg.scale)
         K_small = scaled_intrinsics(K, cfg.scale)
         small = cv2.resize(gray, size[::-1], interpolation=cv2.INTER_AREA)
         T = T0

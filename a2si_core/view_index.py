@@ -21,7 +21,8 @@ import torch
 from tqdm import tqdm
 
 from a2si_core.config import PnPConfig
-from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
+from a2si_core.data.novel_views import (ColoredCloud, RenderConfig, render_view, scaled_intrinsics,
+                                        scaled_size)
 from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import MapIndex
 from a2si_core.map_alignment import map_spacing
@@ -129,7 +130,7 @@ class ViewIndex:
         spacing = map_spacing(points) if spacing is None else float(spacing)
         viewpoints = candidate_viewpoints(points, K, image_size, cfg)
         K_small = scaled_intrinsics(K, cfg.scale)
-        size = (max(1, round(image_size[0] * cfg.scale)), max(1, round(image_size[1] * cfg.scale)))
+        size = scaled_size(image_size, cfg.scale)
         L = cfg.max_keypoints
 
         def one_view(T: np.ndarray):

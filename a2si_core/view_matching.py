@@ -43,7 +43,8 @@ import numpy as np
 import torch
 
 from a2si_core.config import PnPConfig, ViewMatchConfig
-from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view, scaled_intrinsics
+from a2si_core.data.novel_views import (ColoredCloud, RenderConfig, render_view, scaled_intrinsics,
+                                        scaled_size)
 from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import map_spacing
@@ -125,16 +126,11 @@ class ViewMatcher:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
         rgb = image if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-        size = self._scaled_size(rgb.shape)
+        size = scaled_size(rgb.shape, self.cfg.scale)
         features = self._features(cv2.resize(rgb, size[::-1], interpolation=cv2.INTER_AREA))
         with self._last_lock:
             self._last = (key, features)
         return features
-
-    def _scaled_size(self, shape: tuple) -> tuple[int, int]:
-        """(H, W) of an image of ``shape`` at ``cfg.scale``: the size its keypoints and the
-        renderings have."""
-        return (max(1, round(shape[0] * self.cfg.scale)), max(1, round(shape[1] * self.cfg.scale)))
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray, viewpoints: list[np.ndarray],
@@ -172,7 +168,7 @@ class ViewMatcher:
         cloud = ColoredCloud(points, colors, np.ones(len(points), np.int64), spacing)
         if features is None:
             features = self.image_features(image)
-        size = self._scaled_size(image.shape)
+        size = scaled_size(image.shape, cfg.scale)
         K_small = scaled_intrinsics(K, cfg.scale)
         best, reasons = None, []
         for index, viewpoint in enumerate(viewpoints):

@@ -74,16 +74,12 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``),
     and the prior then carries ``ROUGH_POSE_UNCERTAINTY``, as an /initialpose would."""
     params = node_parameters(node_args)
-    from a2si_core.registrar import InputError, Registrar
+    from a2si_core.registrar import InputError
     info = inspect_bag(bag)
     static = read_static_transforms(bag)
     map_mode = info.clouds == "map"
     params["mode"] = "map" if map_mode else "fragment"    # as node_command sets it
-    reg = Registrar.from_checkpoint(checkpoint, device=device)
-    # the Registrar reads cfg.pnp on every call (the node overrides it the same way)
-    reg.cfg = dataclasses.replace(reg.cfg, pnp=dataclasses.replace(reg.cfg.pnp,
-                                                                   **pnp_overrides(params)))
-    localizer = Localizer(reg, params, map_mode)
+    localizer = _node_localizer(params, map_mode, checkpoint, device)
     # fragment mode: the node registers in the camera's frame when TF links it to the cloud's
     # (TransformTree.camera_from_cloud over its TF buffer); offline the bag's /tf_static gives that link (a dynamic
     # /tf link, odometry, is not replayed here: such a frame registers as without a prior)
@@ -109,10 +105,8 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         t0 = f.stamp_ns if t0 is None else t0
         colors = f.colors if params["use_cloud_color"] else None
         if map_mode and f.points is not map_points:
-            # the latched map, taken as the node's map callback does: far outliers dropped
-            map_points, far = f.points, far_outliers(f.points)
-            localizer.set_map(f.points[~far], None if colors is None else colors[~far],
-                              f.cloud_frame)
+            map_points = f.points
+            _take_map(localizer, f, colors)
         start = time.perf_counter()
         try:
             out = localizer.localize(f.image, f.K, f.stamp_ns, f.points, f.cloud_frame, colors,
@@ -139,7 +133,6 @@ def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | No
     params = node_parameters(node_args)
     if not params["view_index_cache"]:
         raise ValueError("build_view_index needs -p view_index_cache:=FOLDER")
-    from a2si_core.registrar import Registrar
     info = inspect_bag(bag)
     if info.clouds != "map":
         raise ValueError(f"bag '{bag}' has no map: the view index is map mode's")
@@ -147,9 +140,26 @@ def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | No
     if first is None or first.colors is None:
         raise ValueError(f"bag '{bag}' has no image or its map no colours")
     params["mode"] = "map"
-    reg = Registrar.from_checkpoint(checkpoint, device=device)
-    localizer = Localizer(reg, params, map_mode=True)
-    far = far_outliers(first.points)           # the node's map callback drops them too
-    localizer.set_map(first.points[~far], first.colors[~far], first.cloud_frame)
+    localizer = _node_localizer(params, True, checkpoint, device)
+    _take_map(localizer, first, first.colors)
     out = localizer.localize(first.image, first.K, first.stamp_ns)
     return out.message
+
+
+def _node_localizer(params: dict, map_mode: bool, checkpoint: str | None, device: str
+                    ) -> Localizer:
+    """The node's Localizer over the checkpoint, with the node's PnP overrides."""
+    from a2si_core.registrar import Registrar
+    reg = Registrar.from_checkpoint(checkpoint, device=device)
+    # the Registrar reads cfg.pnp on every call (the node overrides it the same way)
+    reg.cfg = dataclasses.replace(reg.cfg, pnp=dataclasses.replace(reg.cfg.pnp,
+                                                                   **pnp_overrides(params)))
+    return Localizer(reg, params, map_mode)
+
+
+def _take_map(localizer: Localizer, frame, colors) -> None:
+    """The latched map of ``frame``, taken as the node's map callback does: far outliers
+    dropped (from ``colors`` too, None for a colourless map)."""
+    far = far_outliers(frame.points)
+    localizer.set_map(frame.points[~far], None if colors is None else colors[~far],
+                      frame.cloud_frame)

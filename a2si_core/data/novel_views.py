@@ -251,6 +251,12 @@ class RenderedView:
         return np.where(self.depth <= max_depth, self.depth, np.float32(0.0))
 
 
+def scaled_size(shape: tuple, scale: float) -> tuple[int, int]:
+    """(H, W) of an image of ``shape`` (H, W, ...) at ``scale`` times the resolution, each
+    side at least 1 pixel: the size ``scaled_intrinsics``'s K is for."""
+    return max(1, round(shape[0] * scale)), max(1, round(shape[1] * scale))
+
+
 def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
     """K of the same camera at ``scale`` times the resolution (pixel centres kept aligned)."""
     S = np.diag([scale, scale, 1.0])
