@@ -459,11 +459,13 @@ class Localizer:
         key = ViewIndex.cache_key(index.key, K, size, cfg)
         matcher = self.registrar.view_matcher()
 
-        def build(progress, cancelled):
-            # two workers: nothing else runs while the search waits for its index
+        def build(progress, cancelled, snapshot):
+            # two workers while the node searches (it waits for the index), one while it
+            # tracks from a pose found in a partial index (a core for the tracking)
             return ViewIndex.build(pts, colors, K, size, matcher, cfg, key, map_index=index,
                                    spacing=self.flow.spacing, progress=progress, workers=2,
-                                   cancelled=cancelled)
+                                   cancelled=cancelled, snapshot=snapshot,
+                                   pause=lambda: self.tracker.state is TrackingState.TRACKING)
         views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
         if views is None and self.view_search.failed(key):
             return None
@@ -471,7 +473,8 @@ class Localizer:
             return None, "", note
         features = matcher.image_features(image)
         hypotheses = views.retrieve(features.keypoints, features.descriptors, K)
-        searched = f"{views.num_views} views, {time.monotonic() - t0:.1f} s"
+        still = " (the index is still built)" if views.partial else ""
+        searched = f"{views.num_views} views{still}, {time.monotonic() - t0:.1f} s"
         if not hypotheses:
             return None, "", f"view search: no view of the map matched the image ({searched})"
         res = None

@@ -23,6 +23,10 @@ class _Build:
         self.error: BaseException | None = None
         self.progress = (0, 0)
         self.loading = loading     # reading the index from the cache, not building it
+        # the latest partial index of the build (ViewIndex.build's snapshot) and the last one
+        # handed out for a search: each is searched once
+        self.partial: ViewIndex | None = None
+        self.handed: ViewIndex | None = None
 
         def run():
             try:
@@ -36,9 +40,10 @@ class _Build:
 
 class MapViewSearch:
     """The current map's view index for the Localizer: built once per map and camera, on a
-    daemon thread when ``background`` (the node: images meanwhile get "indexing", the node
-    stays responsive and stops at once) or in the call (offline evaluation), cached in
-    ``cache_dir`` when set.
+    daemon thread when ``background`` (the node: it stays responsive and stops at once) or in
+    the call (offline evaluation), cached in ``cache_dir`` when set. While a background build
+    runs, each partial index it offers (its first views, in coverage order) is handed out for
+    one search; images meanwhile get "indexing".
     """
 
     def __init__(self, background: bool):
@@ -57,9 +62,10 @@ class MapViewSearch:
 
     def index(self, key: str, build: Callable[..., ViewIndex], cache_dir: str,
               cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
-        """(the index for ``key``, "") when it is ready, else (None, what is happening).
-        ``build(progress, cancelled)`` makes it when neither memory nor the cache holds it
-        (``ViewIndex.build``'s callbacks)."""
+        """(the index for ``key``, "") when it is ready; (a partial index not searched yet,
+        what is happening) while it is built in the background; else (None, what is
+        happening). ``build(progress, cancelled, snapshot)`` makes it when neither memory nor
+        the cache holds it (``ViewIndex.build``'s callbacks; ``snapshot`` None in the call)."""
         with self._lock:
             if self._index is not None and self._index.key == key:
                 return self._index, ""
@@ -68,7 +74,8 @@ class MapViewSearch:
             pending = self._pending if self._pending and self._pending.key == key else None
         if not self.background:
             try:
-                index, _ = cached_or_built(cache_dir, key, lambda: build(None, None), cfg)
+                index, _ = cached_or_built(cache_dir, key, lambda: build(None, None, None),
+                                           cfg)
             except ValueError as exc:              # a map the search cannot afford
                 with self._lock:
                     self._failed = (key, f"view search: indexing the map failed: {exc}")
@@ -81,8 +88,12 @@ class MapViewSearch:
                 def progress(done: int, total: int) -> None:
                     this.loading = False            # the cached file was not this index's
                     this.progress = (done, total)
-                return cached_or_built(cache_dir, key,
-                                       lambda: build(progress, this.cancelled.is_set), cfg)[0]
+
+                def snapshot(partial: ViewIndex) -> None:
+                    this.partial = partial
+                return cached_or_built(
+                    cache_dir, key, lambda: build(progress, this.cancelled.is_set, snapshot),
+                    cfg)[0]
             with self._lock:
                 if self._pending is not None:           # another camera's: no longer wanted
                     self._pending.cancelled.set()
@@ -104,8 +115,17 @@ class MapViewSearch:
         done, total = pending.progress
         if pending.loading:
             return None, "view search: loading the map's view index from the cache"
-        return None, (f"view search: indexing the map's views ({done} of {total})" if total
-                      else "view search: indexing the map's views (choosing viewpoints)")
+        if not total:
+            return None, "view search: indexing the map's views (choosing viewpoints)"
+        note = f"view search: indexing the map's views ({done} of {total})"
+        with self._lock:
+            partial = pending.partial
+            if partial is None:
+                return None, note
+            if partial is pending.handed:
+                return None, f"{note}; its first {partial.num_views} were searched"
+            pending.handed = partial
+        return partial, note
 
     def forget(self) -> None:
         """A new map: the index goes, and a build in progress stops at its next view."""

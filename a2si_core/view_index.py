@@ -46,6 +46,13 @@ _MIN_COVERAGE = 0.3
 # similarity block (16 MB) near the cache; 1,000 views score in 1.3-1.5 s on two threads
 # here, 1.5-1.7 s in blocks of 64.
 _CHUNK_VIEWS = 16
+# A build in progress offers a partial index (``build``'s ``snapshot``) once this many views
+# are kept, and again each time they have grown by this factor: ~10 snapshots for a kitchen's
+# 1,000 views, each searched once by the node (a search beside the build slows it).
+_SNAPSHOT_FIRST = 32
+_SNAPSHOT_GROWTH = 1.5
+# How often a paused worker looks whether it may go on (s).
+_PAUSE_POLL_S = 0.1
 
 
 @dataclass
@@ -65,18 +72,23 @@ class ViewIndex:
         T_map_from_view (V, 4, 4); descriptors (V, L, 128) float16, zero-padded;
         points (V, L, 3) float32 map points of the keypoints; counts (V,) int64 valid rows.
     ``vocabulary``: the visual words of these descriptors (``view_vocabulary``), learnt here
-    when not given.
+    when not given. ``partial``: the first views of a build in progress (``build``'s
+    ``snapshot``), searched without a vocabulary.
     """
 
     def __init__(self, key: str, T_map_from_view: np.ndarray, descriptors: np.ndarray,
                  points: np.ndarray, counts: np.ndarray, cfg: ViewSearchConfig,
-                 vocabulary: Vocabulary | None = None):
+                 vocabulary: Vocabulary | None = None, partial: bool = False):
         self.key, self.cfg = key, cfg
         self.T_map_from_view = T_map_from_view
         self.descriptors = descriptors
         self.points = points
         self.counts = counts
-        self.vocabulary = (Vocabulary.build(descriptors, counts, cfg.vocabulary_words)
+        # a partial index (the first views of a build in progress) has no vocabulary: its
+        # retrieval scores every view it has
+        self.partial = partial
+        self.vocabulary = (None if partial else
+                           Vocabulary.build(descriptors, counts, cfg.vocabulary_words)
                            if vocabulary is None else vocabulary)
 
     @property
@@ -106,7 +118,9 @@ class ViewIndex:
               key: str, map_index: MapIndex | None = None, spacing: float | None = None,
               progress: Callable[[int, int], None] | None = None,
               show_progress: bool = False, workers: int = 1,
-              cancelled: Callable[[], bool] | None = None) -> "ViewIndex":
+              cancelled: Callable[[], bool] | None = None,
+              snapshot: Callable[["ViewIndex"], None] | None = None,
+              pause: Callable[[], bool] | None = None) -> "ViewIndex":
         """Render the map at every candidate viewpoint and keep its keypoints.
 
         Args:
@@ -121,6 +135,11 @@ class ViewIndex:
                 whatever their number).
             cancelled: polled between views and the vocabulary's steps; True stops the build
                 (``Cancelled``).
+            snapshot: called with a partial index of the views kept so far each time they
+                have grown by ``_SNAPSHOT_GROWTH`` (from ``_SNAPSHOT_FIRST``), so that a search
+                can start before the build ends (the viewpoints come in coverage order).
+            pause: polled by the workers beyond the first before each view; while True they
+                wait (the node tracks, and a core is its).
         Raises:
             Cancelled: ``cancelled()`` turned True.
         """
@@ -158,32 +177,42 @@ class ViewIndex:
         def check() -> None:
             if cancelled is not None and cancelled():
                 raise Cancelled("the map was replaced")
-        kept_T, descs, pts3, counts = [], [], [], []
-        results = _in_order(one_view, viewpoints, workers,
-                            stop=cancelled if cancelled is not None else (lambda: False))
+        # rows are written in place, in order: a snapshot is views of the first rows, no copy
+        V = len(viewpoints)
+        all_T = np.zeros((V, 4, 4))
+        all_d = np.zeros((V, L, 128), np.float16)
+        all_p = np.zeros((V, L, 3), np.float32)
+        all_n = np.zeros(V, np.int64)
+        kept = 0
+        next_snapshot = _SNAPSHOT_FIRST
+        stop = cancelled if cancelled is not None else (lambda: False)
+        results = _in_order(one_view, viewpoints, workers, stop=stop,
+                            pause=pause if pause is not None else (lambda: False))
         try:
-            for i, (T, got) in enumerate(tqdm(zip(viewpoints, results), total=len(viewpoints),
+            for i, (T, got) in enumerate(tqdm(zip(viewpoints, results), total=V,
                                               desc="view search: indexing the map",
                                               unit="view", disable=not show_progress,
                                               leave=False)):
                 check()
                 if got is not None:
-                    kept_T.append(T)
-                    descs.append(got[0])
-                    pts3.append(got[1])
-                    counts.append(got[2])
+                    all_T[kept], all_d[kept], all_p[kept], all_n[kept] = T, got[0], got[1], got[2]
+                    kept += 1
+                if snapshot is not None and kept >= next_snapshot and i + 1 < V:
+                    snapshot(cls(key, all_T[:kept], all_d[:kept], all_p[:kept], all_n[:kept],
+                                 cfg, partial=True))
+                    next_snapshot = max(kept + 1, int(np.ceil(kept * _SNAPSHOT_GROWTH)))
                 if progress is not None:
-                    progress(i + 1, len(viewpoints))
+                    progress(i + 1, V)
         finally:
             results.close()                        # the workers stop and are joined
         check()
-        if not kept_T:
+        if kept == 0:
             return cls(key, np.zeros((0, 4, 4)), np.zeros((0, L, 128), np.float16),
                        np.zeros((0, L, 3), np.float32), np.zeros(0, np.int64), cfg)
-        descriptors, counts = np.stack(descs), np.array(counts, np.int64)
+        descriptors, counts = all_d[:kept], all_n[:kept]
         # the vocabulary (~15 s for a kitchen) stops as the views do when the map is replaced
         vocabulary = Vocabulary.build(descriptors, counts, cfg.vocabulary_words, check=check)
-        return cls(key, np.array(kept_T), descriptors, np.stack(pts3), counts, cfg, vocabulary)
+        return cls(key, all_T[:kept], descriptors, all_p[:kept], counts, cfg, vocabulary)
 
     def save(self, path: str | Path) -> None:
         """Write the index to ``path`` (.npz) atomically: a temporary file beside it, renamed."""
@@ -259,8 +288,10 @@ class ViewIndex:
         if self.num_views == 0 or len(descriptors) == 0:
             return []
         q = descriptors.float().cpu()                # the index is in host memory
-        # the vocabulary's best ranked views, in index order (ties as without the prefilter)
-        views = np.sort(self.vocabulary.rank(q)[:cfg.prefilter_views])
+        # the vocabulary's best ranked views, in index order (ties as without the prefilter);
+        # a partial index's views, all
+        views = (np.arange(self.num_views) if self.vocabulary is None
+                 else np.sort(self.vocabulary.rank(q)[:cfg.prefilter_views]))
         scores = self.scores(q, views)
         hypotheses = []
         pixels_all = (keypoints.cpu().numpy().astype(np.float64) + 0.5) / cfg.scale - 0.5
@@ -283,9 +314,11 @@ class ViewIndex:
         return hypotheses
 
 
-def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool]):
+def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool],
+              pause: Callable[[], bool] = lambda: False):
     """``fn(item)`` of every item, yielded in order, computed by ``workers`` daemon threads
-    (torch and numpy release the GIL in their kernels: a second thread uses a second core).
+    (torch and numpy release the GIL in their kernels: a second thread uses a second core);
+    the threads beyond the first wait before their next item while ``pause()`` is True.
     Daemon threads, not an executor's: an interpreter shutting down does not wait for them;
     they stop taking items once ``stop()`` is True or the consumer is gone."""
     if workers <= 1:
@@ -296,8 +329,11 @@ def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool])
     counter = itertools.count()
     gone = threading.Event()
 
-    def run() -> None:
+    def run(first: bool) -> None:
         while not (gone.is_set() or stop()):
+            if not first and pause():
+                time.sleep(_PAUSE_POLL_S)
+                continue
             i = next(counter)                      # atomic under the GIL
             if i >= len(items):
                 return
@@ -308,8 +344,8 @@ def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool])
             ready[i].set()
         for event in ready:                        # stopped: release a waiting consumer
             event.set()
-    threads = [threading.Thread(target=run, name="a2si-view-index-worker", daemon=True)
-               for _ in range(workers)]
+    threads = [threading.Thread(target=run, args=(k == 0,), name="a2si-view-index-worker",
+                                daemon=True) for k in range(workers)]
     for thread in threads:
         thread.start()
     try:

@@ -14,7 +14,9 @@ network never saw it rarely finds the pose (MODEL_CARD.md), while the view step
    hidden behind nearer ones) lies in its view at ``depth_min``-``depth_max`` and little
    nearer; the kept poses, most surface
    first, are thinned so that none lies within ``nms_m`` and ``nms_deg`` of a better one, at
-   most ``max_views``.
+   most ``max_views``, and put in coverage order (``coverage_order``): any first part of the
+   list spreads over the free space and the headings, so an index of its first views already
+   serves a search while the rest is built.
 2. ``view_index.ViewIndex.build``: each viewpoint's rendering (``novel_views.render_view``
    of the map's points in its frustum, at the view step's scale) gets ALIKED keypoints, and
    each keypoint with a rendered depth its map point. Built once per map and camera (minutes
@@ -57,6 +59,9 @@ MAX_POSITIONS = 50_000
 # (a wall hides the room behind it; a counter's front and top both show).
 _OCCLUSION_BINS = 16
 _OCCLUSION_SLACK_M = 0.3
+# Coverage order: a heading difference of one radian weighs as this many metres between
+# positions (one 30-deg heading step ~ one 0.5 m position step).
+_HEADING_M_PER_RAD = 1.0
 # A position scores the surface samples within this many depth_max of it: a frustum's far
 # corners at depth_max lie within 1.2-1.8 depth_max for fields of view up to ~110 deg.
 _REACH = 1.8
@@ -160,7 +165,8 @@ def upright_rotations(up: np.ndarray, yaw_steps: int, pitches_deg: tuple[float, 
 
 def candidate_viewpoints(points: np.ndarray, K: np.ndarray, image_size: tuple[int, int],
                          cfg: ViewSearchConfig) -> list[np.ndarray]:
-    """Step 1 of the module docstring: (4, 4) ``T_map_from_cam`` viewpoints, best first.
+    """Step 1 of the module docstring: (4, 4) ``T_map_from_cam`` viewpoints in coverage order
+    (the one that sees the most surface first).
 
     Args:
         points: (N, 3) map points (far outliers are ignored).
@@ -225,7 +231,27 @@ def candidate_viewpoints(points: np.ndarray, K: np.ndarray, image_size: tuple[in
         kept_fwd = np.vstack([kept_fwd, T[:3, 2]])
         if len(kept) >= cfg.max_views:
             break
-    return kept
+    return [kept[i] for i in coverage_order(np.array(kept))] if kept else []
+
+
+def coverage_order(T_map_from_cam: np.ndarray) -> np.ndarray:
+    """(V,) an order of the (V, 4, 4) poses in which every next one is the farthest from all
+    before it (farthest-point order; distance: between positions plus ``_HEADING_M_PER_RAD``
+    times the chord between viewing directions), starting with the first pose."""
+    V = len(T_map_from_cam)
+    if V == 0:
+        return np.zeros(0, np.int64)
+    X = np.concatenate([T_map_from_cam[:, :3, 3],
+                        _HEADING_M_PER_RAD * T_map_from_cam[:, :3, 2]], axis=1)     # (V, 6)
+    order = np.zeros(V, np.int64)
+    nearest = np.linalg.norm(X - X[0], axis=1)            # distance to the chosen so far
+    nearest[0] = -1.0
+    for k in range(1, V):
+        i = int(np.argmax(nearest))
+        order[k] = i
+        nearest = np.minimum(nearest, np.linalg.norm(X - X[i], axis=1))
+        nearest[i] = -1.0
+    return order
 
 
 def _unoccluded(u: np.ndarray, v: np.ndarray, z: np.ndarray, in_view: np.ndarray, h: int,

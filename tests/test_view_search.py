@@ -3,6 +3,7 @@ a map's free space, upright about its up axis; the index of their renderings, re
 views that look like an image, its disk cache and its lifecycle in the node."""
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -84,6 +85,19 @@ def test_candidates_lie_in_free_space_look_at_the_room_and_are_thinned():
     truth = invert_transform(upright_pose([0.3, -0.2, 1.2], 20, -10))
     jumps = [pose_jump(truth, invert_transform(T)) for T in views]
     assert min(m for m, deg in jumps if deg < 20) < 0.6
+
+
+def test_the_coverage_order_takes_the_farthest_pose_next():
+    from a2si_core.view_search import coverage_order
+    line = np.array([upright_pose([x, 0.0, 1.0], 0, 0) for x in range(11)])
+    order = coverage_order(line)
+    assert sorted(order) == list(range(11))
+    assert list(order[:3]) == [0, 10, 5]                # each next the farthest from those before
+    # one place, four headings: a heading half a turn away is 2 m away (1 m per radian of
+    # chord), so the opposite heading comes before the two at right angles
+    turned = np.array([upright_pose([0.0, 0.0, 1.0], yaw, 0) for yaw in (0, 90, 180, 270)])
+    assert list(coverage_order(turned)[:2]) == [0, 2]
+    assert len(coverage_order(np.zeros((0, 4, 4)))) == 0
 
 
 def test_a_map_too_large_for_the_position_budget_is_refused():
@@ -204,7 +218,7 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
     cfg = ViewSearchConfig()
     release = []
 
-    def slow_build(progress, cancelled):
+    def slow_build(progress, cancelled, snapshot):
         progress(1, 4)
         while not release:
             time.sleep(0.01)
@@ -227,7 +241,7 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
     search.forget()                                   # a new map: built again
     rebuilt = []
 
-    def again(progress, cancelled):
+    def again(progress, cancelled, snapshot):
         rebuilt.append(1)
         return _tiny_index("k1")
     for _ in range(200):
@@ -236,10 +250,10 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
         time.sleep(0.01)
     assert rebuilt == [1]
 
-    def failing(progress, cancelled):
+    def failing(progress, cancelled, snapshot):
         raise RuntimeError("disk on fire")
     offline = MapViewSearch(background=False)
-    assert offline.index("k2", lambda p, c: _tiny_index("k2"), "", cfg)[0].key == "k2"
+    assert offline.index("k2", lambda p, c, s: _tiny_index("k2"), "", cfg)[0].key == "k2"
     failed = MapViewSearch(background=True)
     failed.index("k3", failing, "", cfg)
     for _ in range(200):
@@ -249,7 +263,7 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
         time.sleep(0.01)
     assert index is None and "indexing the map failed: disk on fire" in note
     # not tried again for this map: the same answer at once, until a new map comes
-    assert failed.index("k3", lambda p, c: _tiny_index("k3"), "", cfg) == (None, note)
+    assert failed.index("k3", lambda p, c, s: _tiny_index("k3"), "", cfg) == (None, note)
     assert failed.failed("k3") == note and failed.failed("other") == ""
     failed.forget()
     assert failed.failed("k3") == ""
@@ -269,7 +283,7 @@ def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch)
         return real_load(path, key, cfg)
     monkeypatch.setattr(ViewIndex, "load", staticmethod(slow_load))
     search = MapViewSearch(background=True)
-    never = lambda progress, cancelled: pytest.fail("built although cached")   # noqa: E731
+    never = lambda progress, cancelled, snapshot: pytest.fail("built although cached")   # noqa: E731
     index, note = search.index("k", never, str(tmp_path), cfg)
     assert index is None and "loading the map's view index from the cache" in note
     release.append(1)
@@ -371,7 +385,7 @@ def test_a_new_map_stops_the_build_in_progress(room_index):
     cfg = ViewSearchConfig(max_views=200)
     views_done = []
 
-    def build(progress, cancelled):
+    def build(progress, cancelled, snapshot):
         def counted(done, total):
             views_done.append(done)
             progress(done, total)
@@ -387,6 +401,83 @@ def test_a_new_map_stops_the_build_in_progress(room_index):
     assert pending.done.wait(timeout=30) and isinstance(pending.error, Exception)
     assert "replaced" in str(pending.error) and len(views_done) < 100
     assert search._index is None
+
+
+def test_a_build_offers_partial_indices_of_its_first_views(room_index):
+    """A search can start before the build ends: snapshots are the first views kept, with
+    no vocabulary, and their retrieval scores every view they have."""
+    from a2si_core import view_index
+    points, colors, matcher, _, _ = room_index
+    cfg = ViewSearchConfig(max_views=60)
+    partials = []
+    full = ViewIndex.build(points, colors, K, SIZE, matcher, cfg, "p", snapshot=partials.append)
+    sizes = [p.num_views for p in partials]
+    assert sizes and sizes[0] == view_index._SNAPSHOT_FIRST and sizes == sorted(set(sizes))
+    assert all(n >= np.ceil(m * view_index._SNAPSHOT_GROWTH) for m, n in zip(sizes, sizes[1:]))
+    assert sizes[-1] < full.num_views and not full.partial and full.vocabulary is not None
+    for p in partials:
+        n = p.num_views
+        assert p.partial and p.vocabulary is None
+        assert np.array_equal(p.T_map_from_view, full.T_map_from_view[:n])
+        assert np.array_equal(p.descriptors, full.descriptors[:n])
+        assert np.array_equal(p.counts, full.counts[:n])
+    last = partials[-1]
+    scored = []
+    real_scores = last.scores
+    last.scores = lambda q, views=None: scored.append(len(views)) or real_scores(q, views)
+    image = render_view(ColoredCloud(points, colors, np.ones(len(points), np.int64), 0.03),
+                        full.T_map_from_view[3], K, SIZE, RenderConfig()).image
+    features = matcher.image_features(image)
+    last.retrieve(features.keypoints, features.descriptors, K)
+    assert scored == [last.num_views]
+
+
+def test_each_partial_index_is_handed_out_for_one_search():
+    search = MapViewSearch(background=True)
+    cfg = ViewSearchConfig()
+    step = []
+    first, second = _tiny_index("k"), _tiny_index("k")
+
+    def build(progress, cancelled, snapshot):
+        progress(1, 10)
+        snapshot(first)
+        while len(step) < 1:
+            time.sleep(0.01)
+        snapshot(second)
+        while len(step) < 2:
+            time.sleep(0.01)
+        return _tiny_index("k")
+
+    def until(want):
+        for _ in range(500):
+            got = search.index("k", build, "", cfg)
+            if want(got):
+                return got
+            time.sleep(0.01)
+        raise AssertionError(f"last answer {got}")
+    index, note = until(lambda got: got[0] is not None)
+    assert index is first and "indexing the map's views" in note
+    index, note = search.index("k", build, "", cfg)
+    assert index is None and "its first 0 were searched" in note
+    step.append(1)
+    assert until(lambda got: got[0] is not None)[0] is second
+    assert search.index("k", build, "", cfg)[0] is None
+    step.append(2)
+    index, note = until(lambda got: got[0] is not None and not got[0] is second)
+    assert note == "" and index is not first and index is not second
+
+
+def test_the_in_order_workers_beyond_the_first_wait_while_paused():
+    from a2si_core.view_index import _in_order
+    threads = []
+
+    def record(x):
+        threads.append(threading.get_ident())
+        time.sleep(0.002)
+        return x
+    assert list(_in_order(record, list(range(30)), 2, lambda: False, pause=lambda: True)) == \
+        list(range(30))
+    assert len(set(threads)) == 1
 
 
 def test_the_in_order_workers_keep_the_order_and_stop_when_told():
