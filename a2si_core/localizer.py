@@ -42,6 +42,10 @@ REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected
 # cloud's frame (map mode: the crop at the prior) fails; the same poses in less time
 # (docs/experiments.md, 2026-12-24 fifth session).
 _SWITCH = {"model": None, "on": True, "off": False}
+# Map mode: a registration slower than this (s; a camera at 10-30 Hz dropped several images
+# meanwhile) is followed by the flow through the dropped images (``Localizer.catch_up``);
+# after quicker ones the next image is near enough for the flow as it is.
+_CATCH_UP_AFTER_S = 0.25
 
 
 @dataclass
@@ -107,6 +111,9 @@ class Localizer:
         self.flow_stale = False
         # map mode: the global search by renderings of a coloured map (its index per map)
         self.view_search = MapViewSearch(background=background_checks)
+        # map mode: how long the last ``localize`` took and whether it registered (not the
+        # flow): after a slow registration the flow follows the images dropped meanwhile
+        self.slow_registration = False
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -199,6 +206,34 @@ class Localizer:
         mode: against ``cloud`` (``cloud_prior``: a (4,4) T_cam_from_cloud known beforehand,
         e.g. from TF); map mode: the optical flow's pose (``flow_tracking``), else against the
         map around the prior, or by a global search. Refused input raises InputError."""
+        self.slow_registration = False
+        out = self._localize(image, K, stamp_ns, cloud, cloud_frame, cloud_colors, cloud_prior)
+        self.slow_registration = (self.map_mode and out.status == REGISTERED
+                                  and out.seconds > _CATCH_UP_AFTER_S
+                                  and self.tracker.state is TrackingState.TRACKING)
+        return out
+
+    def catch_up(self, image: np.ndarray, K: np.ndarray, stamp_ns: int) -> bool:
+        """Map mode, after a registration slower than ``_CATCH_UP_AFTER_S``
+        (``slow_registration``): carry the optical flow through ``image``, one the node
+        dropped while that registration ran (oldest first, undistorted), so that the next
+        image is tracked from where the camera is, not registered at a prediction that old.
+        Nothing is published for it. False (and no more catching up until the next slow
+        registration) when the flow cannot follow it."""
+        if not (self.slow_registration and self.flow.cfg.enabled):
+            return False
+        t0 = time.monotonic()
+        flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
+        if flow_res is None or self.rejection(stamp_ns, flow_res, self.map_frame):
+            self.slow_registration = False
+            return False
+        out = self._flow_pose(image, gray, K, stamp_ns, flow_res, T_flow, t0)
+        self.slow_registration = out.status == REGISTERED
+        return self.slow_registration
+
+    def _localize(self, image: np.ndarray, K: np.ndarray, stamp_ns: int, cloud, cloud_frame,
+                  cloud_colors, cloud_prior) -> Outcome:
+        """``localize``'s policy."""
         t0 = time.monotonic()
         if not self.map_mode:
             res = self.registrar.register(image, K, cloud, cloud_colors, prior=cloud_prior,
@@ -466,7 +501,8 @@ class Localizer:
                                    spacing=self.flow.spacing, progress=progress, workers=2,
                                    cancelled=cancelled, snapshot=snapshot,
                                    pause=lambda: self.tracker.state is TrackingState.TRACKING)
-        views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg)
+        views, note = self.view_search.index(key, build, self.p["view_index_cache"], cfg,
+                                             self.p["view_index_cache_mb"])
         if views is None and self.view_search.failed(key):
             return None
         if views is None:

@@ -7,7 +7,8 @@ from __future__ import annotations
 import threading
 from typing import Callable
 
-from a2si_core.view_index import ViewIndex, cache_path, cached_or_built
+from a2si_core.view_index import ViewIndex
+from a2si_core.view_index_cache import cache_path, cached_or_built
 from a2si_core.view_search import ViewSearchConfig
 
 
@@ -61,11 +62,12 @@ class MapViewSearch:
             return self._failed[1] if self._failed and self._failed[0] == key else ""
 
     def index(self, key: str, build: Callable[..., ViewIndex], cache_dir: str,
-              cfg: ViewSearchConfig) -> tuple[ViewIndex | None, str]:
+              cfg: ViewSearchConfig, cache_mb: float = 0.0) -> tuple[ViewIndex | None, str]:
         """(the index for ``key``, "") when it is ready; (a partial index not searched yet,
         what is happening) while it is built in the background; else (None, what is
         happening). ``build(progress, cancelled, snapshot)`` makes it when neither memory nor
-        the cache holds it (``ViewIndex.build``'s callbacks; ``snapshot`` None in the call)."""
+        the cache holds it (``ViewIndex.build``'s callbacks; ``snapshot`` None in the call).
+        ``cache_dir``, ``cache_mb``: ``view_index.cached_or_built``'s."""
         with self._lock:
             if self._index is not None and self._index.key == key:
                 return self._index, ""
@@ -75,7 +77,7 @@ class MapViewSearch:
         if not self.background:
             try:
                 index, _ = cached_or_built(cache_dir, key, lambda: build(None, None, None),
-                                           cfg)
+                                           cfg, cache_mb)
             except ValueError as exc:              # a map the search cannot afford
                 with self._lock:
                     self._failed = (key, f"view search: indexing the map failed: {exc}")
@@ -93,7 +95,7 @@ class MapViewSearch:
                     this.partial = partial
                 return cached_or_built(
                     cache_dir, key, lambda: build(progress, this.cancelled.is_set, snapshot),
-                    cfg)[0]
+                    cfg, cache_mb)[0]
             with self._lock:
                 if self._pending is not None:           # another camera's: no longer wanted
                     self._pending.cancelled.set()

@@ -141,9 +141,13 @@ PARAMETERS: dict[str, tuple] = {
                "which the view search turns its viewpoints", None, False),
     "view_search_max_views": (1000, "view search: at most this many viewpoints (each costs a "
                               "rendering once, ~0.2 s here, and ~270 KB)", (1, 100_000), False),
-    "view_index_cache": ("", "folder where view search indices are kept between runs (keyed "
-                         "by the map's content, the camera and the settings); empty = none",
-                         None, False),
+    "view_index_cache": ("default", "folder where view search indices are kept between runs "
+                         "(keyed by the map's content, the camera and the settings; ~270 MB "
+                         "for a kitchen); default = $XDG_CACHE_HOME/a2si/view_index (else "
+                         "~/.cache/a2si/view_index); empty = none", None, False),
+    "view_index_cache_mb": (2000.0, "view_index_cache: after an index is saved, the least "
+                            "recently used ones are removed until the folder's indices take at "
+                            "most this many MB; 0 = no limit", (0.0, 1e9), False),
     "max_rejections": (5, "map mode: consecutive frames without an accepted pose while "
                        "TRACKING before the node is LOST (recovery, then the global search)",
                        (1, 1_000_000), False),
@@ -163,6 +167,10 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
+    "catch_up_images": (10, "map mode, optical flow: after a registration slower than 0.25 s "
+                        "the flow follows up to this many of the images dropped meanwhile "
+                        "(evenly spread, nothing published for them), so that the next image "
+                        "is tracked from where the camera is now; 0 = off", (0, 1000), False),
     "flow_check_interval": (10, "map mode, optical flow: one image in this many is also "
                             "registered, and the flow's anchor is corrected by the registrations "
                             "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",

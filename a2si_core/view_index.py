@@ -1,6 +1,7 @@
 """The view search's index of a map: ALIKED keypoints of its renderings at candidate
-viewpoints, the retrieval of the views that look like an image, and its disk cache (its
-lifecycle in the node: ``map_view_search``). What it is for, and the steps: ``view_search``.
+viewpoints, the retrieval of the views that look like an image (its disk cache:
+``view_index_cache``; its lifecycle in the node: ``map_view_search``). What it is for, and the
+steps: ``view_search``.
 """
 from __future__ import annotations
 
@@ -361,31 +362,6 @@ def _in_order(fn: Callable, items: list, workers: int, stop: Callable[[], bool],
         gone.set()
         for thread in threads:                     # each ends after its item (< 1 s)
             thread.join()
-
-
-def cache_path(cache_dir: str, key: str) -> Path | None:
-    """Where ``cached_or_built`` keeps the index ``key`` in ``cache_dir`` (None: no cache)."""
-    return Path(os.path.expanduser(cache_dir)) / f"{key}.npz" if cache_dir else None
-
-
-def cached_or_built(cache_dir: str, key: str, build: Callable[[], ViewIndex],
-                    cfg: ViewSearchConfig) -> tuple[ViewIndex, str]:
-    """The index from ``cache_dir`` (``<key>.npz``) when it holds it, else built (and saved
-    there when ``cache_dir`` is set). Returns (index, how it came: "cache" / "built")."""
-    path = cache_path(cache_dir, key)
-    if path is not None and path.exists():
-        index = ViewIndex.load(path, key, cfg)
-        if index is not None:
-            return index, "cache"
-    t0 = time.monotonic()
-    index = build()
-    if path is not None:
-        try:
-            index.save(path)
-        except OSError as exc:          # a read-only or full disk costs the cache, not the search
-            log.warning("view index not cached at %s: %s", path, exc)
-    log.info("view index: %d views in %.1f s", index.num_views, time.monotonic() - t0)
-    return index, "built"
 
 
 class Cancelled(Exception):

@@ -35,6 +35,9 @@ T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
 # replayed again, a driver restarted), not a reordering: DDS reorders by milliseconds, and the
 # age check keeps anything older than max_image_age out before this point.
 STREAM_RESTART_S = 2.0
+# The answer for an image a newer one replaced in the slot before inference took it.
+BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: the newest "
+             "image is registered next)")
 
 
 @dataclass
@@ -130,9 +133,13 @@ class InputsMixin:
                             image_ns)
             return
         cloud, cloud_frame, colors = match["cloud"][1] if "cloud" in match else (None, "", None)
-        self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud, cloud_frame,
-                            colors))
+        replaced = self.slot.put(Frame(image_ns, header.stamp, img, img_frame, *info, cloud,
+                                       cloud_frame, colors))
         self.wake.trigger()
+        if replaced is not None:        # every image gets an answer, a dropped one at once
+            self._publish_status(self._status(DiagnosticStatus.WARN, BUSY_DROP, {
+                "reason": BUSY_DROP, "image_stamp": str(replaced.stamp_ns)}))
+            self.dropped_frames.add(replaced)     # map mode: the flow may follow it later
 
     def _sized_subscription(self, kind: str, msg_type, topic: str, callback, qos,
                             limit: str) -> None:

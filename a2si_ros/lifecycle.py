@@ -28,7 +28,7 @@ from std_srvs.srv import Trigger
 from a2si_core.localizer import Localizer
 from a2si_ros.conversions import Undistorter
 from a2si_ros.inference_worker import InferenceWorker
-from a2si_ros.sync import ApproximateSync, LatestSlot, RateMeter
+from a2si_ros.sync import ApproximateSync, DroppedFrames, LatestSlot, RateMeter
 
 
 class _NoWorker:
@@ -69,11 +69,14 @@ class LifecycleMixin:
             streams.append("cloud")
         self.sync = ApproximateSync(streams, p["sync_slop"], p["sync_queue_size"])
         self.slot = LatestSlot()
+        # map mode: the images the slot dropped, for the flow to follow after a slow
+        # registration (Localizer.catch_up)
+        self.dropped_frames = DroppedFrames(p["catch_up_images"] if self.map_mode else 0)
         self.undistort = Undistorter()
         self.rates = {k: RateMeter() for k in ("image", "camera_info", "cloud", "pose")}
         self.bad_inputs: dict[str, int] = {}
         self.counts = {"registered": 0, "rejected": 0, "not_registered": 0, "errors": 0,
-                       "stream_restarts": 0}
+                       "stream_restarts": 0, "caught_up": 0}
         self.last = {"level": DiagnosticStatus.OK, "message": "waiting for input",
                      "inliers": 0, "inlier_ratio": 0.0, "inference_ms": 0.0, "latency_ms": 0.0}
         # newest accepted stamp per synchronised stream: the out-of-order reference
@@ -152,6 +155,7 @@ class LifecycleMixin:
         self._active = []
         self.sync.reset()
         self.slot.take()
+        self.dropped_frames.drain()
         self.lifecycle_state = "inactive"
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -262,6 +262,9 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             return
         prior = (None if self.map_mode else
                  self._camera_from_cloud(frame.image_frame, frame.cloud_frame, frame.stamp_ns))
+        dropped = self.dropped_frames.drain()
+        if self.localizer.slow_registration:
+            self._catch_up([f for f in dropped if f.stamp_ns < frame.stamp_ns])
         out = self.localizer.localize(image, frame.K, frame.stamp_ns, frame.cloud,
                                       frame.cloud_frame, frame.cloud_colors, prior)
         if out.status == REGISTERED:
@@ -272,6 +275,20 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             return
         self.counts["rejected" if out.status == REJECTED else "not_registered"] += 1
         self._outcome(frame, DiagnosticStatus.WARN, out.message, out.res, out.seconds)
+
+    def _catch_up(self, frames: list[Frame]) -> None:
+        """After a slow registration, the flow follows the images dropped meanwhile, oldest
+        first (``Localizer.catch_up``; nothing is published for them, they were answered as
+        dropped), until one cannot be followed."""
+        for f in frames:
+            try:
+                image = self.undistort(to_model_image(f.image), f.K, f.D, f.distortion_model)
+                if not self.localizer.catch_up(image, f.K, f.stamp_ns):
+                    return
+            except Exception as exc:  # a dropped image must not cost the newest one
+                self.get_logger().warn(f"catching up through a dropped image failed: {exc}")
+                return
+            self.counts["caught_up"] += 1
 
     # ------------------------------------------------------------------ publishing
     def _publish_pose(self, frame: Frame, image: np.ndarray, res, T_cam_from_cloud: np.ndarray,

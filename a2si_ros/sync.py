@@ -123,25 +123,56 @@ class ApproximateSync:
 
 class LatestSlot:
     """Thread-safe single-item mailbox: ``put`` overwrites (counting the overwritten item as
-    a ``busy`` drop), ``take`` empties it."""
+    a ``busy`` drop, and handing it back so the caller can answer it), ``take`` empties it."""
 
     def __init__(self):
         self._lock = threading.Lock()
         self._item = None
         self.busy_drops = 0
 
-    def put(self, item: Any) -> None:
-        """Store ``item``, replacing (and counting as a busy drop) one not yet taken."""
+    def put(self, item: Any) -> Any:
+        """Store ``item``, replacing (and counting as a busy drop) one not yet taken; returns
+        the replaced item, or None."""
         with self._lock:
-            if self._item is not None:
+            replaced, self._item = self._item, item
+            if replaced is not None:
                 self.busy_drops += 1
-            self._item = item
+            return replaced
 
     def take(self) -> Any:
         """The stored item, or None when empty; the slot is empty afterwards."""
         with self._lock:
             item, self._item = self._item, None
             return item
+
+
+class DroppedFrames:
+    """The items a ``LatestSlot`` dropped since the last ``drain``, oldest first, at most
+    ``capacity`` (0: none kept). When full, every second one goes (the oldest and the newest
+    stay), so those kept still span the whole time the consumer was busy, evenly."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self._items: list = []
+        self._lock = threading.Lock()
+
+    def add(self, item: Any) -> None:
+        """Keep ``item``, the newest (thinning the kept ones when they are too many)."""
+        if self.capacity <= 0:
+            return
+        with self._lock:
+            self._items.append(item)
+            if len(self._items) > self.capacity:
+                kept = self._items[::2]
+                if kept[-1] is not self._items[-1]:
+                    kept.append(self._items[-1])
+                self._items = kept
+
+    def drain(self) -> list:
+        """The items kept, oldest first; none are kept afterwards."""
+        with self._lock:
+            items, self._items = self._items, []
+        return items
 
 
 class RateMeter:

@@ -4,7 +4,8 @@ node on the /clock the replayer publishes), the node's poses and ``/diagnostics`
 then everything stopped and each image scored.
 
 A published image the node answered with no pose within the drain time is counted as not
-registered if the node reported a failure for it, and as dropped otherwise.
+registered if the node reported a failure for it, and as dropped when the node said it dropped
+it (a newer image replaced it while the node was busy) or said nothing.
 
 ``initial_pose`` (map mode): before the replay, the first image's ground-truth camera pose goes
 to the node's ``prior_pose`` topic once, what a user's "2D Pose Estimate" in RViz does for a
@@ -327,7 +328,9 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
             wall, reason = failed[f.stamp_ns]
             latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
             inliers = reports.get(f.stamp_ns, {}).get("inliers", "0")
-            records.append(frame_record(i, f, t0, None, "failed", latency,
+            # an image the node dropped unprocessed, and said so at once
+            status = "dropped" if reason.startswith("dropped") else "failed"
+            records.append(frame_record(i, f, t0, None, status, latency,
                                         int(inliers) if inliers.isdigit() else 0, reason,
                                         T_map_from_cloud))
         else:

@@ -127,12 +127,14 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
 def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | None = None,
                      device: str = "cpu") -> str:
     """Search the first image of a coloured map bag from nothing, offline, with the node's
-    parameters, so that the map's view index is built (``view_index_cache`` must name a
-    folder, where it is kept) before a live replay: the node then loads it in about a second
-    instead of indexing for minutes while the replay runs. Returns the search's outcome."""
+    parameters, so that the map's view index is built and kept in ``view_index_cache`` (by
+    default the user's cache folder, where the node looks too) before a live replay: the
+    node then loads it in about a second instead of indexing for minutes while the replay
+    runs. Returns the search's outcome."""
     params = node_parameters(node_args)
     if not params["view_index_cache"]:
-        raise ValueError("build_view_index needs -p view_index_cache:=FOLDER")
+        raise ValueError('build_view_index keeps the index in view_index_cache, which is "" '
+                         '(none): leave it at its default or name a folder')
     info = inspect_bag(bag)
     if info.clouds != "map":
         raise ValueError(f"bag '{bag}' has no map: the view index is map mode's")

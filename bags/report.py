@@ -14,6 +14,9 @@ from a2si_core.metrics import RR_THRESHOLD
 from bags.records import FrameRecord
 
 TRAJECTORY_MARGIN_M = 1.0         # trajectory plot: view = ground-truth extent + this margin
+# The answer time of issue 19's live target: an image gets a pose or an explicit answer
+# (rejection, failure, drop) within this many ms of its publication.
+ANSWER_MS = 150.0
 
 
 def _stats(values) -> tuple[float, float]:
@@ -24,14 +27,18 @@ def _stats(values) -> tuple[float, float]:
 
 def summarize(records: list[FrameRecord], live: bool, extras: dict | None = None) -> dict:
     """The summary of one evaluation: counts, pose fraction, RR, RRE/RTE mean and median over
-    the successful frames, latency mean/median/p90; ``extras`` (live: the node's counts,
-    replay time...) merged in."""
+    the successful frames, latency mean/median/p90 of the images the node processed (posed or
+    failed; not the drops it answered at once), the share of images answered (a pose, a
+    failure or a drop) within ``ANSWER_MS``; ``extras`` (live: the node's counts, replay
+    time...) merged in."""
     n = len(records)
     ok = [r for r in records if r.success]
     registered = sum(r.status == "registered" for r in records)
     rre_mean, rre_median = _stats(r.rre_deg for r in ok)
     rte_mean, rte_median = _stats(r.rte_m for r in ok)
-    lats = [r.latency_ms for r in records if not math.isnan(r.latency_ms)]
+    lats = [r.latency_ms for r in records
+            if r.status != "dropped" and not math.isnan(r.latency_ms)]
+    answered = sum(r.latency_ms <= ANSWER_MS for r in records if not math.isnan(r.latency_ms))
     lat_mean, lat_median = _stats(lats)
     out = {
         "mode": "live" if live else "offline",
@@ -47,6 +54,7 @@ def summarize(records: list[FrameRecord], live: bool, extras: dict | None = None
         "dropped": sum(r.status == "dropped" for r in records),
         "latency_ms_mean": lat_mean, "latency_ms_median": lat_median,
         "latency_ms_p90": float(np.percentile(lats, 90)) if lats else math.nan,
+        f"answered_within_{ANSWER_MS:.0f}ms": answered / n if n else math.nan,
     }
     out.update(extras or {})
     return out
@@ -170,6 +178,7 @@ def print_summary(s: dict) -> None:
           f"{_fmt(s['RTE_median'], '.3f')} m")
     print(f"  latency median {_fmt(s['latency_ms_median'], '.0f')} ms (p90 "
           f"{_fmt(s['latency_ms_p90'], '.0f')} ms)   failed {s['failed']}   dropped "
-          f"{s['dropped']}")
+          f"{s['dropped']}   answered within {ANSWER_MS:.0f} ms "
+          f"{_fmt(100 * s[f'answered_within_{ANSWER_MS:.0f}ms'], '.0f')} %")
     if s.get("initial_pose", "none") != "none":
         print(f"  initial pose: {s['initial_pose']} (the node did not search the map for it)")

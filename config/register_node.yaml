@@ -160,9 +160,13 @@ register_node:
     map_up: [0.0, 0.0, 1.0]
     # At most this many viewpoints (each a rendering once, ~0.2 s on this CPU, ~270 KB).
     view_search_max_views: 1000
-    # Folder for view indices kept between runs (keyed by map content, camera, settings);
-    # empty = rebuilt each run.
-    view_index_cache: ""
+    # Folder for view indices kept between runs (keyed by map content, camera, settings;
+    # ~270 MB for a kitchen); default = $XDG_CACHE_HOME/a2si/view_index, else
+    # ~/.cache/a2si/view_index; "" = rebuilt each run.
+    view_index_cache: "default"
+    # After an index is saved there, the least recently used are removed until the folder's
+    # indices take at most this many MB (0 = no limit).
+    view_index_cache_mb: 2000.0
     # ---------------------------------------------------------------- tracking (map mode)
     # Consecutive images without an accepted pose while TRACKING before the node is LOST;
     # ~/relocalize (std_srvs/Trigger) forces the global search (SEARCHING) at once.
@@ -186,6 +190,10 @@ register_node:
     # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
     # an image only when the flow gives no pose (the first, or its tracks lost).
     flow_tracking: true
+    # After a registration slower than 0.25 s (the first, a search, a recovery), the flow
+    # follows up to this many of the images dropped meanwhile (evenly spread; nothing is
+    # published for them), so the next image is tracked from where the camera is. 0 = off.
+    catch_up_images: 10
     # Optical flow: one image in this many is also registered by the network; the flow keeps
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.

@@ -1,11 +1,24 @@
 """Shared pytest fixtures. Area-specific helpers live in tests/_<area>.py modules."""
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("A2SI_SHARED_DATA", REPO.parent / "shared" / "data"))
+_TEST_CACHE = tempfile.mkdtemp(prefix="a2si-test-cache-")
+
+
+def pytest_configure(config):
+    """The tests, and the nodes they start, never write to the user's cache folder (where
+    view_index_cache's default keeps view indices): theirs is a temporary one."""
+    os.environ["XDG_CACHE_HOME"] = _TEST_CACHE
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_TEST_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

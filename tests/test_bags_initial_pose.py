@@ -134,4 +134,4 @@ def test_the_view_index_can_be_built_before_a_live_replay(tiny_map_bag, tmp_path
     assert "view search" in outcome and "indexing" not in outcome, outcome
     assert len(list(cache.glob("*.npz"))) == 1
     with pytest.raises(ValueError, match="view_index_cache"):
-        build_view_index(tiny_map_bag, ["-p", "mode:=map"])
+        build_view_index(tiny_map_bag, ["-p", "mode:=map", "-p", 'view_index_cache:=""'])

@@ -3,6 +3,7 @@ a textured plane seen from two known poses (the second image is the first warped
 plane's homography), so the pose the flow gives can be checked against the truth."""
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import cv2
@@ -160,6 +161,37 @@ def test_the_localizer_registers_once_then_follows_the_flow():
     reg.poses.append(np.eye(4))
     loc.localize(np.dstack([first] * 3), K, 2 * SECOND)
     assert reg.calls == 3
+
+
+class _SlowRegistrar(_Registrar):
+    def register(self, *args, **kwargs):
+        time.sleep(0.3)                   # slower than _CATCH_UP_AFTER_S
+        return super().register(*args, **kwargs)
+
+
+def test_after_a_slow_registration_the_flow_follows_the_dropped_images():
+    """The node dropped images while the first registration ran: the flow follows them
+    (Localizer.catch_up), so the newest image is tracked, not registered at a stale
+    prediction; after a quick step there is nothing to catch up."""
+    first = _texture()
+    reg = _SlowRegistrar(np.eye(4))
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True}
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(_plane_points().astype(np.float32), None, "map")
+    loc.set_prior(np.eye(4))
+    assert not loc.catch_up(np.dstack([first] * 3), K, SECOND // 2)      # nothing yet
+    assert loc.localize(np.dstack([first] * 3), K, SECOND).status == REGISTERED
+    assert loc.slow_registration
+    poses = [_pose(1.0 * step, [0.04 * step, 0.0, 0.0]) for step in range(1, 7)]
+    for step, T_true in enumerate(poses[:-1], start=1):              # the dropped ones
+        assert loc.catch_up(np.dstack([_view(first, T_true)] * 3), K,
+                            SECOND + step * SECOND // 30)
+    out = loc.localize(np.dstack([_view(first, poses[-1])] * 3), K, SECOND + 6 * SECOND // 30)
+    assert out.status == REGISTERED and "optical flow" in out.message and reg.calls == 1
+    position, angle = _errors(out.T_cam_from_cloud, poses[-1])
+    assert position < 0.01 and angle < 0.3
+    assert not loc.slow_registration                                 # a flow pose is quick
+    assert not loc.catch_up(np.dstack([first] * 3), K, SECOND + 7 * SECOND // 30)
 
 
 def _shift(x: float) -> np.ndarray:

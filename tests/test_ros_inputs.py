@@ -132,6 +132,29 @@ def make_node(ros):
         n.close()
 
 
+# ----------------------------------------------------------------------------- hand-off
+
+def test_an_image_replaced_in_the_slot_is_answered_as_dropped_at_once(make_node):
+    """Keep-latest drops an image a newer one replaces before inference takes it; the node
+    says so for that image at once (issue 19: every image a pose or an explicit answer)."""
+    n = make_node()
+    sent = []
+    real = n.node._publish_status
+    n.node._publish_status = lambda status: sent.append(status) or real(status)
+    n.node.slot.take()
+    first, second = n.now(), n.now() + 1_000_000
+    for ns in (first, second):
+        stamp = ns_to_stamp(ns)
+        n.node._on_info(_info(stamp))
+        n.raw("image", numpy_to_image(IMAGE, "rgb8", stamp, CAM))
+        n.raw("cloud", numpy_to_cloud(CLOUD, WORLD, stamp))
+    values = [{kv.key: kv.value for kv in s.values} for s in sent]
+    dropped = [v for v in values if v.get("reason", "").startswith("dropped")]
+    assert [v["image_stamp"] for v in dropped] == [str(first)], values
+    assert "newer image" in dropped[0]["reason"] and "inference_ms" not in dropped[0]
+    assert n.node.slot.take().stamp_ns == second and n.node.slot.busy_drops == 1
+
+
 # ----------------------------------------------------------------------------- colour
 
 def test_fragment_cloud_colour_reaches_the_model(make_node):

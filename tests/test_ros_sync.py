@@ -59,10 +59,24 @@ def test_sync_rejects_bad_arguments():
 
 def test_latest_slot_keeps_newest_and_counts():
     slot = LatestSlot()
-    for i in range(5):
-        slot.put(i)
+    assert slot.put(0) is None
+    for i in range(1, 5):
+        assert slot.put(i) == i - 1              # handed back, to be answered as dropped
     assert slot.take() == 4 and slot.take() is None
     assert slot.busy_drops == 4
+
+
+def test_dropped_frames_keep_an_even_spread_of_the_busy_time():
+    from a2si_ros.sync import DroppedFrames
+    kept = DroppedFrames(4)
+    for i in range(10):
+        kept.add(i)
+    got = kept.drain()
+    assert got[0] == 0 and got[-1] == 9 and got == sorted(got) and len(got) <= 4
+    assert kept.drain() == []
+    off = DroppedFrames(0)
+    off.add(1)
+    assert off.drain() == []
 
 
 def test_rate_meter():

@@ -14,7 +14,8 @@ from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view
 from a2si_core.geometry import invert_transform, make_transform
 from a2si_core.localization import pose_jump
 from a2si_core.map_view_search import MapViewSearch
-from a2si_core.view_index import ViewIndex, cached_or_built
+from a2si_core.view_index import ViewIndex
+from a2si_core.view_index_cache import cached_or_built
 from a2si_core.view_search import ViewSearchConfig, candidate_viewpoints, upright_rotations
 
 K = np.array([[250.0, 0.0, 159.5], [0.0, 250.0, 119.5], [0.0, 0.0, 1.0]])
@@ -295,6 +296,43 @@ def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch)
     assert index is not None and index.key == "k" and note == ""
 
 
+def test_the_cache_folder_defaults_to_the_users_cache(monkeypatch, tmp_path):
+    from a2si_core.view_index_cache import DEFAULT_CACHE, cache_folder, cache_path
+    from a2si_core.node_params import defaults
+    assert defaults()["view_index_cache"] == DEFAULT_CACHE
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_folder(DEFAULT_CACHE) == tmp_path / "a2si" / "view_index"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_folder(DEFAULT_CACHE) == tmp_path / "home" / ".cache" / "a2si" / "view_index"
+    assert cache_folder("") is None and cache_path("", "k") is None
+    assert cache_path("~/idx", "k") == tmp_path / "home" / "idx" / "k.npz"
+
+
+def test_the_cache_keeps_the_most_recently_used_indices_within_its_size(tmp_path):
+    """A saved index prunes the least recently used ones (a load counts as a use) until the
+    folder's indices fit; other files there are never touched."""
+    import os
+    from a2si_core.view_index_cache import prune_cache
+    cfg = ViewSearchConfig()
+    names = [f"{i:032x}" for i in range(4)]
+    _tiny_index(names[0]).save(tmp_path / f"{names[0]}.npz")
+    for name in names[1:]:
+        (tmp_path / f"{name}.npz").write_bytes(b"x" * 600_000)
+    for age, name in enumerate(names):
+        os.utime(tmp_path / f"{name}.npz", (1000 + age, 1000 + age))    # names[0] the oldest
+    (tmp_path / "notes.txt").write_bytes(b"y" * 2_000_000)
+    index, how = cached_or_built(str(tmp_path), names[0],
+                                 lambda: pytest.fail("built although cached"), cfg)
+    assert how == "cache" and index.key == names[0]          # and so used now
+    new = "f" * 32
+    cached_or_built(str(tmp_path), new, lambda: _tiny_index(new), cfg, max_mb=1.0)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    # the two least recently used go; the new index, the one just loaded and the next fit
+    assert left == sorted([f"{new}.npz", f"{names[0]}.npz", f"{names[3]}.npz", "notes.txt"])
+    assert prune_cache(tmp_path, 0.0, keep=tmp_path / f"{new}.npz") == []
+
+
 def test_the_node_parameters_give_the_search_its_up_axis():
     from a2si_core.node_params import check_value, defaults, view_search_config
     assert check_value("map_up", [0.0, -1.0, 0.0]) == ""
@@ -463,7 +501,7 @@ def test_each_partial_index_is_handed_out_for_one_search():
     assert until(lambda got: got[0] is not None)[0] is second
     assert search.index("k", build, "", cfg)[0] is None
     step.append(2)
-    index, note = until(lambda got: got[0] is not None and not got[0] is second)
+    index, note = until(lambda got: got[0] is not None and got[0] is not second)
     assert note == "" and index is not first and index is not second
 
 
