@@ -167,10 +167,12 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
-    "catch_up_images": (10, "map mode, optical flow: after a registration slower than 0.25 s "
+    "catch_up_images": (0, "map mode, optical flow: after a registration slower than 0.25 s "
                         "the flow follows up to this many of the images dropped meanwhile "
                         "(evenly spread, nothing published for them), so that the next image "
-                        "is tracked from where the camera is now; 0 = off", (0, 1000), False),
+                        "is tracked from where the camera is now; 0 = off (the default: on "
+                        "unseen rooms 10 gave more images within 10 cm but also carried a "
+                        "wrong search pose along, docs/experiments.md)", (0, 1000), False),
     "flow_check_interval": (10, "map mode, optical flow: one image in this many is also "
                             "registered, and the flow's anchor is corrected by the registrations "
                             "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",

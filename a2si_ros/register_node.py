@@ -154,6 +154,8 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         self.p = new
         if self.localizer is not None:        # configured
             self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
+            if self.map_mode:
+                self.dropped_frames.capacity = new["catch_up_images"]
             self.localizer.set_params(new)
         return SetParametersResult(successful=True)
 

@@ -177,7 +177,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     records = _score_live(bag, info, static, poses, published, diagnostics)
     last_report = next((v for _, v in reversed(diagnostics) if "registered" in v), {})
     node_counts = {k: int(v) for k, v in last_report.items()
-                   if (k in ("registered", "rejected", "not_registered", "errors")
+                   if (k in ("registered", "rejected", "not_registered", "errors", "caught_up")
                        or k.startswith("dropped.")) and str(v).isdigit()}
     extras = {"node_counts": node_counts, "replay_s": replay_s, "rate": rate,
               "node_log": str(log_path), "node_exit_code": node_rc,
