@@ -277,7 +277,8 @@ def test_without_a_prior_a_coloured_map_is_searched_by_its_views(monkeypatch):
     reg = Registrar(view)
     reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
     reg.view_matcher = lambda: SimpleNamespace(image_features=lambda image: features)
-    p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False}
+    p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False,
+         "view_index_cache": ""}                 # the stand-in index is not saved
     loc = Localizer(reg, p, map_mode=True, background_checks=True)
     loc.set_map(wall, colors, "map")
     first = loc.localize(IMAGE, K, SECOND)
