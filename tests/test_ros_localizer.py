@@ -259,7 +259,7 @@ def test_without_a_prior_a_coloured_map_is_searched_by_its_views(monkeypatch):
     release = []
 
     class Index:
-        key, num_views = None, 7
+        key, num_views, partial = None, 7, False
 
         def retrieve(self, keypoints, descriptors, K_):
             return [Hypothesis(T_hyp, 80, 3, 20)]
