@@ -12,10 +12,10 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 520 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
-around the prediction, recovery, search, the gate's bookkeeping) reads in one place, a method
-a step; the maths are in the modules it calls (map_flow, map_alignment, acceptance, tracking,
-localization).
+About 560 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+around the prediction, recovery, search, the catch-up after a slow registration, the gate's
+bookkeeping) reads in one place, a method a step; the maths are in the modules it calls
+(map_flow, map_alignment, acceptance, tracking, localization).
 """
 from __future__ import annotations
 
@@ -111,8 +111,9 @@ class Localizer:
         self.flow_stale = False
         # map mode: the global search by renderings of a coloured map (its index per map)
         self.view_search = MapViewSearch(background=background_checks)
-        # map mode: how long the last ``localize`` took and whether it registered (not the
-        # flow): after a slow registration the flow follows the images dropped meanwhile
+        # map mode: the last ``localize`` was a registration (not the flow) slower than
+        # _CATCH_UP_AFTER_S that left the tracker TRACKING: ``catch_up`` may follow the
+        # images dropped meanwhile
         self.slow_registration = False
 
     # ------------------------------------------------------------------ inputs

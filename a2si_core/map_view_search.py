@@ -67,7 +67,7 @@ class MapViewSearch:
         what is happening) while it is built in the background; else (None, what is
         happening). ``build(progress, cancelled, snapshot)`` makes it when neither memory nor
         the cache holds it (``ViewIndex.build``'s callbacks; ``snapshot`` None in the call).
-        ``cache_dir``, ``cache_mb``: ``view_index.cached_or_built``'s."""
+        ``cache_dir``, ``cache_mb``: ``view_index_cache.cached_or_built``'s."""
         with self._lock:
             if self._index is not None and self._index.key == key:
                 return self._index, ""
