@@ -25,6 +25,7 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.conversions import (ConversionError, camera_info_to_K, cloud_to_numpy,
                                   compressed_image_to_numpy, image_to_numpy, pose_msg_to_matrix,
                                   serialized_dims, stamp_to_ns)
+from a2si_ros.sync import BUSY_DROP
 
 # REP-103 body axes (x forward, y left, z up) expressed in the OpenCV optical frame.
 T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
@@ -35,9 +36,6 @@ T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
 # replayed again, a driver restarted), not a reordering: DDS reorders by milliseconds, and the
 # age check keeps anything older than max_image_age out before this point.
 STREAM_RESTART_S = 2.0
-# The answer for an image a newer one replaced in the slot before inference took it.
-BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: the newest "
-             "image is registered next)")
 
 
 @dataclass

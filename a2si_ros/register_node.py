@@ -249,8 +249,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
                             f"stale before inference: {age:.2f} s old", frame.stamp_ns)
             return None
         try:
-            return self.undistort(to_model_image(frame.image), frame.K, frame.D,
-                                  frame.distortion_model)
+            return self._undistorted(frame)
         except ConversionError as exc:
             self._bad_input("camera_info", DiagnosticStatus.ERROR, str(exc), frame.stamp_ns)
             return None
@@ -278,13 +277,18 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         self.counts["rejected" if out.status == REJECTED else "not_registered"] += 1
         self._outcome(frame, DiagnosticStatus.WARN, out.message, out.res, out.seconds)
 
+    def _undistorted(self, frame: Frame) -> np.ndarray:
+        """The frame's image as the model takes it, undistorted (raises ConversionError)."""
+        return self.undistort(to_model_image(frame.image), frame.K, frame.D,
+                              frame.distortion_model)
+
     def _catch_up(self, frames: list[Frame]) -> None:
         """After a slow registration, the flow follows the images dropped meanwhile, oldest
         first (``Localizer.catch_up``; nothing is published for them, they were answered as
         dropped), until one cannot be followed."""
         for f in frames:
             try:
-                image = self.undistort(to_model_image(f.image), f.K, f.D, f.distortion_model)
+                image = self._undistorted(f)
                 if not self.localizer.catch_up(image, f.K, f.stamp_ns):
                     return
             except Exception as exc:  # a dropped image must not cost the newest one

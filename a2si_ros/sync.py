@@ -23,6 +23,10 @@ from typing import Any
 
 
 DROP_REASONS = ("out_of_order", "unmatched")
+# The node's answer for an image that a newer one replaced in the ``LatestSlot`` before
+# inference took it (a2si-bag-eval counts an image so answered as dropped).
+BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: the newest "
+             "image is registered next)")
 
 
 class ApproximateSync:
