@@ -25,7 +25,7 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.conversions import (ConversionError, camera_info_to_K, cloud_to_numpy,
                                   compressed_image_to_numpy, image_to_numpy, pose_msg_to_matrix,
                                   serialized_dims, stamp_to_ns)
-from a2si_ros.sync import BUSY_DROP
+from a2si_ros.sync import BUSY_DROP, WAIT_DROP
 
 # REP-103 body axes (x forward, y left, z up) expressed in the OpenCV optical frame.
 T_OPTICAL_FROM_BODY = np.array([[0.0, -1.0, 0.0, 0.0],
@@ -135,9 +135,26 @@ class InputsMixin:
                                        cloud_frame, colors))
         self.wake.trigger()
         if replaced is not None:        # every image gets an answer, a dropped one at once
-            self._publish_status(self._status(DiagnosticStatus.WARN, BUSY_DROP, {
-                "reason": BUSY_DROP, "image_stamp": str(replaced.stamp_ns)}))
-            self.dropped_frames.add(replaced)     # map mode: the flow may follow it later
+            self._answer_dropped(replaced, BUSY_DROP)
+
+    def _answer_dropped(self, frame: Frame, reason: str) -> None:
+        """The answer for an image that inference will not take (``sync.BUSY_DROPS``)."""
+        self._publish_status(self._status(DiagnosticStatus.WARN, reason, {
+            "reason": reason, "image_stamp": str(frame.stamp_ns)}))
+        self.dropped_frames.add(frame)     # map mode: the flow may follow it later
+
+    def _answer_waiting(self) -> None:
+        """Timer: the image waiting in the slot for longer than ``max_busy_wait`` after its
+        stamp, while inference is busy, is answered as dropped now: else a camera slower than
+        1 / max_busy_wait would get that answer only when its next image replaced it (at
+        6 Hz, 167 ms). The image that comes next is then registered, the fresher one."""
+        wait_ns = int(round(self.p["max_busy_wait"] * 1e9))
+        if wait_ns <= 0 or not self.busy:
+            return
+        oldest_ns = self.get_clock().now().nanoseconds - wait_ns
+        frame = self.slot.drop_if(lambda f: f.stamp_ns <= oldest_ns)
+        if frame is not None:
+            self._answer_dropped(frame, WAIT_DROP)
 
     def _sized_subscription(self, kind: str, msg_type, topic: str, callback, qos,
                             limit: str) -> None:

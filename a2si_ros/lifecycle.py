@@ -30,6 +30,10 @@ from a2si_ros.conversions import Undistorter
 from a2si_ros.inference_worker import InferenceWorker
 from a2si_ros.sync import ApproximateSync, DroppedFrames, LatestSlot, RateMeter
 
+# How often the image waiting in the slot is checked against ``max_busy_wait`` (s): its
+# answer then comes at most this much later than max_busy_wait.
+BUSY_WAIT_CHECK_S = 0.02
+
 
 class _NoWorker:
     """``inference_thread=False``: nothing runs inference by itself; whoever built the node
@@ -103,8 +107,10 @@ class LifecycleMixin:
             self._sized_subscription("map", PointCloud2, p["map_topic"], self._on_map, latched,
                                      "max_cloud_points")
         self._setup_tf()
+        self.busy = False          # inference is processing a set (the slot's waiting one waits)
         self._timers = [self.create_timer(p["diagnostics_period"],
-                                          g("diagnostics", self._periodic_diagnostics))]
+                                          g("diagnostics", self._periodic_diagnostics)),
+                        self.create_timer(BUSY_WAIT_CHECK_S, g("busy_wait", self._answer_waiting))]
         if p["status_log_period"] > 0:
             self._timers.append(self.create_timer(p["status_log_period"],
                                                   g("status_log", self._status_log)))

@@ -202,6 +202,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         if frame is None:
             return
         try:
+            self.busy = True
             self._process(frame)
         except InputError as exc:     # the pair's data, named by the Registrar: not a fault here
             localizer.on_failure()    # a prior that keeps failing must still end in LOST
@@ -212,6 +213,8 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             self.counts["errors"] += 1
             self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")
             self._outcome(frame, DiagnosticStatus.ERROR, f"internal error: {exc}")
+        finally:
+            self.busy = False
 
     def _outcome(self, frame: Frame, level, message: str, res=None, t_infer=0.0) -> None:
         """The outcome diagnostic of one image (and its terminal line when it is a WARN)."""

@@ -12,14 +12,15 @@ delivered set is counted, per stream and per reason:
 
 ``LatestSlot`` is the hand-off from subscription callbacks to the inference callback: a
 single slot, overwritten by newer sets (counted as ``busy`` drops), so inference always
-takes the newest input and never works through a backlog.
+takes the newest input and never works through a backlog; a set that waits there too long
+(``drop_if``) is also a ``busy`` drop.
 """
 from __future__ import annotations
 
 import threading
 import time
 from collections import Counter, deque
-from typing import Any
+from typing import Any, Callable
 
 
 DROP_REASONS = ("out_of_order", "unmatched")
@@ -27,6 +28,12 @@ DROP_REASONS = ("out_of_order", "unmatched")
 # inference took it (a2si-bag-eval counts an image so answered as dropped).
 BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: the newest "
              "image is registered next)")
+# ... and for one that waited there longer than ``max_busy_wait`` after its stamp: answered
+# then rather than when the next image replaces it, so that a camera slower than 1 /
+# max_busy_wait still gets an answer for every image in time.
+WAIT_DROP = ("dropped: the node was still busy max_busy_wait after the image's stamp "
+             "(keep-latest: the next image is registered instead)")
+BUSY_DROPS = (BUSY_DROP, WAIT_DROP)
 
 
 class ApproximateSync:
@@ -147,6 +154,16 @@ class LatestSlot:
         """The stored item, or None when empty; the slot is empty afterwards."""
         with self._lock:
             item, self._item = self._item, None
+            return item
+
+    def drop_if(self, expired: Callable[[Any], bool]) -> Any:
+        """The stored item when ``expired(item)`` holds, taken and counted as a busy drop;
+        None (the slot unchanged) otherwise."""
+        with self._lock:
+            if self._item is None or not expired(self._item):
+                return None
+            item, self._item = self._item, None
+            self.busy_drops += 1
             return item
 
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from a2si_core.geometry import invert_transform
 from a2si_ros.environment import ros_environment
-from a2si_ros.sync import BUSY_DROP
+from a2si_ros.sync import BUSY_DROPS
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
@@ -330,7 +330,7 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
             latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
             inliers = reports.get(f.stamp_ns, {}).get("inliers", "0")
             # an image the node dropped unprocessed, and said so at once
-            status = "dropped" if reason == BUSY_DROP else "failed"
+            status = "dropped" if reason in BUSY_DROPS else "failed"
             records.append(frame_record(i, f, t0, None, status, latency,
                                         int(inliers) if inliers.isdigit() else 0, reason,
                                         T_map_from_cloud))

@@ -106,6 +106,10 @@ register_node:
     # Messages stamped further than this (s) ahead of the node clock are rejected: a clock
     # fault, which as the stream's order reference would hold back every later message; 0 = off.
     max_future_stamp: 0.1
+    # An image still waiting for a busy inference this long (s) after its stamp is answered
+    # "dropped" then, not when the next image replaces it (at 6 Hz that is 167 ms later); the
+    # next image is registered instead. 0 = it waits until it is replaced.
+    max_busy_wait: 0.1
     # ---------------------------------------------------------------- input limits
     # Larger images are rejected with a diagnostic.
     max_image_pixels: 16777216

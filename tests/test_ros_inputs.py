@@ -31,6 +31,7 @@ from a2si_core.geometry import make_transform  # noqa: E402
 from a2si_ros.conversions import (make_pose_stamped, ns_to_stamp, numpy_to_cloud,  # noqa: E402
                                   numpy_to_compressed_image, numpy_to_image)
 from a2si_ros.register_node import RegisterNode  # noqa: E402
+from a2si_ros.sync import WAIT_DROP  # noqa: E402
 
 H, W = 120, 160
 K = np.array([[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]])
@@ -153,6 +154,37 @@ def test_an_image_replaced_in_the_slot_is_answered_as_dropped_at_once(make_node)
     assert [v["image_stamp"] for v in dropped] == [str(first)], values
     assert "newer image" in dropped[0]["reason"] and "inference_ms" not in dropped[0]
     assert n.node.slot.take().stamp_ns == second and n.node.slot.busy_drops == 1
+
+
+def test_an_image_waiting_past_max_busy_wait_is_answered_then(make_node):
+    """A camera slower than 1 / max_busy_wait: the image waiting for a busy inference gets its
+    answer from the timer, not only when its successor comes; never while inference is idle
+    (it is about to take it) or with max_busy_wait 0."""
+    n = make_node()
+    sent = []
+    real = n.node._publish_status
+    n.node._publish_status = lambda status: sent.append(status) or real(status)
+    n.node.slot.take()
+    stamp_ns = n.now() - 200_000_000                  # 0.2 s old: past the default 0.1 s
+    stamp = ns_to_stamp(stamp_ns)
+    n.node._on_info(_info(stamp))
+    n.raw("image", numpy_to_image(IMAGE, "rgb8", stamp, CAM))
+    n.raw("cloud", numpy_to_cloud(CLOUD, WORLD, stamp))
+    n.node.busy = False
+    n.node._answer_waiting()                          # idle: inference takes it next
+    n.node.busy = True
+    n.node.set_parameters([Parameter("max_busy_wait", value=0.0)])
+    n.node._answer_waiting()                          # off
+    assert not sent and n.node.slot.busy_drops == 0
+    n.node.set_parameters([Parameter("max_busy_wait", value=5.0)])
+    n.node._answer_waiting()                          # not yet 5 s old
+    assert not sent
+    n.node.set_parameters([Parameter("max_busy_wait", value=0.1)])
+    n.node._answer_waiting()
+    values = [{kv.key: kv.value for kv in s.values} for s in sent]
+    assert [v["image_stamp"] for v in values] == [str(stamp_ns)], values
+    assert values[0]["reason"] == WAIT_DROP and n.node.slot.busy_drops == 1
+    assert n.node.slot.take() is None
 
 
 # ----------------------------------------------------------------------------- colour

@@ -66,6 +66,15 @@ def test_latest_slot_keeps_newest_and_counts():
     assert slot.busy_drops == 4
 
 
+def test_latest_slot_drops_a_waiting_item_only_when_asked_and_expired():
+    slot = LatestSlot()
+    assert slot.drop_if(lambda item: True) is None          # empty
+    slot.put(7)
+    assert slot.drop_if(lambda item: item < 7) is None and slot.busy_drops == 0
+    assert slot.drop_if(lambda item: item == 7) == 7 and slot.busy_drops == 1
+    assert slot.take() is None
+
+
 def test_dropped_frames_keep_an_even_spread_of_the_busy_time():
     from a2si_ros.sync import DroppedFrames
     kept = DroppedFrames(4)
