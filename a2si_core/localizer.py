@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 
 from a2si_core import acceptance, flow_tracking, frames, localization
+from a2si_core.map_alignment import map_spacing
 from a2si_core.map_flow import MapFlow
 from a2si_core.node_params import (align_config, flow_config, pose_filter_config, tracking_config,
                                    view_search_config)
@@ -148,9 +149,9 @@ class Localizer:
             if not same:
                 self.map_crops = None
                 self.view_search.forget()
-                # read by the inference thread without the lock: at worst one alignment
-                # renders the new map at the old one's spacing
-                self.flow.spacing = None
+                # once per map, not per registration; read by the inference thread without
+                # the lock: at worst one rendering uses the old map's spacing
+                self.flow.spacing = _spacing_or_none(points)
             self.accepted = None
             self.flow_stale = True
         return ("same content as the current map, index kept" if same else
@@ -556,7 +557,16 @@ class Localizer:
         seed = prior if p["pnp_seeded_iterations"] > 0 else None
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
                                       prior=seed, view_match=_SWITCH[p["view_matching"]],
-                                      view_first=True)
+                                      view_first=True, view_spacing=self.flow.spacing)
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
+
+
+def _spacing_or_none(points: np.ndarray) -> float | None:
+    """The map's point spacing (``map_spacing``), or None for a map without one (all its
+    points duplicates): then each crop is measured, and the error there names the problem."""
+    try:
+        return map_spacing(points)
+    except ValueError:
+        return None

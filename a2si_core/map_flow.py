@@ -193,7 +193,7 @@ class MapFlow:
         its prior); ``collect`` takes the result."""
         self.images = 0
         future = self._pool.submit(self.registrar.register, image, K, crop, colors,
-                                   prior=T_pose)
+                                   prior=T_pose, view_spacing=self.spacing)
         self._job = (future, T_flow, self._anchor_id)
 
     def collect(self, min_inliers: int, wait: bool = False) -> tuple[str, float]:

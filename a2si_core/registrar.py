@@ -177,8 +177,8 @@ class Registrar:
                  colors: np.ndarray | None = None, prior: np.ndarray | None = None,
                  global_hypothesis: bool | None = None,
                  image_cache: ImageCache | None = None,
-                 view_match: bool | None = None, view_first: bool = False
-                 ) -> RegistrationResult:
+                 view_match: bool | None = None, view_first: bool = False,
+                 view_spacing: float | None = None) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -212,6 +212,9 @@ class Registrar:
                 fraction of the time (the node's choice); but a pose found this way has no
                 network matches: its correspondences are the view step's (a2si-eval keeps
                 the default, False, to measure the network).
+            view_spacing: the cloud's point spacing (m) the view step renders at; None =
+                measured on ``points`` (~25 ms for a map crop: a map's caller measures it
+                once per map).
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -252,7 +255,8 @@ class Registrar:
         view_features = self._start_view_features(image, colors, view_match)
         first = None                    # the view step from the cloud's frame, before the network
         if view_features is not None and view_first:
-            first = self._view_step(image, K, points, colors, view_features, [np.eye(4)], {})
+            first = self._view_step(image, K, points, colors, view_features, [np.eye(4)], {},
+                                     view_spacing)
             if first.matched:
                 return _view_result(first, to_prior, removed, num_far, t0)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
@@ -309,7 +313,8 @@ class Registrar:
             # off in a room it never saw
             viewpoints = ([] if first is not None else [np.eye(4)]) + (
                 [pnp.T_cam_from_cloud] if pnp.registered else [])
-            view = (self._view_step(image, K, points, colors, view_features, viewpoints, timings)
+            view = (self._view_step(image, K, points, colors, view_features, viewpoints, timings,
+                                    view_spacing)
                     if viewpoints else first)
             if first is not None:
                 timings["view"] = timings.get("view", 0.0) + first.ms
@@ -360,13 +365,13 @@ class Registrar:
 
     def _view_step(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                    colors: np.ndarray, view_features, viewpoints: list[np.ndarray],
-                   timings: dict[str, float]) -> ViewMatch:
+                   timings: dict[str, float], spacing: float | None = None) -> ViewMatch:
         """The view step's ``ViewMatch`` from ``viewpoints`` (tried in order), with the image's
         keypoints from the ``view_features`` future (the first rendering's are found while
         it runs)."""
         colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
         view = self._view_matcher.register(image, K, points, colors, viewpoints,
-                                           features=view_features)
+                                           spacing=spacing, features=view_features)
         timings["view"] = view.ms
         return view
 

@@ -194,7 +194,7 @@ class _Weak(_Registrar):
         self.inliers = inliers
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
         res = super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
         if res.T_cam_from_cloud is None:
             return SimpleNamespace(registered=False, reason="too few matches",
@@ -263,7 +263,7 @@ class _Always(_Registrar):
         self.T = T
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
         self.poses.append(self.T)
         return super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
 

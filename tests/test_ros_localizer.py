@@ -7,9 +7,11 @@ import time
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from a2si_core.geometry import make_transform
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, REJECTED, Localizer
+from a2si_core.map_alignment import map_spacing
 from a2si_core.node_params import defaults
 
 K = np.array([[150.0, 0.0, 80.0], [0.0, 150.0, 60.0], [0.0, 0.0, 1.0]])
@@ -23,13 +25,14 @@ class Registrar:
     def __init__(self, *results):
         self.results, self.calls, self.tracking = list(results), [], None
         self.hypothesis_flags, self.image_caches, self.view_flags = [], [], []
-        self.view_first = []
+        self.view_first, self.view_spacings = [], []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
         self.calls.append((np.asarray(points), prior))
         self.view_flags.append(view_match)
         self.view_first.append(view_first)
+        self.view_spacings.append(view_spacing)
         self.hypothesis_flags.append(global_hypothesis)
         self.image_caches.append(image_cache)
         return self.results.pop(0)
@@ -77,6 +80,8 @@ def test_map_mode_needs_a_map_then_follows_the_prior_and_goes_lost():
     assert out.status == REJECTED and "prior from topic, crop of" in out.message
     points, prior = reg.calls[0]
     assert np.allclose(points[:, 2], 3.0) and np.allclose(prior, np.eye(4))
+    # the map's spacing, measured once in set_map, not per registration
+    assert reg.view_spacings[0] == pytest.approx(map_spacing(wall))
     assert loc.tracker.state.value == "TRACKING"
     loc.localize(IMAGE, K, 3 * SECOND)                                 # second rejection
     assert loc.tracker.state.value == "LOST" and not loc.has_prior()
