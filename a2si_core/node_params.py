@@ -99,10 +99,12 @@ PARAMETERS: dict[str, tuple] = {
     "max_image_age": (1.0, "images, clouds and synchronised CameraInfo older than this many "
                       "seconds against the node clock are rejected; 0 disables", (0.0, 3600.0),
                       False),
-    "max_busy_wait": (0.1, "an image still waiting for a busy inference this many seconds "
+    "max_busy_wait": (0.0, "an image still waiting for a busy inference this many seconds "
                       "after its stamp (node clock) is answered as dropped then, instead of "
                       "when the next image replaces it (at 6 Hz 167 ms later); the next "
-                      "image is registered instead; 0 = wait to be replaced",
+                      "image is registered instead; 0 = wait to be replaced (the default: "
+                      "0.1 answered more images in time on unseen rooms at 6 Hz but posed "
+                      "fewer within 10 cm, docs/experiments.md)",
                       (0.0, 10.0), False),
     "max_future_stamp": (0.1, "messages stamped more than this many seconds ahead of the node "
                          "clock are rejected (a clock fault; as the order reference they would "

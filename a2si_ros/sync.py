@@ -28,9 +28,9 @@ DROP_REASONS = ("out_of_order", "unmatched")
 # inference took it (a2si-bag-eval counts an image so answered as dropped).
 BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: the newest "
              "image is registered next)")
-# ... and for one that waited there longer than ``max_busy_wait`` after its stamp: answered
-# then rather than when the next image replaces it, so that a camera slower than 1 /
-# max_busy_wait still gets an answer for every image in time.
+# ... and for one that waited there longer than ``max_busy_wait`` after its stamp (off by
+# default): answered then rather than when the next image replaces it, so that a camera
+# slower than 1 / max_busy_wait still gets an answer for every image in time.
 WAIT_DROP = ("dropped: the node was still busy max_busy_wait after the image's stamp "
              "(keep-latest: the next image is registered instead)")
 BUSY_DROPS = (BUSY_DROP, WAIT_DROP)

@@ -108,8 +108,10 @@ register_node:
     max_future_stamp: 0.1
     # An image still waiting for a busy inference this long (s) after its stamp is answered
     # "dropped" then, not when the next image replaces it (at 6 Hz that is 167 ms later); the
-    # next image is registered instead. 0 = it waits until it is replaced.
-    max_busy_wait: 0.1
+    # next image is registered instead. 0 = it waits until it is replaced (the default: at
+    # 6 Hz, 0.1 answered 86 % instead of 61 % of the images within 150 ms on unseen rooms,
+    # but posed 11 fewer of 240 within 10 cm).
+    max_busy_wait: 0.0
     # ---------------------------------------------------------------- input limits
     # Larger images are rejected with a diagnostic.
     max_image_pixels: 16777216

@@ -160,12 +160,12 @@ def test_an_image_waiting_past_max_busy_wait_is_answered_then(make_node):
     """A camera slower than 1 / max_busy_wait: the image waiting for a busy inference gets its
     answer from the timer, not only when its successor comes; never while inference is idle
     (it is about to take it) or with max_busy_wait 0."""
-    n = make_node()
+    n = make_node(max_busy_wait=0.1)
     sent = []
     real = n.node._publish_status
     n.node._publish_status = lambda status: sent.append(status) or real(status)
     n.node.slot.take()
-    stamp_ns = n.now() - 200_000_000                  # 0.2 s old: past the default 0.1 s
+    stamp_ns = n.now() - 200_000_000                  # 0.2 s old: past 0.1 s
     stamp = ns_to_stamp(stamp_ns)
     n.node._on_info(_info(stamp))
     n.raw("image", numpy_to_image(IMAGE, "rgb8", stamp, CAM))
