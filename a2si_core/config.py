@@ -216,10 +216,17 @@ class ViewMatchConfig:
     # A rendered keypoint whose 3x3 depths spread by more than this fraction of its depth lies
     # on an occluding edge, where the rendering's depth mixes two surfaces: no 3-D point.
     max_depth_spread: float = 0.05
+    # A cloud without a prior (a fragment or scan in its sensor's frame) that gives no pose
+    # from those viewpoints is rendered from a ring of 8 more around its frame, moved by this
+    # fraction of the depth of its median point (sideways, up, down, diagonally), each looking
+    # at that point (``view_matching.ring_viewpoints``): an image taken 0.5-0.9 m away. 0 = off.
+    ring_offset: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0 < self.scale <= 1:
             raise ValueError(f"view.scale must be in (0, 1], got {self.scale}")
+        if not 0 <= self.ring_offset <= 1:
+            raise ValueError(f"view.ring_offset must be in [0, 1], got {self.ring_offset}")
         for name, least in (("max_keypoints", 1), ("rounds", 1), ("iterations", 1),
                             ("min_inliers", 4)):
             if getattr(self, name) < least:

@@ -65,7 +65,7 @@ from a2si_core.model.a2si import (A2SI, ModelInputs, finest_grid, prepare_image,
 from a2si_core.model.point_backbone import build_point_pyramid
 from a2si_core.pose_solver import PoseSolver
 from a2si_core.tracking import TrackingConfig
-from a2si_core.view_matching import ViewMatch, ViewMatcher, content_digest
+from a2si_core.view_matching import ViewMatch, ViewMatcher, content_digest, ring_viewpoints
 
 log = logging.getLogger(__name__)
 
@@ -320,6 +320,16 @@ class Registrar:
                 timings["view"] = timings.get("view", 0.0) + first.ms
                 if view is not first and not view.matched:
                     view.reason = f"{first.reason}; the network's pose: {view.reason}"
+            ring = (ring_viewpoints(points, self.cfg.view.ring_offset)
+                    if not view.matched and to_prior is None else [])
+            if ring:
+                # a cloud in its sensor's frame (no prior) whose image stands farther off
+                around = self._view_step(image, K, points, colors, view_features, ring,
+                                         timings, view_spacing)
+                if not around.matched:
+                    around.reason = (f"{view.reason}; {len(ring)} viewpoints around the "
+                                     "cloud's frame: no pose")
+                view = around
         if view is not None and view.matched:
             registered, T_cam_from_cloud, reason = True, view.T_cam_from_cloud, ""
         if to_prior is not None:
@@ -372,7 +382,7 @@ class Registrar:
         colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
         view = self._view_matcher.register(image, K, points, colors, viewpoints,
                                            spacing=spacing, features=view_features)
-        timings["view"] = view.ms
+        timings["view"] = timings.get("view", 0.0) + view.ms
         return view
 
 

@@ -239,6 +239,37 @@ class ViewMatcher:
         return pnp.T_cam_from_cloud, pixels[pnp.inliers], world[pnp.inliers], pnp.num_inliers
 
 
+# The ring's directions in the cloud frame's x (right) and y (down), in the order tried.
+_RING = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (1, -1), (-1, 1), (1, 1))
+# A cloud whose median point is nearer than this (m) in front of its frame gets no ring.
+_RING_MIN_DEPTH_M = 0.2
+
+
+def ring_viewpoints(points: np.ndarray, offset: float) -> list[np.ndarray]:
+    """8 viewpoints (``T_cam_from_cloud``) around the cloud's own frame: its camera moved by
+    ``offset`` x the depth of the cloud's median point along the frame's x and y axes and
+    diagonally (``_RING``), each turned to look at that point, upright as the frame is
+    (image down along +y). [] when the median point is not in front of the frame."""
+    if offset <= 0:
+        return []
+    pivot = np.median(np.asarray(points, np.float64).reshape(-1, 3), axis=0)
+    depth = float(pivot[2])
+    if not depth > _RING_MIN_DEPTH_M:
+        return []
+    viewpoints = []
+    for dx, dy in _RING:
+        centre = offset * depth * np.array([dx, dy, 0.0])
+        z = pivot - centre
+        z /= np.linalg.norm(z)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T_cloud_from_cam = np.eye(4)
+        T_cloud_from_cam[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+        T_cloud_from_cam[:3, 3] = centre
+        viewpoints.append(invert_transform(T_cloud_from_cam))
+    return viewpoints
+
+
 def _mutual_nearest(desc0: torch.Tensor, desc1: torch.Tensor, min_similarity: float
                     ) -> torch.Tensor:
     """(M, 2) index pairs (i into desc0, j into desc1) that are each other's most similar

@@ -12,7 +12,8 @@ import torch
 
 from a2si_core.config import ModelConfig, ViewMatchConfig, apply_inference_overrides, make_config
 from a2si_core.registrar import Registrar
-from a2si_core.view_matching import ViewMatch, ViewMatcher, front_depth, _mutual_nearest
+from a2si_core.view_matching import (ViewMatch, ViewMatcher, _mutual_nearest, front_depth,
+                                      ring_viewpoints)
 from tests.test_flow_tracking import K, _errors, _pose, _texture, _view
 from tests.test_map_alignment import _colored_plane
 
@@ -278,3 +279,81 @@ def test_view_first_falls_back_to_the_network_without_retrying_the_clouds_frame(
     if not res.registered:
         assert "view step: viewpoint 0: 2 matches" in res.reason
 
+
+
+def test_the_ring_looks_at_the_clouds_median_point_from_around_its_frame():
+    rng = np.random.default_rng(4)
+    points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.full(500, 2.0)])
+    ring = ring_viewpoints(points, 0.2)
+    assert len(ring) == 8
+    pivot = np.median(points, axis=0)
+    distances = []
+    for T in ring:
+        R, t = T[:3, :3], T[:3, 3]
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(R), 1.0)
+        centre = -R.T @ t
+        assert abs(centre[2]) < 1e-9                          # beside the frame, not ahead
+        distances.append(np.linalg.norm(centre))
+        seen = R @ pivot + t                                  # the median point, camera frame
+        assert np.allclose(seen[:2], 0.0, atol=1e-9) and seen[2] > 0
+        assert abs(R[0] @ [0.0, 1.0, 0.0]) < 1e-9             # upright: image x stays level
+    # 0.2 x the median point's 2 m: 0.4 m sideways or up/down, 0.4 * sqrt(2) diagonally
+    assert sorted(np.round(distances, 6)) == [0.4] * 4 + [round(0.4 * np.sqrt(2), 6)] * 4
+    assert ring_viewpoints(points, 0.0) == []
+    assert ring_viewpoints(points * [1, 1, -1], 0.2) == []    # the cloud behind its frame
+
+
+def _ring_registrar(ring_offset: float) -> Registrar:
+    cfg = make_config("live", "M8")
+    view = ViewMatchConfig(enabled=True, ring_offset=ring_offset)
+    return Registrar.from_config(dataclasses.replace(cfg, view=view))
+
+
+@pytest.mark.parametrize("view_first", [False, True])
+def test_a_cloud_without_a_prior_is_tried_from_the_ring_when_its_frame_fails(monkeypatch,
+                                                                             view_first):
+    rng = np.random.default_rng(5)
+    image, points, colors = _fragment(rng)
+    reg = _ring_registrar(0.2)
+    fake = _FakeMatcher(ViewMatch(False, np.eye(4), reason="viewpoint 0: 2 matches", ms=5.0),
+                        reg.cfg.view)
+    monkeypatch.setattr(reg, "_view_matcher", fake)
+    res = reg.register(image, K, points, colors, view_first=view_first)
+    ring = ring_viewpoints(points, 0.2)
+    assert len(fake.calls[-1]) == 8
+    assert all(np.allclose(a, b) for a, b in zip(fake.calls[-1], ring))
+    assert res.timings_ms["view"] == pytest.approx(5.0 * len(fake.calls))
+    if not res.registered:
+        assert "8 viewpoints around the cloud's frame: no pose" in res.reason
+    # a prior (map mode): the crop is in the prior's frame, the ring is not tried
+    fake.calls.clear()
+    reg.register(image, K, points, colors, prior=_pose(0.0, [0.0, 0.0, 0.2]),
+                 view_first=view_first)
+    assert all(len(c) < 8 for c in fake.calls)
+    # off: not tried
+    off = _ring_registrar(0.0)
+    fake.calls.clear()
+    monkeypatch.setattr(off, "_view_matcher", fake)
+    off.register(image, K, points, colors, view_first=view_first)
+    assert all(len(c) < 8 for c in fake.calls)
+
+
+def test_the_first_ring_viewpoint_that_gives_a_pose_is_the_result(monkeypatch):
+    rng = np.random.default_rng(6)
+    image, points, colors = _fragment(rng)
+    reg = _ring_registrar(0.2)
+    T_ring = _pose(3.0, [0.4, 0.0, 0.0])
+    results = iter([ViewMatch(False, np.eye(4), reason="viewpoint 0: 2 matches", ms=5.0)] * 2)
+
+    class Matcher(_FakeMatcher):
+        def register(self, image, K, points, colors, viewpoints, spacing=None, features=None):
+            self.calls.append(list(viewpoints))
+            if len(viewpoints) == 8:
+                return ViewMatch(True, T_ring, 60, ms=7.0, viewpoint=2)
+            return next(results)
+
+    fake = Matcher(None, reg.cfg.view)
+    monkeypatch.setattr(reg, "_view_matcher", fake)
+    res = reg.register(image, K, points, colors, view_first=True)
+    assert res.registered and res.pose_source == "view" and res.view_inliers == 60
+    assert np.allclose(res.T_cam_from_cloud, T_ring)
