@@ -552,11 +552,10 @@ class Localizer:
 
     def _register_crop(self, image, K, pts, colors, idx, prior, map_frame, source, margin):
         """Register ``image`` against the crop ``pts[idx]`` at ``prior`` (in its camera frame,
-        and seeding PnP, unless pnp_seeded_iterations is 0)."""
+        and seeding PnP, unless pnp_seeded_iterations is 0: the registrar's tracking config)."""
         p = self.p
-        seed = prior if p["pnp_seeded_iterations"] > 0 else None
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
-                                      prior=seed, view_match=_SWITCH[p["view_matching"]],
+                                      prior=prior, view_match=_SWITCH[p["view_matching"]],
                                       view_first=True, view_spacing=self.flow.spacing)
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "

@@ -285,11 +285,9 @@ def cross_check(values: dict) -> tuple[str, str]:
 
 def tracking_config(values: dict) -> TrackingConfig:
     """The map-mode tracker's configuration from the parameters."""
-    # seeded_iterations 0 (no seeding) is honoured by not passing the prior; the config
-    # itself needs >= 1
     return TrackingConfig(max_rejections=values["max_rejections"],
                           recovery_frames=values["recovery_frames"],
-                          seeded_iterations=max(values["pnp_seeded_iterations"], 1),
+                          seeded_iterations=values["pnp_seeded_iterations"],
                           prior_use=values["prior_use"])
 
 

@@ -62,7 +62,8 @@ class TrackingConfig:
     agree_reprojection_px: float = 4.0
     # RANSAC iterations when the prior agrees: a check that no better pose is nearby, started
     # from the prior (1/10 of the live preset's 1,000). Without an agreeing prior PnP runs its
-    # configuration's full iterations (``pnp_seeding``'s ``full_iterations``).
+    # configuration's full iterations (``pnp_seeding``'s ``full_iterations``). 0 = never seed:
+    # the prior still sets the frame the cloud is registered in (Registrar.register).
     seeded_iterations: int = 100
     # What a prediction the matches do not agree with is used for (an agreeing one always
     # seeds PnP): "seed" - nothing, the frame runs as without a prior (full RANSAC and the
@@ -98,8 +99,8 @@ class TrackingConfig:
         if not self.agree_reprojection_px > 0:
             raise ValueError(f"agree_reprojection_px must be > 0, got "
                              f"{self.agree_reprojection_px}")
-        if self.seeded_iterations < 1:
-            raise ValueError(f"seeded_iterations must be >= 1, got {self.seeded_iterations}")
+        if self.seeded_iterations < 0:
+            raise ValueError(f"seeded_iterations must be >= 0, got {self.seeded_iterations}")
         if self.prior_use not in PRIOR_USES:
             raise ValueError(f"prior_use must be one of {PRIOR_USES}, got {self.prior_use!r}")
         if self.recovery_frames < 0:
@@ -297,6 +298,8 @@ def pnp_seeding(prior_inliers: int | None, num_correspondences: int, cfg: Tracki
         raise ValueError(f"full_iterations must be >= 1, got {full_iterations}")
     if prior_inliers is None:
         return PnPSeeding(full_iterations, False, "no prior")
+    if cfg.seeded_iterations == 0:
+        return PnPSeeding(full_iterations, False, "seeding off")
     if not 0 <= prior_inliers <= num_correspondences:
         raise ValueError(f"prior_inliers must lie in [0, {num_correspondences}], got "
                          f"{prior_inliers}")

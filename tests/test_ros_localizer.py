@@ -87,6 +87,22 @@ def test_map_mode_needs_a_map_then_follows_the_prior_and_goes_lost():
     assert loc.tracker.state.value == "LOST" and not loc.has_prior()
 
 
+def test_without_seeding_the_crop_is_still_registered_in_the_priors_camera_frame():
+    """pnp_seeded_iterations 0 turns seeding off in the registrar's tracking config; the
+    prior still goes with the crop, which the registrar moves into that camera's frame (a
+    crop in the map's frame is outside what the model trained on)."""
+    p = {**defaults(), "mode": "map", "global_search": False, "pnp_seeded_iterations": 0}
+    rng = np.random.default_rng(0)
+    wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
+    reg = Registrar(result(0.0, inliers=1))
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(wall, None, "map")
+    prior = make_transform(np.eye(3), [0.1, 0.0, 0.0])
+    loc.set_prior(prior)
+    loc.localize(IMAGE, K, SECOND)
+    assert np.allclose(reg.calls[0][1], prior) and reg.tracking.seeded_iterations == 0
+
+
 def test_the_global_search_runs_without_the_second_hypothesis():
     """Each map crop is a hypothesis of its own: the search asks the registrar for one pose per
     crop (global_hypothesis=False), with one image cache for all of them; registering at a

@@ -1,4 +1,6 @@
 """a2si_core.tracking: constant-velocity motion model, TRACKING/LOST/SEARCHING, PnP seeding."""
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -119,7 +121,10 @@ def test_pnp_seeding_policy():
     with pytest.raises(ValueError, match="full_iterations"):
         pnp_seeding(None, 10, cfg, 0)
     with pytest.raises(ValueError, match="seeded_iterations"):
-        TrackingConfig(seeded_iterations=0)
+        TrackingConfig(seeded_iterations=-1)
+    # 0: never seeded, however well the matches agree (the prior still sets the frame)
+    off = pnp_seeding(900, 1000, dataclasses.replace(cfg, seeded_iterations=0), 1000)
+    assert off.iterations == 1000 and not off.use_prior and off.reason == "seeding off"
 
 
 def test_prior_agreement_counts_reprojections_at_the_prior():
