@@ -199,8 +199,11 @@ class ViewMatchConfig:
     min_similarity: float = 0.0
     # Render -> match -> PnP rounds per viewpoint: a round renders at the previous round's
     # pose, whose rendering looks more like the image (more, better matches); a round that
-    # moved the pose less than 1 cm / 0.5 deg is the last.
+    # moved the pose less than ``converged_m`` and ``converged_deg`` is the last (its
+    # rendering already looked like the image).
     rounds: int = 2
+    converged_m: float = 0.01
+    converged_deg: float = 0.5
     # Viewpoints are tried in order (the cloud's frame, then the network's pose): False = the
     # first that gives a pose is kept (the next costs a rendering and its keypoints only when
     # it failed); True = all are tried and the pose with the most inliers is kept.
@@ -225,6 +228,9 @@ class ViewMatchConfig:
     def __post_init__(self) -> None:
         if not 0 < self.scale <= 1:
             raise ValueError(f"view.scale must be in (0, 1], got {self.scale}")
+        if not (self.converged_m >= 0 and self.converged_deg >= 0):
+            raise ValueError("view.converged_m and view.converged_deg must be >= 0, got "
+                             f"{self.converged_m}, {self.converged_deg}")
         if not 0 <= self.ring_offset <= 1:
             raise ValueError(f"view.ring_offset must be in [0, 1], got {self.ring_offset}")
         for name, least in (("max_keypoints", 1), ("rounds", 1), ("iterations", 1),

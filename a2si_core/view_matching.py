@@ -53,9 +53,6 @@ from a2si_core.pnp import solve_pnp
 
 log = logging.getLogger(__name__)
 
-# A round that moved the pose less than this is the last of its viewpoint (ViewMatchConfig.rounds).
-_CONVERGED_M, _CONVERGED_DEG = 0.01, 0.5
-
 
 @dataclass
 class ViewMatch:
@@ -182,7 +179,7 @@ class ViewMatcher:
                     break                  # the re-rendering matched worse: keep the last pose
                 T_before, outcome, T = T, step, step[0]
                 moved_m, moved_deg = pose_jump(T_before, T)
-                if moved_m < _CONVERGED_M and moved_deg < _CONVERGED_DEG:
+                if moved_m < cfg.converged_m and moved_deg < cfg.converged_deg:
                     break
             if outcome is None:
                 reasons.append(f"viewpoint {index}: {step}")
