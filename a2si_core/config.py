@@ -223,7 +223,9 @@ class ViewMatchConfig:
     # from those viewpoints is rendered from a ring of 8 more around its frame, moved by this
     # fraction of the depth of its median point (sideways, up, down, diagonally), each looking
     # at that point (``view_matching.ring_viewpoints``): an image taken 0.5-0.9 m away. 0 = off.
-    ring_offset: float = 0.0
+    # 0.2 registered 16 more of 560 pairs without a wrong pose, at ~1.7 s where it runs
+    # (docs/experiments.md, 2026-12-25).
+    ring_offset: float = 0.2
 
     def __post_init__(self) -> None:
         if not 0 < self.scale <= 1:
