@@ -65,6 +65,11 @@ class FlowConfig:
     # 31 px window follow (on the tune rooms three levels of 21 px lost half the tracks).
     window: int = 31
     levels: int = 4
+    # Start Lucas-Kanade where the predicted pose (the motion model's) moves each track from
+    # the pose of the last image, instead of where the track was: after a slow registration
+    # the next image the flow sees can be half a second later, farther than the pyramid
+    # follows; False = from where it was.
+    predict: bool = False
     # A track whose backward flow returns farther than this from where it started is dropped
     # (occluded, or on a surface too plain to follow).
     max_forward_backward_px: float = 1.0
@@ -108,6 +113,10 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
 
 
+# A predicted start needs the track's point this far in front of both cameras (m).
+_MIN_PREDICTED_DEPTH_M = 0.05
+
+
 class FlowTracker:
     """Tracks of map points through the images, and the pose PnP gives over them."""
 
@@ -122,6 +131,7 @@ class FlowTracker:
         self.points = np.zeros((0, 3), np.float64)     # (T, 3) map frame
         self.born = np.zeros(0, np.int64)              # anchor count at which each was added
         self.anchors = 0
+        self.T: np.ndarray | None = None               # T_cam_from_map of ``gray``'s tracks
 
     @property
     def active(self) -> bool:
@@ -151,8 +161,19 @@ class FlowTracker:
         lk = dict(winSize=(cfg.window, cfg.window), maxLevel=cfg.levels - 1,
                   criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         prev = self.pixels.reshape(-1, 1, 2)
-        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
-        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
+        start = self._predicted(K, prior) if cfg.predict and prior is not None else None
+        if start is None:
+            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
+        else:
+            # the backward flow starts as far back as the forward one started ahead, so that
+            # the forward-backward check tests the flow, not the prediction
+            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, start.reshape(-1, 1, 2),
+                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+            back_start = nxt.reshape(-1, 2) - (start - self.pixels)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+                gray, self.gray, nxt, back_start.astype(np.float32).reshape(-1, 1, 2),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
         nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
         height, width = gray.shape
         good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
@@ -170,6 +191,7 @@ class FlowTracker:
         if not pnp.registered:
             self.reset()
             return None
+        self.T = pnp.T_cam_from_cloud
         res = RegistrationResult(
             registered=True, T_cam_from_cloud=pnp.T_cam_from_cloud, pixels=pixels,
             points=self.points.copy(), scores=np.ones(len(pixels)), inliers=pnp.inliers,
@@ -218,7 +240,21 @@ class FlowTracker:
             keep[order] = True
             self._keep(keep, self.pixels)
         self.gray = gray
+        self.T = T
         return len(self.points)
+
+    def _predicted(self, K: np.ndarray, prior: np.ndarray) -> np.ndarray | None:
+        """(T, 2) float32: each track moved by how ``prior`` projects its point against how
+        the last image's pose ``self.T`` did (a point behind either camera stays where it
+        was); None before any pose."""
+        if self.T is None:
+            return None
+        cams = [self.points @ T[:3, :3].T + T[:3, 3] for T in (prior, self.T)]
+        ok = (cams[0][:, 2] > _MIN_PREDICTED_DEPTH_M) & (cams[1][:, 2] > _MIN_PREDICTED_DEPTH_M)
+        start = self.pixels.astype(np.float64)
+        uv = [c[ok, :2] / c[ok, 2:] @ K[:2, :2].T + K[:2, 2] for c in cams]
+        start[ok] += uv[0] - uv[1]
+        return start.astype(np.float32)
 
     def _keep(self, mask: np.ndarray, pixels: np.ndarray) -> None:
         self.pixels = np.asarray(pixels, np.float32)[mask]

@@ -180,6 +180,9 @@ PARAMETERS: dict[str, tuple] = {
                         "is tracked from where the camera is now; 0 = off (the default: on "
                         "unseen rooms 10 gave more images within 10 cm but also carried a "
                         "wrong search pose along, docs/experiments.md)", (0, 1000), False),
+    "flow_predict": (False, "map mode, optical flow: start each track where the motion "
+                     "model's predicted pose moves it, not where it was (for images far "
+                     "apart, as after a slow registration)", None, False),
     "flow_check_interval": (10, "map mode, optical flow: one image in this many is also "
                             "registered, and the flow's anchor is corrected by the registrations "
                             "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",
@@ -295,6 +298,7 @@ def flow_config(values: dict) -> FlowConfig:
     """The map-mode optical-flow tracking's configuration from the parameters."""
     return FlowConfig(enabled=values["flow_tracking"],
                       check_interval=values["flow_check_interval"],
+                      predict=values["flow_predict"],
                       correction_radius=values["flow_correction_radius"],
                       correction_support=values["flow_correction_support"])
 

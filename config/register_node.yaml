@@ -207,6 +207,9 @@ register_node:
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.
     flow_check_interval: 10
+    # Optical flow: start each track where the motion model's predicted pose moves it, not
+    # where it was (images far apart, as after a slow registration).
+    flow_predict: false
     # Check registrations whose cameras lie within this many metres of each other agree ...
     flow_correction_radius: 0.2
     # ... and the correction needs this many that agree (the anchor counts as one).

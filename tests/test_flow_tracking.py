@@ -71,6 +71,31 @@ def test_the_flow_follows_a_known_motion():
         assert "optical flow" in res.pnp_seeding and res.timings_ms["flow"] > 0
 
 
+def test_a_predicted_start_follows_a_motion_too_large_for_the_pyramid():
+    """Half a second of motion between two images (a slow registration between them): from
+    where the tracks were, Lucas-Kanade loses them; started where the predicted pose moves
+    them (``predict``), it follows, and the pose is the truth, not the prediction."""
+    first = _texture()
+    points = _plane_points()
+    T_true = _pose(6.0, [0.35, 0.05, 0.1])
+    T_pred = _pose(5.1, [0.3, 0.0425, 0.085])          # a constant-velocity guess, 15 % short
+    image = _view(first, T_true)
+    plain = FlowTracker(FlowConfig(enabled=True))
+    plain.anchor(first, K, np.eye(4), np.zeros((0, 3)), points)
+    assert plain.track(image, K, T_pred) is None
+    predicted = FlowTracker(FlowConfig(enabled=True, predict=True))
+    predicted.anchor(first, K, np.eye(4), np.zeros((0, 3)), points)
+    res = predicted.track(image, K, T_pred)
+    assert res is not None and res.num_inliers >= 100
+    position, angle = _errors(res.T_cam_from_cloud, T_true)
+    assert position < 0.01 and angle < 0.3, (position, angle)
+    assert np.allclose(predicted.T, res.T_cam_from_cloud)       # the next start's reference
+    # no prior: as without the setting
+    again = FlowTracker(FlowConfig(enabled=True, predict=True))
+    again.anchor(first, K, np.eye(4), np.zeros((0, 3)), points)
+    assert again.track(image, K, None) is None
+
+
 def test_no_pose_without_tracks_or_texture():
     first = _texture()
     flow = FlowTracker(FlowConfig(enabled=True))
