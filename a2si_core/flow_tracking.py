@@ -68,8 +68,8 @@ class FlowConfig:
     # Start Lucas-Kanade where the predicted pose (the motion model's) moves each track from
     # the pose of the last image, instead of where the track was: after a slow registration
     # the next image the flow sees can be half a second later, farther than the pyramid
-    # follows; False = from where it was.
-    predict: bool = False
+    # follows (docs/experiments.md, 2026-12-25); False = from where it was.
+    predict: bool = True
     # A track whose backward flow returns farther than this from where it started is dropped
     # (occluded, or on a surface too plain to follow).
     max_forward_backward_px: float = 1.0
@@ -115,6 +115,9 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 # A predicted start needs the track's point this far in front of both cameras (m).
 _MIN_PREDICTED_DEPTH_M = 0.05
+# When the predicted starts keep fewer than this share of the tracks, the tracks are also
+# followed from where they were, and the start that keeps more is used.
+_PREDICTED_KEPT = 0.5
 
 
 class FlowTracker:
@@ -160,26 +163,14 @@ class FlowTracker:
         cfg = self.cfg
         lk = dict(winSize=(cfg.window, cfg.window), maxLevel=cfg.levels - 1,
                   criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-        prev = self.pixels.reshape(-1, 1, 2)
         start = self._predicted(K, prior) if cfg.predict and prior is not None else None
-        if start is None:
-            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
-        else:
-            # the backward flow starts as far back as the forward one started ahead, so that
-            # the forward-backward check tests the flow, not the prediction
-            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, start.reshape(-1, 1, 2),
-                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-            back_start = nxt.reshape(-1, 2) - (start - self.pixels)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
-                gray, self.gray, nxt, back_start.astype(np.float32).reshape(-1, 1, 2),
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-        nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
-        height, width = gray.shape
-        good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
-        good &= np.linalg.norm(back - self.pixels, axis=1) <= cfg.max_forward_backward_px
-        good &= (nxt[:, 0] >= 0) & (nxt[:, 0] <= width - 1) & (nxt[:, 1] >= 0) & \
-                (nxt[:, 1] <= height - 1)
+        nxt, good = self._follow(gray, start, lk)
+        if start is not None and good.sum() < _PREDICTED_KEPT * len(good):
+            # the prediction may be wrong (the camera stopped, or its velocity spans a
+            # correction of the pose): from where the tracks were as well, the better kept
+            plain = self._follow(gray, None, lk)
+            if plain[1].sum() > good.sum():
+                nxt, good = plain
         self._keep(good, nxt)
         self.gray = gray
         pnp_cfg = PnPConfig(iterations=cfg.iterations, reprojection_error=cfg.reprojection_px,
@@ -242,6 +233,32 @@ class FlowTracker:
         self.gray = gray
         self.T = T
         return len(self.points)
+
+    def _follow(self, gray: np.ndarray, start: np.ndarray | None, lk: dict
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Lucas-Kanade from ``self.gray`` into ``gray``, each track started at ``start``
+        ((T, 2); None = where it is): (T, 2) its pixels there, (T,) whether it was followed
+        (forward and back within ``max_forward_backward_px``, inside the image)."""
+        prev = self.pixels.reshape(-1, 1, 2)
+        if start is None:
+            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
+        else:
+            # the backward flow starts as far back as the forward one started ahead, so that
+            # the forward-backward check tests the flow, not the prediction
+            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, start.reshape(-1, 1, 2),
+                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+            back_start = nxt.reshape(-1, 2) - (start - self.pixels)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+                gray, self.gray, nxt, back_start.astype(np.float32).reshape(-1, 1, 2),
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
+        height, width = gray.shape
+        good = (ok.ravel() == 1) & (ok_back.ravel() == 1)
+        good &= np.linalg.norm(back - self.pixels, axis=1) <= self.cfg.max_forward_backward_px
+        good &= (nxt[:, 0] >= 0) & (nxt[:, 0] <= width - 1) & (nxt[:, 1] >= 0) & \
+                (nxt[:, 1] <= height - 1)
+        return nxt, good
 
     def _predicted(self, K: np.ndarray, prior: np.ndarray) -> np.ndarray | None:
         """(T, 2) float32: each track moved by how ``prior`` projects its point against how

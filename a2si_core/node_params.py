@@ -180,9 +180,11 @@ PARAMETERS: dict[str, tuple] = {
                         "is tracked from where the camera is now; 0 = off (the default: on "
                         "unseen rooms 10 gave more images within 10 cm but also carried a "
                         "wrong search pose along, docs/experiments.md)", (0, 1000), False),
-    "flow_predict": (False, "map mode, optical flow: start each track where the motion "
+    "flow_predict": (True, "map mode, optical flow: start each track where the motion "
                      "model's predicted pose moves it, not where it was (for images far "
-                     "apart, as after a slow registration)", None, False),
+                     "apart, as after a slow registration; on unseen rooms at 6 Hz 162 "
+                     "instead of 153 of 240 images within 10 cm); false = where it was",
+                     None, False),
     "flow_check_interval": (10, "map mode, optical flow: one image in this many is also "
                             "registered, and the flow's anchor is corrected by the registrations "
                             "that agree (a2si_core/flow_tracking.py AnchorCorrection); 0 = never",

@@ -208,8 +208,9 @@ register_node:
     # each other correct it (one alone never moves the pose). 0 = never.
     flow_check_interval: 10
     # Optical flow: start each track where the motion model's predicted pose moves it, not
-    # where it was (images far apart, as after a slow registration).
-    flow_predict: false
+    # where it was (images far apart, as after a slow registration: on eight unseen rooms at
+    # 6 Hz, 162 instead of 153 of 240 images within 10 cm).
+    flow_predict: true
     # Check registrations whose cameras lie within this many metres of each other agree ...
     flow_correction_radius: 0.2
     # ... and the correction needs this many that agree (the anchor counts as one).

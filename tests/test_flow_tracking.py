@@ -80,7 +80,7 @@ def test_a_predicted_start_follows_a_motion_too_large_for_the_pyramid():
     T_true = _pose(6.0, [0.35, 0.05, 0.1])
     T_pred = _pose(5.1, [0.3, 0.0425, 0.085])          # a constant-velocity guess, 15 % short
     image = _view(first, T_true)
-    plain = FlowTracker(FlowConfig(enabled=True))
+    plain = FlowTracker(FlowConfig(enabled=True, predict=False))
     plain.anchor(first, K, np.eye(4), np.zeros((0, 3)), points)
     assert plain.track(image, K, T_pred) is None
     predicted = FlowTracker(FlowConfig(enabled=True, predict=True))
@@ -94,6 +94,20 @@ def test_a_predicted_start_follows_a_motion_too_large_for_the_pyramid():
     again = FlowTracker(FlowConfig(enabled=True, predict=True))
     again.anchor(first, K, np.eye(4), np.zeros((0, 3)), points)
     assert again.track(image, K, None) is None
+
+
+def test_a_wrong_prediction_falls_back_to_where_the_tracks_were():
+    """The camera stopped, but the motion model still moves on (or its velocity spans a
+    correction of the pose): the predicted starts lose most tracks, so they are also followed
+    from where they were, and those are kept."""
+    first = _texture()
+    flow = FlowTracker(FlowConfig(enabled=True, predict=True))
+    flow.anchor(first, K, np.eye(4), np.zeros((0, 3)), _plane_points())
+    T_true = _pose(0.5, [0.02, 0.0, 0.0])
+    res = flow.track(_view(first, T_true), K, _pose(5.0, [0.3, 0.0, 0.0]))
+    assert res is not None and res.num_inliers >= 100
+    position, angle = _errors(res.T_cam_from_cloud, T_true)
+    assert position < 0.01 and angle < 0.3, (position, angle)
 
 
 def test_no_pose_without_tracks_or_texture():
