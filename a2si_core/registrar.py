@@ -202,7 +202,8 @@ class Registrar:
                 when it holds this image and K, and stored otherwise (the same result as
                 without it; "image_backbone" and "phase" then time 0 ms).
             view_match: run the view step (``cfg.view``: the coloured cloud rendered from the
-                cloud's frame, then from the network's pose, matched to the image by
+                cloud's frame, then from the network's pose, then without a prior from a
+                ring of viewpoints around the cloud's frame, matched to the image by
                 pretrained ALIKED keypoints; its pose replaces the network's when it has
                 ``view.min_inliers`` PnP inliers) for this call; None = ``cfg.view.enabled``.
                 Needs ``colors``; a colourless cloud is registered by the network alone.
