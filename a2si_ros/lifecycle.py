@@ -109,12 +109,21 @@ class LifecycleMixin:
         self._setup_tf()
         self.busy = False          # inference is processing a set (the slot's waiting one waits)
         self._timers = [self.create_timer(p["diagnostics_period"],
-                                          g("diagnostics", self._periodic_diagnostics)),
-                        self.create_timer(BUSY_WAIT_CHECK_S, g("busy_wait", self._answer_waiting))]
+                                          g("diagnostics", self._periodic_diagnostics))]
+        self._busy_timer = None
+        self._watch_busy_wait()
         if p["status_log_period"] > 0:
             self._timers.append(self.create_timer(p["status_log_period"],
                                                   g("status_log", self._status_log)))
         self._active: list = []    # what activate creates and deactivate destroys
+
+    def _watch_busy_wait(self) -> None:
+        """The timer of ``max_busy_wait`` (``_answer_waiting``), made the first time the
+        parameter is > 0 (at configure or later); off, no timer runs."""
+        if self._busy_timer is None and self.p["max_busy_wait"] > 0:
+            self._busy_timer = self.create_timer(BUSY_WAIT_CHECK_S,
+                                                 self._guarded("busy_wait", self._answer_waiting))
+            self._timers.append(self._busy_timer)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Subscribe to the camera, the clouds and the priors; offer ~/relocalize."""
@@ -209,7 +218,7 @@ class LifecycleMixin:
         self._tf_subs = []
         for timer in getattr(self, "_timers", []):
             self.destroy_timer(timer)
-        self._timers = []
+        self._timers, self._busy_timer = [], None
         for name in ("pub_pose", "pub_cov", "pub_diag", "pub_match", "pub_tf"):
             if getattr(self, name, None) is not None:
                 self.destroy_publisher(getattr(self, name))

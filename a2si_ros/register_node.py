@@ -156,6 +156,7 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             self.sync.slop_ns = int(round(new["sync_slop"] * 1e9))
             if self.map_mode:
                 self.dropped_frames.capacity = new["catch_up_images"]
+            self._watch_busy_wait()
             self.localizer.set_params(new)
         return SetParametersResult(successful=True)
 

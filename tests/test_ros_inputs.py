@@ -160,6 +160,10 @@ def test_an_image_waiting_past_max_busy_wait_is_answered_then(make_node):
     """A camera slower than 1 / max_busy_wait: the image waiting for a busy inference gets its
     answer from the timer, not only when its successor comes; never while inference is idle
     (it is about to take it) or with max_busy_wait 0."""
+    off = make_node()
+    assert off.node._busy_timer is None                # off by default: no timer runs
+    off.node.set_parameters([Parameter("max_busy_wait", value=0.1)])
+    assert off.node._busy_timer is not None            # made when it is turned on
     n = make_node(max_busy_wait=0.1)
     sent = []
     real = n.node._publish_status
