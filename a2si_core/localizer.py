@@ -32,7 +32,7 @@ from a2si_core.map_flow import MapFlow
 from a2si_core.node_params import (align_config, flow_config, pose_filter_config, tracking_config,
                                    view_search_config)
 from a2si_core.pose_filter import PoseFilter
-from a2si_core.registrar import search_map
+from a2si_core.registrar import RegistrationResult, search_map
 from a2si_core.tracking import Tracker, TrackingState
 from a2si_core.map_view_search import MapViewSearch
 from a2si_core.view_index import ViewIndex
@@ -91,6 +91,9 @@ class Localizer:
         # crops around that seed until a pose is accepted (None: crop_margin alone)
         self.prior_uncertainty: frames.PlanarUncertainty | None = None
         self.seed_uncertainty: frames.PlanarUncertainty | None = None
+        # the external prior the current image's registration applied (inference thread
+        # only): with ``trust_initial_pose``, the pose when that registration gives none
+        self.seed_applied: np.ndarray | None = None
         # the T_base_from_camera that turned that base pose into the camera prior (its
         # horizontal offset widens the margin); None = the extrinsic parameters
         self.prior_extrinsic: np.ndarray | None = None
@@ -250,6 +253,7 @@ class Localizer:
         # (a check still in flight finishes first: the registrar is not reentrant)
         self._collect_check(wait=True)
         res, cloud_frame, note = self._register_map(image, K, stamp_ns)
+        seed, self.seed_applied = self.seed_applied, None
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
@@ -260,6 +264,11 @@ class Localizer:
             return Outcome(REJECTED, f"rejected: {unconfirmed}{note}", res, cloud_frame,
                            time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
+        if outcome.status != REGISTERED and seed is not None and self.p["trust_initial_pose"]:
+            res = _trusted(seed)
+            outcome = self._accept(stamp_ns, res, cloud_frame,
+                                   f"the initial pose, trusted (trust_initial_pose; "
+                                   f"{outcome.message})", t0)
         if outcome.status == REGISTERED and self.flow.cfg.enabled:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
                              self._map_view(res.T_cam_from_cloud, K, image.shape)[0],
@@ -278,6 +287,13 @@ class Localizer:
         if reject:
             self.on_failure()
             return Outcome(REJECTED, f"rejected: {reject}{note}", res, cloud_frame, seconds)
+        via = " (view step)" if getattr(res, "pose_source", "") == "view" else ""
+        return self._accept(stamp_ns, res, cloud_frame, f"registered with "
+                            f"{acceptance.pose_inliers(res)} inliers{via}{note}", t0)
+
+    def _accept(self, stamp_ns: int, res, cloud_frame: str, message: str, t0: float) -> Outcome:
+        """``res``'s pose accepted: the tracker, the smoother and the jump reference follow it."""
+        seconds = time.monotonic() - t0
         with self.lock:
             reinitialised = self.accepted is None or self.accepted_slack is not None
             self.accepted = (stamp_ns, res.T_cam_from_cloud, cloud_frame)
@@ -289,9 +305,7 @@ class Localizer:
             if reinitialised:               # a seed, recovery or search: nothing to blend with
                 self.smoother.reset()
             T_out = self.smoother.update(stamp_ns * 1e-9, res.T_cam_from_cloud)
-        via = " (view step)" if getattr(res, "pose_source", "") == "view" else ""
-        return Outcome(REGISTERED, f"registered with {acceptance.pose_inliers(res)} "
-                       f"inliers{via}{note}", res, cloud_frame, seconds, T_out)
+        return Outcome(REGISTERED, message, res, cloud_frame, seconds, T_out)
 
     def _flow_step(self, image: np.ndarray, K: np.ndarray, stamp_ns: int):
         """(the flow's result for this image, with the corrected pose, or None; the image in
@@ -415,6 +429,7 @@ class Localizer:
         p, tracker, stamp_s = self.p, self.tracker, stamp_ns * 1e-9
         if relocalize:
             tracker.relocalize()
+        self.seed_applied = external
         if external is not None:
             tracker.seed(stamp_s, external)
             self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
@@ -569,3 +584,13 @@ def _spacing_or_none(points: np.ndarray) -> float | None:
         return map_spacing(points)
     except ValueError:
         return None
+
+
+def _trusted(T_cam_from_map: np.ndarray) -> RegistrationResult:
+    """An initial pose accepted as given (``trust_initial_pose``): no correspondences, so its
+    covariance is unknown, and the flow anchors at the corners of the map in its view."""
+    empty = np.zeros((0, 2))
+    return RegistrationResult(
+        registered=True, T_cam_from_cloud=np.asarray(T_cam_from_map, np.float64), pixels=empty,
+        points=np.zeros((0, 3)), scores=np.zeros(0), inliers=np.zeros(0, bool), num_inliers=0,
+        inlier_ratio=0.0, pnp_seeding="the initial pose, trusted", pose_source="initial pose")

@@ -180,6 +180,12 @@ PARAMETERS: dict[str, tuple] = {
                         "is tracked from where the camera is now; 0 = off (the default: on "
                         "unseen rooms 10 gave more images within 10 cm but also carried a "
                         "wrong search pose along, docs/experiments.md)", (0, 1000), False),
+    "trust_initial_pose": (False, "map mode: when the image after an initial pose "
+                           "(prior_pose_topic, /initialpose) gets no registration, that pose "
+                           "is accepted as its own and the optical flow follows from it; for "
+                           "a map without colours (a lidar's) and an exact start, e.g. a "
+                           "robot at its dock: a wrong initial pose is then followed as "
+                           "given, with nothing to correct it", None, False),
     "flow_predict": (True, "map mode, optical flow: start each track where the motion "
                      "model's predicted pose moves it, not where it was (for images far "
                      "apart, as after a slow registration; on unseen rooms at 6 Hz 162 "

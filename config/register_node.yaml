@@ -207,6 +207,11 @@ register_node:
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.
     flow_check_interval: 10
+    # When the image after an initial pose (prior_pose_topic, /initialpose) gets no
+    # registration, accept that pose as its own and follow it by optical flow: for a map
+    # without colours and an exact start (a robot at its dock). A wrong initial pose is then
+    # followed as given, with nothing to correct it.
+    trust_initial_pose: false
     # Optical flow: start each track where the motion model's predicted pose moves it, not
     # where it was (images far apart, as after a slow registration: on eight unseen rooms at
     # 6 Hz, 162 instead of 153 of 240 images within 10 cm).

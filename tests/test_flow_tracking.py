@@ -202,6 +202,43 @@ def test_the_localizer_registers_once_then_follows_the_flow():
     assert reg.calls == 3
 
 
+class _NoPose(_Registrar):
+    """A registrar that never finds the pose (the network in a room it never saw, on a map
+    without colours)."""
+
+    def register(self, *args, **kwargs):
+        self.calls += 1
+        return SimpleNamespace(registered=False, reason="too few matches",
+                               T_cam_from_cloud=np.eye(4), points=np.zeros((0, 3)),
+                               inliers=np.zeros(0, bool), num_inliers=0, inlier_ratio=0.0,
+                               pnp_iterations=10, pnp_seeding="no prior")
+
+
+@pytest.mark.parametrize("trust", [False, True])
+def test_a_trusted_initial_pose_is_followed_when_no_registration_confirms_it(trust):
+    first = _texture()
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
+         "trust_initial_pose": trust}
+    loc = Localizer(_NoPose(), p, map_mode=True)
+    loc.set_map(_plane_points().astype(np.float32), None, "map")      # no colours
+    loc.set_prior(np.eye(4))
+    out = loc.localize(np.dstack([first] * 3), K, SECOND)
+    if not trust:
+        assert out.status != REGISTERED and not loc.flow.tracks.active
+        return
+    assert out.status == REGISTERED and "the initial pose, trusted" in out.message
+    assert np.allclose(out.T_cam_from_cloud, np.eye(4)) and loc.flow.tracks.active
+    T_true = _pose(1.0, [0.03, 0.0, 0.0])
+    out = loc.localize(np.dstack([_view(first, T_true)] * 3), K, SECOND + SECOND // 10)
+    assert out.status == REGISTERED and "optical flow" in out.message, out.message
+    position, angle = _errors(out.T_cam_from_cloud, T_true)
+    assert position < 0.01 and angle < 0.3
+    # only the image right after an initial pose: a later one that loses the flow is not
+    # given the motion model's guess
+    out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + 2 * SECOND // 10)
+    assert out.status != REGISTERED
+
+
 class _SlowRegistrar(_Registrar):
     def register(self, *args, **kwargs):
         time.sleep(0.3)                   # slower than _CATCH_UP_AFTER_S
