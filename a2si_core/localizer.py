@@ -94,8 +94,6 @@ class Localizer:
         # the external prior the current image's registration applied (inference thread
         # only): with ``trust_initial_pose``, the pose when that registration gives none
         self.seed_applied: np.ndarray | None = None
-        # the flow followed the last image's tracks and lost them (inference thread only)
-        self.flow_lost = False
         # the T_base_from_camera that turned that base pose into the camera prior (its
         # horizontal offset widens the margin); None = the extrinsic parameters
         self.prior_extrinsic: np.ndarray | None = None
@@ -254,10 +252,6 @@ class Localizer:
         # no flow pose: the network registers the image and (re-)anchors the flow's tracks
         # (a check still in flight finishes first: the registrar is not reentrant)
         self._collect_check(wait=True)
-        if flow_res is None:
-            aligned = self._align_lost_flow(image, gray, K, stamp_ns, t0)
-            if aligned is not None:
-                return aligned
         res, cloud_frame, note = self._register_map(image, K, stamp_ns)
         seed, self.seed_applied = self.seed_applied, None
         if res is None:
@@ -279,28 +273,6 @@ class Localizer:
             self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
                              self._map_view(res.T_cam_from_cloud, K, image.shape)[0],
                              aligned is not None)
-        return outcome
-
-    def _align_lost_flow(self, image: np.ndarray, gray, K: np.ndarray, stamp_ns: int,
-                         t0: float) -> Outcome | None:
-        """``flow_lost_align``: the flow lost its tracks on this image while TRACKING, so the
-        prediction aligned to the map's colours (~0.1 s) takes the registration's place
-        (~0.5 s) when it aligns and the gate accepts it, and anchors the tracks anew; None
-        otherwise (the image is then registered)."""
-        if not (self.p["flow_lost_align"] and self.flow_lost and self.map_colors is not None
-                and self.flow.aligner.cfg.enabled):
-            return None
-        predicted = self.tracker.prior(stamp_ns * 1e-9)
-        if predicted is None:
-            return None
-        view = self._map_view(predicted, K, image.shape)
-        res, _, note = self.flow.align_prediction(gray, K, predicted, view)
-        if res is None or self.rejection(stamp_ns, res, self.map_frame):
-            return None
-        outcome = self._accept(stamp_ns, res, self.map_frame,
-                               f"the prediction aligned to the map's colours, the flow having "
-                               f"lost its tracks ({len(res.points)} points{note})", t0)
-        self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points, view[0], True)
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -346,12 +318,10 @@ class Localizer:
         with self.lock:
             # set by set_map, set_prior, request_relocalize and restart alike
             stale, self.flow_stale = self.flow_stale, False
-        self.flow_lost = False
         if stale or self.tracker.state is not TrackingState.TRACKING:
             self.flow.reset()
             return None, gray, None
         res, T_flow = self.flow.track(gray, K, self.tracker.prior(stamp_ns * 1e-9))
-        self.flow_lost = res is None
         return res, gray, T_flow
 
     def _flow_pose(self, image: np.ndarray, gray: np.ndarray, K: np.ndarray, stamp_ns: int,

@@ -186,10 +186,6 @@ PARAMETERS: dict[str, tuple] = {
                            "a map without colours (a lidar's) and an exact start, e.g. a "
                            "robot at its dock: a wrong initial pose is then followed as "
                            "given, with nothing to correct it", None, False),
-    "flow_lost_align": (False, "map mode, a map with colours and map_alignment: when the "
-                        "optical flow loses its tracks, the predicted pose aligned to the "
-                        "map's colours (~0.1 s) takes the registration's place (~0.5 s) when "
-                        "it aligns", None, False),
     "flow_predict": (True, "map mode, optical flow: start each track where the motion "
                      "model's predicted pose moves it, not where it was (for images far "
                      "apart, as after a slow registration; on unseen rooms at 6 Hz 162 "

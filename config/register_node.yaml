@@ -212,10 +212,6 @@ register_node:
     # without colours and an exact start (a robot at its dock). A wrong initial pose is then
     # followed as given, with nothing to correct it.
     trust_initial_pose: false
-    # Maps with colours and map_alignment: when the optical flow loses its tracks, align
-    # the predicted pose to the map's colours (~0.1 s) instead of registering the image
-    # (~0.5 s), when it aligns.
-    flow_lost_align: false
     # Optical flow: start each track where the motion model's predicted pose moves it, not
     # where it was (images far apart, as after a slow registration: on eight unseen rooms at
     # 6 Hz, 162 instead of 153 of 240 images within 10 cm).

@@ -115,36 +115,6 @@ def test_the_localizer_aligns_a_registration_when_the_map_has_colours(with_color
         assert position == pytest.approx(0.08, abs=1e-6) and "aligned" not in out.message
 
 
-@pytest.mark.parametrize("on", [False, True])
-def test_a_lost_flow_is_replaced_by_the_aligned_prediction(on):
-    """flow_lost_align: the flow loses its tracks (an image farther than Lucas-Kanade
-    follows), and the motion model's prediction, aligned to the map's colours, is the pose
-    instead of a registration; off, the image is registered."""
-    texture = _texture()
-    points, colors = _colored_plane(texture)
-    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
-         "flow_predict": False, "map_alignment": True, "map_alignment_interval": 0,
-         "flow_check_interval": 0, "flow_lost_align": on}
-    reg = _Registrar(np.eye(4), np.eye(4), np.eye(4))
-    loc = Localizer(reg, p, map_mode=True)
-    loc.set_map(points.astype(np.float32), colors, "map")
-    loc.set_prior(np.eye(4))
-    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
-    for step in (1, 2):                          # a constant velocity, followed by the flow
-        out = loc.localize(np.dstack([_view(texture, _pose(0.5 * step, [0.02 * step, 0, 0]))] * 3),
-                           K, SECOND + step * SECOND // 10)
-        assert "optical flow" in out.message, out.message
-    # half a second on at the same velocity: 0.1 m, too far for the flow from where it was
-    T_true = _pose(3.5, [0.14, 0.0, 0.0])
-    out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K, SECOND + 7 * SECOND // 10)
-    assert out.status == REGISTERED
-    if not on:
-        assert reg.calls == 2 and "prediction aligned" not in out.message
-        return
-    assert reg.calls == 1 and "the prediction aligned to the map's colours" in out.message
-    assert _errors(out.T_cam_from_cloud, T_true)[0] < 0.015 and loc.flow.tracks.active
-
-
 @pytest.mark.parametrize("background", [False, True])
 def test_one_flow_pose_in_interval_is_aligned_and_corrects_the_flow(background):
     texture = _texture()
