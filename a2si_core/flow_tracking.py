@@ -266,11 +266,11 @@ class FlowTracker:
         was); None before any pose."""
         if self.T is None:
             return None
-        cams = [self.points @ T[:3, :3].T + T[:3, 3] for T in (prior, self.T)]
-        ok = (cams[0][:, 2] > _MIN_PREDICTED_DEPTH_M) & (cams[1][:, 2] > _MIN_PREDICTED_DEPTH_M)
+        (uv_prior, z_prior), (uv_last, z_last) = (project(K, transform_points(T, self.points))
+                                                  for T in (prior, self.T))
+        ok = (z_prior > _MIN_PREDICTED_DEPTH_M) & (z_last > _MIN_PREDICTED_DEPTH_M)
         start = self.pixels.astype(np.float64)
-        uv = [c[ok, :2] / c[ok, 2:] @ K[:2, :2].T + K[:2, 2] for c in cams]
-        start[ok] += uv[0] - uv[1]
+        start[ok] += uv_prior[ok] - uv_last[ok]
         return start.astype(np.float32)
 
     def _keep(self, mask: np.ndarray, pixels: np.ndarray) -> None:

@@ -41,6 +41,18 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out.astype(dtype, copy=False)
 
 
+def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(4, 4) T_frame_from_cam of an OpenCV camera (x right, y down, z forward) at
+    ``position`` looking at ``target``, upright: its image's up along ``up`` (all in the
+    frame's coordinates)."""
+    position = np.asarray(position, np.float64)
+    z = np.asarray(target, np.float64) - position
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    x /= np.linalg.norm(x)
+    return make_transform(np.stack([x, np.cross(z, x), z], axis=1), position)
+
+
 def project(K: np.ndarray, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole projection. Returns (N,2) pixels (u, v) and (N,) depth z; z<=0 gives inf pixels."""
     points_cam = np.asarray(points_cam, dtype=np.float64)

@@ -12,9 +12,9 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 560 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
-around the prediction, recovery, search, the catch-up after a slow registration, the gate's
-bookkeeping) reads in one place, a method a step; the maths are in the modules it calls
+About 600 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+around the prediction, recovery, search, the catch-up after a slow registration, a trusted
+initial pose, the gate's bookkeeping) reads in one place, a method a step; the maths are in the modules it calls
 (map_flow, map_alignment, acceptance, tracking, localization).
 """
 from __future__ import annotations
@@ -265,7 +265,10 @@ class Localizer:
                            time.monotonic() - t0)
         outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
         if outcome.status != REGISTERED and seed is not None and self.p["trust_initial_pose"]:
-            res = _trusted(seed)
+            # no correspondences: its covariance is unknown, and the flow anchors at the
+            # corners of the map in its view
+            res = RegistrationResult.without_matches(True, seed, pose_source="initial pose",
+                                                     pnp_seeding="the initial pose, trusted")
             outcome = self._accept(stamp_ns, res, cloud_frame,
                                    f"the initial pose, trusted (trust_initial_pose; "
                                    f"{outcome.message})", t0)
@@ -584,13 +587,3 @@ def _spacing_or_none(points: np.ndarray) -> float | None:
         return map_spacing(points)
     except ValueError:
         return None
-
-
-def _trusted(T_cam_from_map: np.ndarray) -> RegistrationResult:
-    """An initial pose accepted as given (``trust_initial_pose``): no correspondences, so its
-    covariance is unknown, and the flow anchors at the corners of the map in its view."""
-    empty = np.zeros((0, 2))
-    return RegistrationResult(
-        registered=True, T_cam_from_cloud=np.asarray(T_cam_from_map, np.float64), pixels=empty,
-        points=np.zeros((0, 3)), scores=np.zeros(0), inliers=np.zeros(0, bool), num_inliers=0,
-        inlier_ratio=0.0, pnp_seeding="the initial pose, trusted", pose_source="initial pose")

@@ -131,8 +131,7 @@ class MapFlow:
         """The network gave no pose, or one the gate refuses: (a registered result of
         ``T_predicted`` aligned to the map's colours, the alignment, its note), or (None,
         None, note) when it does not align."""
-        res = RegistrationResult(True, T_predicted, np.zeros((0, 2)), np.zeros((0, 3)),
-                                 np.zeros(0), np.zeros(0, bool), 0, 0.0)
+        res = RegistrationResult.without_matches(True, T_predicted)
         out, note, _ = self.align(image, K, res, view)
         if out is None:
             return None, None, note

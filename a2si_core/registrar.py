@@ -98,6 +98,14 @@ class RegistrationResult:
     pose_source: str = "network"
     view_inliers: int = 0
 
+    @classmethod
+    def without_matches(cls, registered: bool, T_cam_from_cloud: np.ndarray,
+                        **fields) -> "RegistrationResult":
+        """A result with no correspondences (M = 0): an unregistered one, or a pose that came
+        from elsewhere (an alignment, a trusted initial pose); ``fields`` as above."""
+        return cls(registered, np.asarray(T_cam_from_cloud, np.float64), np.zeros((0, 2)),
+                   np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool), 0, 0.0, **fields)
+
 
 @dataclass
 class ImageCache:
@@ -435,8 +443,9 @@ def _check_prior(T: np.ndarray) -> np.ndarray:
 
 def _unregistered(reason: str, timings: dict[str, float], removed: int, num_far: int
                   ) -> RegistrationResult:
-    return RegistrationResult(False, np.eye(4), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0),
-                              np.zeros(0, bool), 0, 0.0, timings, reason, removed, num_far)
+    return RegistrationResult.without_matches(False, np.eye(4), timings_ms=timings, reason=reason,
+                                              num_invalid_points=removed,
+                                              num_outlier_points=num_far)
 
 
 def _timed_pyramid(points, cfg: ModelConfig, colors: np.ndarray | None):

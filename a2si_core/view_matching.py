@@ -46,7 +46,7 @@ import torch
 from a2si_core.config import PnPConfig, ViewMatchConfig
 from a2si_core.data.novel_views import (ColoredCloud, RenderConfig, render_view, scaled_intrinsics,
                                         scaled_size)
-from a2si_core.geometry import invert_transform, lift_pixels
+from a2si_core.geometry import invert_transform, lift_pixels, look_at
 from a2si_core.localization import pose_jump
 from a2si_core.map_alignment import map_spacing
 from a2si_core.model.matching import mutual_topk_mask
@@ -254,18 +254,9 @@ def ring_viewpoints(points: np.ndarray, offset: float) -> list[np.ndarray]:
     depth = float(pivot[2])
     if not depth > _RING_MIN_DEPTH_M:
         return []
-    viewpoints = []
-    for dx, dy in _RING:
-        centre = offset * depth * np.array([dx, dy, 0.0])
-        z = pivot - centre
-        z /= np.linalg.norm(z)
-        x = np.cross([0.0, 1.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        T_cloud_from_cam = np.eye(4)
-        T_cloud_from_cam[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-        T_cloud_from_cam[:3, 3] = centre
-        viewpoints.append(invert_transform(T_cloud_from_cam))
-    return viewpoints
+    return [invert_transform(look_at(offset * depth * np.array([dx, dy, 0.0]), pivot,
+                                     [0.0, -1.0, 0.0]))
+            for dx, dy in _RING]
 
 
 def _mutual_nearest(desc0: torch.Tensor, desc1: torch.Tensor, min_similarity: float

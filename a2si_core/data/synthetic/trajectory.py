@@ -4,16 +4,15 @@ from __future__ import annotations
 import numpy as np
 
 from a2si_core.data.synthetic.room import Room
+from a2si_core import geometry
 from a2si_core.geometry import make_transform
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll: float = 0.0) -> np.ndarray:
-    """T_room_from_cam of an OpenCV camera at ``position`` looking at ``target`` (room z up)."""
-    z = target - position
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
+    """T_room_from_cam of an OpenCV camera at ``position`` looking at ``target`` (room z up),
+    turned by ``roll`` (rad) about its axis."""
+    T = geometry.look_at(position, target, [0.0, 0.0, 1.0])
+    x, y, z = T[:3, :3].T
     c, s = np.cos(roll), np.sin(roll)
     x, y = c * x + s * y, -s * x + c * y
     return make_transform(np.stack([x, y, z], 1), position)
