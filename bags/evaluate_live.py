@@ -148,6 +148,17 @@ def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
     return 0
 
 
+def _answered(poses: dict, diagnostics: list[tuple[float, dict]]) -> int:
+    """How many published images the node has answered: a pose or a report of its own, plus
+    the drops its counters hold that got no report of their own (an unsynchronised image).
+    A busy drop is both reported and counted; counting it twice ended the drain while the
+    last image was still being processed (2026-12-25)."""
+    outcomes = _outcomes(diagnostics)
+    reported_drops = sum(1 for _, reason in outcomes.values() if reason in BUSY_DROPS)
+    return (len(set(poses) | set(outcomes))
+            + max(0, _image_drops(diagnostics) - reported_drops))
+
+
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
                   out_dir: str | Path | None = None, node_args: list[str] | None = None,
                   pose_topic: str = NODE_POSE_TOPIC, domain_id: int | None = None,
@@ -296,8 +307,7 @@ def _drain(proc, recorder: _Recorder) -> None:
     deadline, last_done = time.time() + DRAIN_TIMEOUT_S, 0
     while time.time() < deadline and proc.poll() is None:
         with recorder.lock:
-            done = (len(set(recorder.poses) | set(_outcomes(recorder.diagnostics)))
-                    + _image_drops(recorder.diagnostics))
+            done = _answered(recorder.poses, recorder.diagnostics)
         if done >= len(recorder.published):
             break
         if done != last_done:          # still answering: keep waiting
