@@ -210,6 +210,10 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             self._bad_input("pair", DiagnosticStatus.ERROR, f"refused by the registrar: {exc}",
                             frame.stamp_ns)
         except Exception as exc:  # the node must outlive any single bad frame
+            if not self.context.ok():
+                # shut down under this inference (Ctrl-C): its publish failed, and nothing
+                # can be answered or is wrong with the image
+                return
             localizer.on_failure()
             self.counts["errors"] += 1
             self.get_logger().error(f"registration failed: {exc}\n{traceback.format_exc()}")

@@ -326,6 +326,19 @@ def test_degenerate_clouds_reach_inference_as_outcomes_not_internal_errors(make_
     _served_after(n)
 
 
+def test_shutdown_under_an_inference_ends_it_quietly(make_node, monkeypatch):
+    n = make_node()
+    n.node.slot.put(_frame(n, CLOUD))
+
+    def shut_down_then_fail(frame):     # Ctrl-C while the image is in inference
+        rclpy.try_shutdown(context=n.ctx)
+        raise RuntimeError("Failed to publish: publisher's context is invalid")
+    monkeypatch.setattr(n.node, "_process", shut_down_then_fail)
+    mark = len(n.statuses)
+    n.node._infer()                     # before the fix, its error report raised again here
+    assert n.node.counts["errors"] == 0 and n.statuses[mark:] == []
+
+
 # ----------------------------------------------------------------------------- Registrar
 
 @pytest.fixture(scope="module")
