@@ -174,12 +174,12 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
-    "catch_up_images": (0, "map mode, optical flow: after a registration slower than 0.25 s "
+    "catch_up_images": (10, "map mode, optical flow: after a registration slower than 0.25 s "
                         "the flow follows up to this many of the images dropped meanwhile "
                         "(evenly spread, nothing published for them), so that the next image "
-                        "is tracked from where the camera is now; 0 = off (the default: on "
-                        "unseen rooms 10 gave more images within 10 cm but also carried a "
-                        "wrong search pose along, docs/experiments.md)", (0, 1000), False),
+                        "is tracked from where the camera is now (on 16 live runs of unseen "
+                        "rooms at 10 Hz: 568 instead of 421 of 800 images within 10 cm, "
+                        "docs/experiments.md); 0 = off", (0, 1000), False),
     "trust_initial_pose": (False, "map mode: when the image after an initial pose "
                            "(prior_pose_topic, /initialpose) gets no registration, that pose "
                            "is accepted as its own and the optical flow follows from it; for "

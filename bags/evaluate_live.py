@@ -138,25 +138,16 @@ def _outcomes(diagnostics: list[tuple[float, dict]]) -> dict[int, tuple[float, s
     return out
 
 
-def _image_drops(diagnostics: list[tuple[float, dict]]) -> int:
-    """Images the node discarded unprocessed (busy or unsynchronised), from its last report."""
-    for _, v in reversed(diagnostics):
-        if "dropped.busy" in v:
-            return sum(int(n) for k, n in v.items()
-                       if (k == "dropped.busy" or k.startswith("dropped.image.")) and
-                       str(n).isdigit())
-    return 0
-
-
 def _answered(poses: dict, diagnostics: list[tuple[float, dict]]) -> int:
-    """How many published images the node has answered: a pose or a report of its own, plus
-    the drops its counters hold that got no report of their own (an unsynchronised image).
-    A busy drop is both reported and counted; counting it twice ended the drain while the
-    last image was still being processed (2026-12-25)."""
+    """Images answered: a pose or a report each, plus the drops in the node's last counters
+    (busy, unsynchronised) with no report of their own (a busy drop has both; counted twice,
+    it ended the drain early: 2026-12-25)."""
     outcomes = _outcomes(diagnostics)
-    reported_drops = sum(1 for _, reason in outcomes.values() if reason in BUSY_DROPS)
-    return (len(set(poses) | set(outcomes))
-            + max(0, _image_drops(diagnostics) - reported_drops))
+    counted = next((sum(int(n) for k, n in v.items() if str(n).isdigit() and
+                        (k == "dropped.busy" or k.startswith("dropped.image.")))
+                    for _, v in reversed(diagnostics) if "dropped.busy" in v), 0)
+    reported = sum(reason in BUSY_DROPS for _, reason in outcomes.values())
+    return len(set(poses) | set(outcomes)) + max(0, counted - reported)
 
 
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,

@@ -198,11 +198,11 @@ register_node:
     flow_tracking: true
     # After a registration slower than 0.25 s (the first, a search, a recovery), the flow
     # follows up to this many of the images dropped meanwhile (evenly spread; nothing is
-    # published for them), so the next image is tracked from where the camera is. 0 = off,
-    # the default: on eight live runs of unseen rooms 10 posed 197 instead of 133 of 400
-    # images within 10 cm, but carried one wrong search pose along (6 poses > 0.5 m off
-    # instead of 1; docs/experiments.md, 2026-12-24 eighth session).
-    catch_up_images: 0
+    # published for them), so the next image is tracked from where the camera is. On 16 live
+    # runs of unseen rooms at 10 Hz, 10 posed 568 instead of 421 of 800 images within 10 cm,
+    # and none > 0.5 m off instead of 7 (docs/experiments.md, 2026-12-25 tenth session).
+    # 0 = off.
+    catch_up_images: 10
     # Optical flow: one image in this many is also registered by the network; the flow keeps
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.
