@@ -218,23 +218,23 @@ class Localizer:
                                   and self.tracker.state is TrackingState.TRACKING)
         return out
 
-    def catch_up(self, image: np.ndarray, K: np.ndarray, stamp_ns: int) -> bool:
+    def catch_up(self, image: np.ndarray, K: np.ndarray, stamp_ns: int) -> Outcome | None:
         """Map mode, after a registration slower than ``_CATCH_UP_AFTER_S``
         (``slow_registration``): carry the optical flow through ``image``, one the node
         dropped while that registration ran (oldest first, undistorted), so that the next
         image is tracked from where the camera is, not registered at a prediction that old.
-        Nothing is published for it. False (and no more catching up until the next slow
-        registration) when the flow cannot follow it."""
+        Returns the image's outcome, REGISTERED (the node may publish it late); None (and no
+        more catching up until the next slow registration) when the flow cannot follow it."""
         if not (self.slow_registration and self.flow.cfg.enabled):
-            return False
+            return None
         t0 = time.monotonic()
         flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
         if flow_res is None or self.rejection(stamp_ns, flow_res, self.map_frame):
             self.slow_registration = False
-            return False
+            return None
         out = self._flow_pose(image, gray, K, stamp_ns, flow_res, T_flow, t0)
         self.slow_registration = out.status == REGISTERED
-        return self.slow_registration
+        return out if self.slow_registration else None
 
     def _localize(self, image: np.ndarray, K: np.ndarray, stamp_ns: int, cloud, cloud_frame,
                   cloud_colors, cloud_prior) -> Outcome:

@@ -59,6 +59,7 @@ from a2si_ros.conversions import (ConversionError, make_pose_stamped,
 from a2si_ros.diagnostics import DiagnosticsMixin
 from a2si_ros.inputs import T_OPTICAL_FROM_BODY, Frame, InputsMixin
 from a2si_ros.lifecycle import LifecycleMixin
+from a2si_ros.sync import LATE_POSE
 from a2si_ros.tf import TfMixin
 
 __all__ = ["PARAMETERS", "T_OPTICAL_FROM_BODY", "Frame", "RegisterNode", "main"]
@@ -292,13 +293,19 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
 
     def _catch_up(self, frames: list[Frame]) -> None:
         """After a slow registration, the flow follows the images dropped meanwhile, oldest
-        first (``Localizer.catch_up``; nothing is published for them, they were answered as
-        dropped), until one cannot be followed."""
+        first (``Localizer.catch_up``), until one cannot be followed. They were answered as
+        dropped; with ``publish_caught_up`` their poses are published now, late."""
         for f in frames:
             try:
                 image = self._undistorted(f)
-                if not self.localizer.catch_up(image, f.K, f.stamp_ns):
+                out = self.localizer.catch_up(image, f.K, f.stamp_ns)
+                if out is None:
                     return
+                if self.p["publish_caught_up"]:
+                    self._publish_pose(f, image, out.res, out.T_cam_from_cloud, out.cloud_frame)
+                    self.rates["pose"].tick()
+                    self._outcome(f, DiagnosticStatus.OK, f"{LATE_POSE}: {out.message}", out.res,
+                                  out.seconds)
             except Exception as exc:  # a dropped image must not cost the newest one
                 self.get_logger().warn(f"catching up through a dropped image failed: {exc}")
                 return

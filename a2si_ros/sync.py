@@ -34,6 +34,9 @@ BUSY_DROP = ("dropped: a newer image came while the node was busy (keep-latest: 
 WAIT_DROP = ("dropped: the node was still busy max_busy_wait after the image's stamp "
              "(keep-latest: the next image is registered instead)")
 BUSY_DROPS = (BUSY_DROP, WAIT_DROP)
+# The outcome that follows such an answer when the flow caught up through the image after a
+# slow registration and ``publish_caught_up`` published its pose (a pose, late).
+LATE_POSE = "registered late (the flow caught up through it after a slow registration)"
 
 
 class ApproximateSync:

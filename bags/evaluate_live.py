@@ -31,7 +31,7 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.environment import ros_environment
 from a2si_ros.sync import BUSY_DROPS
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
-from bags.records import FrameRecord, frame_record, map_from_cloud
+from bags.records import LATE, FrameRecord, frame_record, map_from_cloud
 from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
                          read_static_transforms)
 
@@ -308,8 +308,8 @@ def _drain(proc, recorder: _Recorder) -> None:
 
 def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, published: dict,
                 diagnostics: list[tuple[float, dict]]) -> list[FrameRecord]:
-    """Each image of the bag scored by what the node answered: a pose (registered), a
-    report without one (failed), or nothing (dropped)."""
+    """Each image of the bag scored by what the node answered: a pose (registered; late after
+    a drop answer), a report without one (failed, or dropped), or nothing (dropped)."""
     failed = _outcomes(diagnostics)
     reports = _reports(diagnostics)
     # Scored in a second pass over the bag, so a long bag is never held in memory.
@@ -321,17 +321,21 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
         if got is not None:
             wall, frame_id, T_frame_from_cam = got
             T_est = _to_cam_from_cloud(frame_id, T_frame_from_cam, f.cloud_frame, static)
-            latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
+            latency = (wall - published.get(f.stamp_ns, math.nan)) * 1e3
             inliers = reports.get(f.stamp_ns, {}).get("inliers", "-1")
-            records.append(frame_record(i, f, t0, T_est, "registered", latency,
-                                        int(inliers) if inliers.isdigit() else -1, "",
-                                        T_map_from_cloud))
+            status, reason, first_latency = "registered", "", latency
+            first = failed.get(f.stamp_ns)
+            if first is not None and first[1] in BUSY_DROPS and first[0] < wall:
+                status, reason = "late", LATE     # answered as dropped first (publish_caught_up)
+                first_latency = (first[0] - published.get(f.stamp_ns, math.nan)) * 1e3
+            records.append(frame_record(i, f, t0, T_est, status, first_latency,
+                                        int(inliers) if inliers.isdigit() else -1, reason,
+                                        T_map_from_cloud, latency))
         elif f.stamp_ns in failed:
             wall, reason = failed[f.stamp_ns]
-            latency = (wall - published[f.stamp_ns]) * 1e3 if f.stamp_ns in published else math.nan
+            latency = (wall - published.get(f.stamp_ns, math.nan)) * 1e3
             inliers = reports.get(f.stamp_ns, {}).get("inliers", "0")
-            # an image the node dropped unprocessed, and said so at once
-            status = "dropped" if reason in BUSY_DROPS else "failed"
+            status = "dropped" if reason in BUSY_DROPS else "failed"  # dropped: said at once
             records.append(frame_record(i, f, t0, None, status, latency,
                                         int(inliers) if inliers.isdigit() else 0, reason,
                                         T_map_from_cloud))

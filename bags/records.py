@@ -27,12 +27,13 @@ class FrameRecord:
     frame: int                    # position of the image in the bag
     stamp_ns: int
     t_s: float                    # seconds since the bag's first image
-    status: str                   # "registered" | "failed" | "dropped"
+    status: str                   # "registered" | "late" | "failed" | "dropped"
     success: bool                 # registered and RMSE < 10 cm
     rmse_m: float
     rre_deg: float
     rte_m: float
-    latency_ms: float             # offline: registration wall time; live: publish -> answer
+    latency_ms: float             # offline: registration wall time; live: publish -> first answer
+    pose_latency_ms: float        # live: publish -> pose (a late one's is later); NaN: no pose
     num_inliers: int              # PnP inliers (live: from the node's report; -1 unknown)
     reason: str
     gt_x: float                   # camera centre in the map frame (ground truth)
@@ -41,6 +42,11 @@ class FrameRecord:
     est_x: float                  # camera centre in the map frame (estimate), NaN if none
     est_y: float
     est_z: float
+
+
+# The reason of a "late" record (live): answered as dropped at once, then posed when the
+# flow caught up through it after a slow registration (the node's publish_caught_up).
+LATE = "late: answered as dropped, then posed when the flow caught up through it"
 
 
 def map_from_cloud(static: dict, cloud_frame: str) -> np.ndarray:
@@ -66,10 +72,12 @@ def _rmse_points(f: BagFrame) -> np.ndarray:
 
 def frame_record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status: str,
                  latency_ms: float, num_inliers: int, reason: str,
-                 T_map_from_cloud: np.ndarray) -> FrameRecord:
+                 T_map_from_cloud: np.ndarray,
+                 pose_latency_ms: float | None = None) -> FrameRecord:
     """Image ``i`` of the bag (``f``) scored: ``T_est`` (T_cam_from_cloud, None = no pose)
     against its ground truth; camera centres in the map frame through ``T_map_from_cloud``;
-    ``t0`` is the first image's stamp. No ground truth is a ``ValueError``."""
+    ``t0`` is the first image's stamp; ``pose_latency_ms`` None: ``latency_ms`` when posed.
+    No ground truth is a ``ValueError``."""
     nan = math.nan
     if f.T_cam_from_cloud_gt is None:
         raise ValueError(f"image {i} (stamp {f.stamp_ns}) has no /ground_truth/pose in its "
@@ -81,6 +89,8 @@ def frame_record(i: int, f: BagFrame, t0: int, T_est: np.ndarray | None, status:
     return FrameRecord(frame=i, stamp_ns=f.stamp_ns, t_s=(f.stamp_ns - t0) / 1e9,
                        status=status, success=bool(rec["RR"] > 0), rmse_m=rec["RMSE"],
                        rre_deg=rec["RRE"], rte_m=rec["RTE"], latency_ms=latency_ms,
+                       pose_latency_ms=(pose_latency_ms if pose_latency_ms is not None else
+                                        latency_ms if T_est is not None else nan),
                        num_inliers=num_inliers, reason=reason,
                        gt_x=gt_c[0], gt_y=gt_c[1], gt_z=gt_c[2],
                        est_x=est_c[0], est_y=est_c[1], est_z=est_c[2])

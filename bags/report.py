@@ -27,17 +27,19 @@ def _stats(values) -> tuple[float, float]:
 
 def summarize(records: list[FrameRecord], live: bool, extras: dict | None = None) -> dict:
     """The summary of one evaluation: counts, pose fraction, RR, RRE/RTE mean and median over
-    the successful frames, latency mean/median/p90 of the images the node processed (posed or
-    failed; not the drops it answered at once), the share of images answered (a pose, a
-    failure or a drop) within ``ANSWER_MS``; ``extras`` (live: the node's counts, replay
-    time...) merged in."""
+    the successful frames (late poses included), latency mean/median/p90 of the images the
+    node processed (posed or failed; not the drops it answered at once, nor their late poses,
+    whose count and median latency are given apart), the share of images answered first (a
+    pose, a failure or a drop) within ``ANSWER_MS``; ``extras`` (live: the node's counts,
+    replay time...) merged in."""
     n = len(records)
     ok = [r for r in records if r.success]
-    registered = sum(r.status == "registered" for r in records)
+    registered = sum(r.status in ("registered", "late") for r in records)
     rre_mean, rre_median = _stats(r.rre_deg for r in ok)
     rte_mean, rte_median = _stats(r.rte_m for r in ok)
     lats = [r.latency_ms for r in records
-            if r.status != "dropped" and not math.isnan(r.latency_ms)]
+            if r.status in ("registered", "failed") and not math.isnan(r.latency_ms)]
+    _, late_median = _stats(r.pose_latency_ms for r in records if r.status == "late")
     answered = sum(r.latency_ms <= ANSWER_MS for r in records if not math.isnan(r.latency_ms))
     lat_mean, lat_median = _stats(lats)
     out = {
@@ -52,6 +54,8 @@ def summarize(records: list[FrameRecord], live: bool, extras: dict | None = None
         "RTE_mean": rte_mean, "RTE_median": rte_median,
         "failed": sum(r.status == "failed" for r in records),
         "dropped": sum(r.status == "dropped" for r in records),
+        "late": sum(r.status == "late" for r in records),
+        "late_pose_ms_median": late_median,
         "latency_ms_mean": lat_mean, "latency_ms_median": lat_median,
         "latency_ms_p90": float(np.percentile(lats, 90)) if lats else math.nan,
         f"answered_within_{ANSWER_MS:.0f}ms": answered / n if n else math.nan,
@@ -111,7 +115,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     gt = np.array([[r.gt_x, r.gt_y, r.gt_z] for r in records]) @ basis
     est = np.array([[r.est_x, r.est_y, r.est_z] for r in records]) @ basis
     ok = np.array([r.success for r in records])
-    has = np.array([r.status == "registered" for r in records])
+    has = np.array([r.status in ("registered", "late") for r in records])
 
     lo, hi, shown, outside = trajectory_view(gt, np.where(has[:, None], est, np.nan))
 
@@ -151,7 +155,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     a2.set_xlabel("bag time (s)")
     for ax_ in (a1, a2):
         for r in records:
-            if r.status != "registered":
+            if r.status not in ("registered", "late"):
                 ax_.axvline(r.t_s, color="tab:red" if r.status == "failed" else "0.7",
                             lw=0.8, alpha=0.6)
         ax_.set_ylim(bottom=0)
@@ -180,5 +184,8 @@ def print_summary(s: dict) -> None:
           f"{_fmt(s['latency_ms_p90'], '.0f')} ms)   failed {s['failed']}   dropped "
           f"{s['dropped']}   answered within {ANSWER_MS:.0f} ms "
           f"{_fmt(100 * s[f'answered_within_{ANSWER_MS:.0f}ms'], '.0f')} %")
+    if s.get("late"):
+        print(f"  late poses {s['late']} (answered as dropped, posed when the flow caught up "
+              f"through them; median {_fmt(s['late_pose_ms_median'], '.0f')} ms after the image)")
     if s.get("initial_pose", "none") != "none":
         print(f"  initial pose: {s['initial_pose']} (the node did not search the map for it)")

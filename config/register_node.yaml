@@ -203,6 +203,10 @@ register_node:
     # and none > 0.5 m off instead of 7 (docs/experiments.md, 2026-12-25 tenth session).
     # 0 = off.
     catch_up_images: 10
+    # With catch_up_images, also publish the pose of each dropped image the flow follows,
+    # stamped with that image and before the newest image's pose (stamps stay in order). It
+    # comes late (0.1-1 s after the image, which got its "dropped" answer at once).
+    publish_caught_up: false
     # Optical flow: one image in this many is also registered by the network; the flow keeps
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.

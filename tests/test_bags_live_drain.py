@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from a2si_ros.sync import BUSY_DROP
 from bags.evaluate_live import _answered
+from _bags import tiny_map_bag  # noqa: F401 (fixture)
 
 
 def _report(stamp: int, message: str) -> tuple[float, dict]:
@@ -34,3 +35,33 @@ def test_an_image_posed_and_reported_counts_once():
     poses = {10: None}
     diagnostics = [_report(10, "registered: 120 inliers"), _report(10, "not registered: x")]
     assert _answered(poses, diagnostics) == 1
+
+
+def test_a_pose_after_a_drop_answer_is_late_and_kept_out_of_the_latency(tiny_map_bag):
+    from bags.evaluate_live import _score_live
+    from bags.records import LATE
+    from bags.replay import inspect_bag, read_frames, read_static_transforms
+    from bags.report import summarize
+    from a2si_core.geometry import invert_transform
+
+    info = inspect_bag(tiny_map_bag)
+    frames = list(read_frames(tiny_map_bag, info))
+    stamps = [f.stamp_ns for f in frames]
+    published = {ns: 100.0 + k for k, ns in enumerate(stamps)}      # wall time of each image
+    # image 0 posed after 20 ms; image 1 answered as dropped after 30 ms, posed after 600 ms
+    poses = {stamps[k]: (published[stamps[k]] + dt, "map",
+                         invert_transform(frames[k].T_cam_from_cloud_gt))
+             for k, dt in ((0, 0.02), (1, 0.6))}
+    diagnostics = [(published[stamps[1]] + 0.03, {"_message": BUSY_DROP,
+                                                  "image_stamp": str(stamps[1])})]
+    records = _score_live(tiny_map_bag, info, read_static_transforms(tiny_map_bag), poses,
+                          published, diagnostics)
+    assert [r.status for r in records[:3]] == ["registered", "late", "dropped"]
+    late = records[1]
+    assert late.reason == LATE and late.success
+    assert abs(late.latency_ms - 30) < 1e-6 and abs(late.pose_latency_ms - 600) < 1e-6
+    s = summarize(records, live=True)
+    assert s["registered"] == 2 and s["late"] == 1 and s["successful"] == 2
+    assert abs(s["latency_ms_median"] - 20) < 1e-6          # the late pose is not in it
+    assert abs(s["late_pose_ms_median"] - 600) < 1e-6
+    assert abs(s["answered_within_150ms"] - 2 / len(records)) < 1e-9  # by the first answers

@@ -255,19 +255,22 @@ def test_after_a_slow_registration_the_flow_follows_the_dropped_images():
     loc = Localizer(reg, p, map_mode=True)
     loc.set_map(_plane_points().astype(np.float32), None, "map")
     loc.set_prior(np.eye(4))
-    assert not loc.catch_up(np.dstack([first] * 3), K, SECOND // 2)      # nothing yet
+    assert loc.catch_up(np.dstack([first] * 3), K, SECOND // 2) is None  # nothing yet
     assert loc.localize(np.dstack([first] * 3), K, SECOND).status == REGISTERED
     assert loc.slow_registration
     poses = [_pose(1.0 * step, [0.04 * step, 0.0, 0.0]) for step in range(1, 7)]
     for step, T_true in enumerate(poses[:-1], start=1):              # the dropped ones
-        assert loc.catch_up(np.dstack([_view(first, T_true)] * 3), K,
-                            SECOND + step * SECOND // 30)
+        caught = loc.catch_up(np.dstack([_view(first, T_true)] * 3), K,
+                              SECOND + step * SECOND // 30)
+        assert caught.status == REGISTERED                           # a pose it may publish
+        position, angle = _errors(caught.T_cam_from_cloud, T_true)
+        assert position < 0.01 and angle < 0.3
     out = loc.localize(np.dstack([_view(first, poses[-1])] * 3), K, SECOND + 6 * SECOND // 30)
     assert out.status == REGISTERED and "optical flow" in out.message and reg.calls == 1
     position, angle = _errors(out.T_cam_from_cloud, poses[-1])
     assert position < 0.01 and angle < 0.3
     assert not loc.slow_registration                                 # a flow pose is quick
-    assert not loc.catch_up(np.dstack([first] * 3), K, SECOND + 7 * SECOND // 30)
+    assert loc.catch_up(np.dstack([first] * 3), K, SECOND + 7 * SECOND // 30) is None
 
 
 def _shift(x: float) -> np.ndarray:

@@ -143,3 +143,40 @@ def test_latest_camera_info_mode_hands_a_converted_set_to_inference(node_and_cli
     frame = node.slot.take()
     assert frame is not None and np.array_equal(frame.image, rgb) and np.allclose(frame.K, K)
     assert frame.cloud.shape == (293, 3) and frame.cloud_frame == "world"
+
+
+@pytest.mark.parametrize("extra_params", [[Parameter("publish_caught_up", value=True)]])
+def test_caught_up_images_get_late_poses_in_stamp_order(node_and_client, monkeypatch):
+    """With publish_caught_up, each dropped image the flow follows after a slow registration
+    is published (its own stamp, its own pose) before the newest image; without, nothing."""
+    from a2si_core.localizer import REGISTERED, Outcome
+    from a2si_ros.sync import LATE_POSE
+    node, got, spin_until = node_and_client
+    poses = {ns: make_transform(np.eye(3), [0.01 * k, 0.0, 0.0])
+             for k, ns in enumerate((10**9, 10**9 + 10**8, 10**9 + 2 * 10**8))}
+    followed, lost = [], {max(poses)}   # the flow cannot follow the last: catching up ends
+
+    def catch_up(image, K_, stamp_ns):
+        followed.append(stamp_ns)
+        if stamp_ns in lost:
+            return None
+        return Outcome(REGISTERED, "registered with 75 inliers (optical flow)",
+                       _result(poses[stamp_ns]), "world", 0.01, poses[stamp_ns])
+    monkeypatch.setattr(node.localizer, "catch_up", catch_up)
+    node._catch_up([_frame(ns) for ns in sorted(poses)] + [_frame(2 * 10**9)])
+    assert followed == sorted(poses)    # oldest first, stopped where the flow failed
+    assert spin_until(lambda: len(got["pose"]) >= 2)
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in got["pose"]]
+    assert stamps == sorted(poses)[:2]
+    for m, ns in zip(got["pose"], stamps):
+        assert np.allclose(pose_to_matrix(m.pose), invert_transform(poses[ns]), atol=1e-6)
+    assert spin_until(lambda: sum(s.message.startswith(LATE_POSE)
+                                  for a in got["diag"] for s in a.status) == 2)
+    assert node.counts["caught_up"] == 2
+
+    node.set_parameters([Parameter("publish_caught_up", value=False)])
+    poses[3 * 10**9] = np.eye(4)
+    node._catch_up([_frame(3 * 10**9)])
+    spin_until(lambda: False, timeout=0.5)
+    assert followed[-1] == 3 * 10**9 and node.counts["caught_up"] == 3
+    assert len(got["pose"]) == 2        # followed, not published
