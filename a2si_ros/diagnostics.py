@@ -12,6 +12,8 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from a2si_core import acceptance
+
 
 class DiagnosticsMixin:
     """Statuses on /diagnostics (every event at once, and periodically) and throttled
@@ -59,6 +61,22 @@ class DiagnosticsMixin:
             extra["image_stamp"] = str(stamp_ns)
         self._publish_status(self._status(level, f"{kind}: {reason}", extra))
         self._log_event(level, kind, reason)
+
+    def _outcome(self, frame, level, message: str, res=None, t_infer=0.0) -> None:
+        """The outcome diagnostic of one image (and its terminal line when it is a WARN)."""
+        latency = (self.get_clock().now().nanoseconds - frame.stamp_ns) * 1e-6
+        self.last = {"level": level, "message": message,
+                     "inliers": acceptance.pose_inliers(res) if res is not None else 0,
+                     "inlier_ratio": float(getattr(res, "inlier_ratio", 0.0)),
+                     "inference_ms": t_infer * 1e3, "latency_ms": latency}
+        extra = {"reason": message, "image_stamp": str(frame.stamp_ns),
+                 "inliers": self.last["inliers"], "inlier_ratio": f"{self.last['inlier_ratio']:.3f}",
+                 "inference_ms": f"{t_infer * 1e3:.1f}", "latency_ms": f"{latency:.1f}"}
+        if res is not None:
+            extra.update({f"stage_ms.{k}": f"{v:.1f}" for k, v in res.timings_ms.items()})
+        self._publish_status(self._status(level, message, extra))
+        if level == DiagnosticStatus.WARN:    # internal errors are logged with their traceback
+            self._log_event(level, "registration", message)
 
     def _log_event(self, level, kind: str, message: str) -> None:
         """A terminal line for a problem, at most one per ``log_throttle`` seconds for each

@@ -49,7 +49,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import Image
 
-from a2si_core import acceptance, localization
+from a2si_core import localization
 from a2si_core.geometry import invert_transform
 from a2si_core.localizer import REGISTERED, REJECTED
 from a2si_core.node_params import (PARAMETERS, SWITCH, check_value, cross_check, normalize_value,
@@ -221,22 +221,6 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
             self._outcome(frame, DiagnosticStatus.ERROR, f"internal error: {exc}")
         finally:
             self.busy = False
-
-    def _outcome(self, frame: Frame, level, message: str, res=None, t_infer=0.0) -> None:
-        """The outcome diagnostic of one image (and its terminal line when it is a WARN)."""
-        latency = (self.get_clock().now().nanoseconds - frame.stamp_ns) * 1e-6
-        self.last = {"level": level, "message": message,
-                     "inliers": acceptance.pose_inliers(res) if res is not None else 0,
-                     "inlier_ratio": float(getattr(res, "inlier_ratio", 0.0)),
-                     "inference_ms": t_infer * 1e3, "latency_ms": latency}
-        extra = {"reason": message, "image_stamp": str(frame.stamp_ns),
-                 "inliers": self.last["inliers"], "inlier_ratio": f"{self.last['inlier_ratio']:.3f}",
-                 "inference_ms": f"{t_infer * 1e3:.1f}", "latency_ms": f"{latency:.1f}"}
-        if res is not None:
-            extra.update({f"stage_ms.{k}": f"{v:.1f}" for k, v in res.timings_ms.items()})
-        self._publish_status(self._status(level, message, extra))
-        if level == DiagnosticStatus.WARN:    # internal errors are logged with their traceback
-            self._log_event(level, "registration", message)
 
     def _prepare(self, frame: Frame) -> np.ndarray | None:
         """Checks that need the pair (sizes, frames, age) and undistorts; None = rejected."""
