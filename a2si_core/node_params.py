@@ -176,14 +176,17 @@ PARAMETERS: dict[str, tuple] = {
                       "gives no pose", None, False),
     "catch_up_images": (10, "map mode, optical flow: after a registration slower than 0.25 s "
                         "the flow follows up to this many of the images dropped meanwhile "
-                        "(evenly spread, nothing published for them), so that the next image "
+                        "(evenly spread; see publish_caught_up), so that the next image "
                         "is tracked from where the camera is now (on 16 live runs of unseen "
                         "rooms at 10 Hz: 568 instead of 421 of 800 images within 10 cm, "
                         "docs/experiments.md); 0 = off", (0, 1000), False),
-    "publish_caught_up": (False, "map mode, with catch_up_images: also publish the pose of "
+    "publish_caught_up": (True, "map mode, with catch_up_images: also publish the pose of "
                           "each dropped image the flow follows, stamped with that image and "
                           "before the newest image's pose (stamp order kept); late, 0.1-1 s "
-                          "after the image, which was answered as dropped at once", None, False),
+                          "after the image, which was answered as dropped at once (on 16 live "
+                          "runs of unseen rooms at 10 Hz: 695 instead of 578 of 800 images "
+                          "within 10 cm, docs/experiments.md); false = no late poses",
+                          None, False),
     "trust_initial_pose": (False, "map mode: when the image after an initial pose "
                            "(prior_pose_topic, /initialpose) gets no registration, that pose "
                            "is accepted as its own and the optical flow follows from it; for "

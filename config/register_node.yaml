@@ -197,16 +197,18 @@ register_node:
     # an image only when the flow gives no pose (the first, or its tracks lost).
     flow_tracking: true
     # After a registration slower than 0.25 s (the first, a search, a recovery), the flow
-    # follows up to this many of the images dropped meanwhile (evenly spread; nothing is
-    # published for them), so the next image is tracked from where the camera is. On 16 live
+    # follows up to this many of the images dropped meanwhile (evenly spread; their poses:
+    # publish_caught_up), so the next image is tracked from where the camera is. On 16 live
     # runs of unseen rooms at 10 Hz, 10 posed 568 instead of 421 of 800 images within 10 cm,
     # and none > 0.5 m off instead of 7 (docs/experiments.md, 2026-12-25 tenth session).
     # 0 = off.
     catch_up_images: 10
     # With catch_up_images, also publish the pose of each dropped image the flow follows,
     # stamped with that image and before the newest image's pose (stamps stay in order). It
-    # comes late (0.1-1 s after the image, which got its "dropped" answer at once).
-    publish_caught_up: false
+    # comes late (0.1-1 s after the image, which got its "dropped" answer at once). On 16
+    # live runs of unseen rooms at 10 Hz: 695 instead of 578 of 800 images within 10 cm,
+    # none > 0.5 m off (docs/experiments.md, 2026-12-25 tenth session). false = no late poses.
+    publish_caught_up: true
     # Optical flow: one image in this many is also registered by the network; the flow keeps
     # the error of the registration that anchored it, and the registrations that agree with
     # each other correct it (one alone never moves the pose). 0 = never.
