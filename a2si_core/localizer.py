@@ -115,10 +115,11 @@ class Localizer:
         self.flow_stale = False
         # map mode: the global search by renderings of a coloured map (its index per map)
         self.view_search = MapViewSearch(background=background_checks)
-        # map mode: the last ``localize`` was a registration (not the flow) slower than
-        # _CATCH_UP_AFTER_S that left the tracker TRACKING: ``catch_up`` may follow the
+        # map mode: the last ``localize``, with the catching up before it, took longer than
+        # _CATCH_UP_AFTER_S and left the tracker TRACKING: ``catch_up`` may follow the
         # images dropped meanwhile
         self.slow_registration = False
+        self._caught_up_s = 0.0        # seconds spent in ``catch_up`` since that ``localize``
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -213,15 +214,19 @@ class Localizer:
         map around the prior, or by a global search. Refused input raises InputError."""
         self.slow_registration = False
         out = self._localize(image, K, stamp_ns, cloud, cloud_frame, cloud_colors, cloud_prior)
+        # catching up through many dropped images is as slow as a registration: the images
+        # dropped while it ran are caught up through next (on real frames at 10 Hz, a 0.95 s
+        # registration left 8 images to follow, and the 2 dropped meanwhile were lost)
+        busy_s, self._caught_up_s = out.seconds + self._caught_up_s, 0.0
         self.slow_registration = (self.map_mode and out.status == REGISTERED
-                                  and out.seconds > _CATCH_UP_AFTER_S
+                                  and busy_s > _CATCH_UP_AFTER_S
                                   and self.tracker.state is TrackingState.TRACKING)
         return out
 
     def catch_up(self, image: np.ndarray, K: np.ndarray, stamp_ns: int) -> Outcome | None:
-        """Map mode, after a registration slower than ``_CATCH_UP_AFTER_S``
-        (``slow_registration``): carry the optical flow through ``image``, one the node
-        dropped while that registration ran (oldest first, undistorted), so that the next
+        """Map mode, after a ``localize`` that, with the catching up before it, took longer
+        than ``_CATCH_UP_AFTER_S`` (``slow_registration``): carry the optical flow through
+        ``image``, one the node dropped meanwhile (oldest first, undistorted), so that the next
         image is tracked from where the camera is, not registered at a prediction that old.
         Returns the image's outcome, REGISTERED (the node may publish it late); None (and no
         more catching up until the next slow registration) when the flow cannot follow it."""
@@ -231,8 +236,10 @@ class Localizer:
         flow_res, gray, T_flow = self._flow_step(image, K, stamp_ns)
         if flow_res is None or self.rejection(stamp_ns, flow_res, self.map_frame):
             self.slow_registration = False
+            self._caught_up_s += time.monotonic() - t0
             return None
         out = self._flow_pose(image, gray, K, stamp_ns, flow_res, T_flow, t0)
+        self._caught_up_s += time.monotonic() - t0
         self.slow_registration = out.status == REGISTERED
         return out if self.slow_registration else None
 

@@ -271,6 +271,12 @@ def test_after_a_slow_registration_the_flow_follows_the_dropped_images():
     assert position < 0.01 and angle < 0.3
     assert not loc.slow_registration                                 # a flow pose is quick
     assert loc.catch_up(np.dstack([first] * 3), K, SECOND + 7 * SECOND // 30) is None
+    # ... unless catching up before it took long: the images dropped then are followed next
+    loc._caught_up_s = 0.3
+    T_next = _pose(7.0, [0.28, 0.0, 0.0])
+    assert loc.localize(np.dstack([_view(first, T_next)] * 3), K,
+                        SECOND + 8 * SECOND // 30).status == REGISTERED
+    assert loc.slow_registration and loc._caught_up_s == 0.0
 
 
 def _shift(x: float) -> np.ndarray:
