@@ -174,7 +174,8 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
-    "catch_up_images": (10, "map mode, optical flow: after a registration slower than 0.25 s "
+    "catch_up_images": (10, "map mode, optical flow: after the node was busy with one image "
+                        "for more than 0.25 s (a registration, or catching up before it) "
                         "the flow follows up to this many of the images dropped meanwhile "
                         "(evenly spread; see publish_caught_up), so that the next image "
                         "is tracked from where the camera is now (on 16 live runs of unseen "

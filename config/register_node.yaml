@@ -196,7 +196,8 @@ register_node:
     # (a2si_core/flow_tracking.py: ~10 ms an image instead of ~0.5 s); the network registers
     # an image only when the flow gives no pose (the first, or its tracks lost).
     flow_tracking: true
-    # After a registration slower than 0.25 s (the first, a search, a recovery), the flow
+    # After the node was busy with one image for more than 0.25 s (a registration: the
+    # first, a search, a recovery; or catching up through many images before it), the flow
     # follows up to this many of the images dropped meanwhile (evenly spread; their poses:
     # publish_caught_up), so the next image is tracked from where the camera is. On 16 live
     # runs of unseen rooms at 10 Hz, 10 posed 568 instead of 421 of 800 images within 10 cm,
