@@ -129,8 +129,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     latency = ("no pose" if summary["latency_ms_median"] is None else
                f"{summary['latency_ms_median']:.0f} ms (p90 {summary['latency_ms_p90']:.0f} ms)")
+    late = f" ({summary['late']} of them late)" if summary.get("late") else ""
     print(f"[a2si-demo] done in {time.monotonic() - t0:.0f} s: {summary['registered']}/"
-          f"{summary['frames']} frames got a pose, {summary['successful']} within 10 cm (RR "
+          f"{summary['frames']} frames got a pose{late}, "
+          f"{summary['successful']} within 10 cm (RR "
           f"{100 * summary['RR']:.1f} %), median latency {latency}, "
           f"{summary['dropped']} dropped; "
           f"{100 * summary['answered_within_150ms']:.0f} % answered within 150 ms.\n"
