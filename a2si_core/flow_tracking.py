@@ -239,19 +239,17 @@ class FlowTracker:
         """Lucas-Kanade from ``self.gray`` into ``gray``, each track started at ``start``
         ((T, 2); None = where it is): (T, 2) its pixels there, (T,) whether it was followed
         (forward and back within ``max_forward_backward_px``, inside the image)."""
-        prev = self.pixels.reshape(-1, 1, 2)
-        if start is None:
-            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, None, **lk)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, self.gray, nxt, None, **lk)
-        else:
-            # the backward flow starts as far back as the forward one started ahead, so that
-            # the forward-backward check tests the flow, not the prediction
-            nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, prev, start.reshape(-1, 1, 2),
-                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
-            back_start = nxt.reshape(-1, 2) - (start - self.pixels)
-            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
-                gray, self.gray, nxt, back_start.astype(np.float32).reshape(-1, 1, 2),
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        # (started where the track is, this is plain Lucas-Kanade: the same pixels bit for
+        # bit.) The backward flow starts as far back as the forward one started ahead, so
+        # that the forward-backward check tests the flow, not the prediction.
+        start = self.pixels if start is None else start
+        nxt, ok, _ = cv2.calcOpticalFlowPyrLK(self.gray, gray, self.pixels.reshape(-1, 1, 2),
+                                              start.reshape(-1, 1, 2).copy(),
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+        back_start = nxt.reshape(-1, 2) - (start - self.pixels)
+        back, ok_back, _ = cv2.calcOpticalFlowPyrLK(
+            gray, self.gray, nxt, back_start.astype(np.float32).reshape(-1, 1, 2),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
         nxt, back = nxt.reshape(-1, 2), back.reshape(-1, 2)
         height, width = gray.shape
         good = (ok.ravel() == 1) & (ok_back.ravel() == 1)

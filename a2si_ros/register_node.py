@@ -262,10 +262,8 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         out = self.localizer.localize(image, frame.K, frame.stamp_ns, frame.cloud,
                                       frame.cloud_frame, frame.cloud_colors, prior)
         if out.status == REGISTERED:
-            self._publish_pose(frame, image, out.res, out.T_cam_from_cloud, out.cloud_frame)
+            self._answer_pose(frame, image, out, out.message)
             self.counts["registered"] += 1
-            self.rates["pose"].tick()
-            self._outcome(frame, DiagnosticStatus.OK, out.message, out.res, out.seconds)
             return
         self.counts["rejected" if out.status == REJECTED else "not_registered"] += 1
         self._outcome(frame, DiagnosticStatus.WARN, out.message, out.res, out.seconds)
@@ -286,16 +284,20 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
                 if out is None:
                     return
                 if self.p["publish_caught_up"]:
-                    self._publish_pose(f, image, out.res, out.T_cam_from_cloud, out.cloud_frame)
-                    self.rates["pose"].tick()
-                    self._outcome(f, DiagnosticStatus.OK, f"{LATE_POSE}: {out.message}", out.res,
-                                  out.seconds)
+                    self._answer_pose(f, image, out, f"{LATE_POSE}: {out.message}")
             except Exception as exc:  # a dropped image must not cost the newest one
                 self.get_logger().warn(f"catching up through a dropped image failed: {exc}")
                 return
             self.counts["caught_up"] += 1
 
     # ------------------------------------------------------------------ publishing
+    def _answer_pose(self, frame: Frame, image: np.ndarray, out, message: str) -> None:
+        """An accepted ``out`` (a2si_core.localizer.Outcome) of ``frame``: its pose published,
+        the pose rate ticked, its outcome diagnostic (OK, ``message``)."""
+        self._publish_pose(frame, image, out.res, out.T_cam_from_cloud, out.cloud_frame)
+        self.rates["pose"].tick()
+        self._outcome(frame, DiagnosticStatus.OK, message, out.res, out.seconds)
+
     def _publish_pose(self, frame: Frame, image: np.ndarray, res, T_cam_from_cloud: np.ndarray,
                       cloud_frame: str) -> None:
         """The accepted pose ``T_cam_from_cloud`` (the localizer's: smoothed or as ``res``

@@ -44,6 +44,8 @@ class FrameRecord:
     est_z: float
 
 
+# The statuses of a record with a pose.
+POSED = ("registered", "late")
 # The reason of a "late" record (live): answered as dropped at once, then posed when the
 # flow caught up through it after a slow registration (the node's publish_caught_up).
 LATE = "late: answered as dropped, then posed when the flow caught up through it"

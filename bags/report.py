@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from a2si_core.metrics import RR_THRESHOLD
-from bags.records import FrameRecord
+from bags.records import POSED, FrameRecord
 
 TRAJECTORY_MARGIN_M = 1.0         # trajectory plot: view = ground-truth extent + this margin
 # The answer time of issue 19's live target: an image gets a pose or an explicit answer
@@ -34,7 +34,7 @@ def summarize(records: list[FrameRecord], live: bool, extras: dict | None = None
     replay time...) merged in."""
     n = len(records)
     ok = [r for r in records if r.success]
-    registered = sum(r.status in ("registered", "late") for r in records)
+    registered = sum(r.status in POSED for r in records)
     rre_mean, rre_median = _stats(r.rre_deg for r in ok)
     rte_mean, rte_median = _stats(r.rte_m for r in ok)
     lats = [r.latency_ms for r in records
@@ -115,7 +115,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     gt = np.array([[r.gt_x, r.gt_y, r.gt_z] for r in records]) @ basis
     est = np.array([[r.est_x, r.est_y, r.est_z] for r in records]) @ basis
     ok = np.array([r.success for r in records])
-    has = np.array([r.status in ("registered", "late") for r in records])
+    has = np.array([r.status in POSED for r in records])
 
     lo, hi, shown, outside = trajectory_view(gt, np.where(has[:, None], est, np.nan))
 
@@ -155,7 +155,7 @@ def write_plots(records: list[FrameRecord], out_dir: Path, title: str) -> tuple[
     a2.set_xlabel("bag time (s)")
     for ax_ in (a1, a2):
         for r in records:
-            if r.status not in ("registered", "late"):
+            if r.status not in POSED:
                 ax_.axvline(r.t_s, color="tab:red" if r.status == "failed" else "0.7",
                             lw=0.8, alpha=0.6)
         ax_.set_ylim(bottom=0)
