@@ -262,8 +262,8 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
         out = self.localizer.localize(image, frame.K, frame.stamp_ns, frame.cloud,
                                       frame.cloud_frame, frame.cloud_colors, prior)
         if out.status == REGISTERED:
+            self.counts["registered"] += 1      # first: the outcome diagnostic carries it
             self._answer_pose(frame, image, out, out.message)
-            self.counts["registered"] += 1
             return
         self.counts["rejected" if out.status == REJECTED else "not_registered"] += 1
         self._outcome(frame, DiagnosticStatus.WARN, out.message, out.res, out.seconds)
@@ -283,12 +283,12 @@ class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, Lifec
                 out = self.localizer.catch_up(image, f.K, f.stamp_ns)
                 if out is None:
                     return
+                self.counts["caught_up"] += 1   # first: a late outcome diagnostic carries it
                 if self.p["publish_caught_up"]:
                     self._answer_pose(f, image, out, f"{LATE_POSE}: {out.message}")
             except Exception as exc:  # a dropped image must not cost the newest one
                 self.get_logger().warn(f"catching up through a dropped image failed: {exc}")
                 return
-            self.counts["caught_up"] += 1
 
     # ------------------------------------------------------------------ publishing
     def _answer_pose(self, frame: Frame, image: np.ndarray, out, message: str) -> None:
