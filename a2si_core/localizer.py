@@ -29,8 +29,9 @@ import numpy as np
 from a2si_core import acceptance, flow_tracking, frames, localization
 from a2si_core.map_alignment import map_spacing
 from a2si_core.map_flow import MapFlow
-from a2si_core.node_params import (align_config, flow_config, pose_filter_config, tracking_config,
-                                   view_search_config)
+from a2si_core.map_paint import MapPaint
+from a2si_core.node_params import (align_config, flow_config, paint_config, pose_filter_config,
+                                   tracking_config, view_search_config)
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import RegistrationResult, search_map
 from a2si_core.tracking import Tracker, TrackingState
@@ -80,6 +81,9 @@ class Localizer:
         self.lock = threading.Lock()
         self.map_points: np.ndarray | None = None
         self.map_colors: np.ndarray | None = None   # (N,3) uint8 rows of map_points
+        # a map without colours: the colours its points were painted with from the camera's
+        # images (``paint_map``), made with the map, used only while painting is on
+        self.map_paint: MapPaint | None = None
         self.map_frame = ""
         self.map_crops: list[np.ndarray] | None = None
         # per-map cell index for the frustum crop, built when the map arrives (content-keyed)
@@ -120,6 +124,8 @@ class Localizer:
         # images dropped meanwhile
         self.slow_registration = False
         self._caught_up_s = 0.0        # seconds spent in ``catch_up`` since that ``localize``
+        # ``flow.alignments`` when the map was last painted: a newer alignment paints again
+        self._alignments_painted = 0
 
     # ------------------------------------------------------------------ inputs
     def set_params(self, new: dict) -> None:
@@ -132,6 +138,8 @@ class Localizer:
         self.smoother.cfg = pose_filter_config(new)
         self.flow.cfg = flow_config(new)
         self.flow.aligner.cfg = align_config(new)
+        if self.map_paint is not None:
+            self.map_paint.cfg = paint_config(new)
 
     def close(self) -> None:
         """Stop background work that outlives an image (the view index's build)."""
@@ -150,6 +158,9 @@ class Localizer:
         with self.lock:
             self.map_points, self.map_frame, self.map_colors = points, frame, colors
             self.map_index = index
+            if not same or (colors is None) != (self.map_paint is not None):
+                self.map_paint = (None if colors is not None else
+                                  MapPaint(len(points), paint_config(self.p)))
             if not same:
                 self.map_crops = None
                 self.view_search.forget()
@@ -264,6 +275,10 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
+        painted = ""
+        if seed is not None and self.p["trust_initial_pose"]:
+            # a start the user trusts paints first, so the registration is aligned to it
+            painted = self._paint(image, K, seed, seed=True)
         res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
                                                                     res, cloud_frame, note)
         if unconfirmed:
@@ -279,10 +294,12 @@ class Localizer:
             outcome = self._accept(stamp_ns, res, cloud_frame,
                                    f"the initial pose, trusted (trust_initial_pose; "
                                    f"{outcome.message})", t0)
-        if outcome.status == REGISTERED and self.flow.cfg.enabled:
-            self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
-                             self._map_view(res.T_cam_from_cloud, K, image.shape)[0],
-                             aligned is not None)
+        if outcome.status == REGISTERED:
+            outcome.message += painted + self._paint(image, K, res.T_cam_from_cloud)
+            if self.flow.cfg.enabled:
+                self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
+                                 self._map_crop(res.T_cam_from_cloud, K, image.shape),
+                                 aligned is not None)
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -347,15 +364,23 @@ class Localizer:
                 self.flow.start_check(image, K, T_flow, res.T_cam_from_cloud, pts[idx],
                                       None if colors is None else colors[idx])
                 note += self._collect_check()     # finished already without the worker
+        paint_now = False
         if self.flow.align_due():      # on the worker thread, as the checks
             T_pose = T_flow @ self.flow.D
-            self.flow.start_alignment(gray, K, T_flow, T_pose,
-                                      self._map_view(T_pose, K, image.shape))
+            # nothing painted in view to align to: this image paints it
+            paint_now = not self.flow.start_alignment(gray, K, T_flow, T_pose,
+                                                      self._color_view(T_pose, K, image.shape))
             note += self._collect_check()     # finished already without the worker
+        # a painted map is painted further once an alignment has corrected the pose (not
+        # before: the points this image paints would agree with its pose, right or wrong)
+        paint_now |= self.flow.alignments != self._alignments_painted
         res.T_cam_from_cloud = T_flow @ self.flow.D
         outcome = self._judge(stamp_ns, res, self.map_frame, note, t0)
+        if outcome.status == REGISTERED and paint_now:
+            self._alignments_painted = self.flow.alignments
+            outcome.message += self._paint(image, K, res.T_cam_from_cloud)
         if self.flow.needs_tracks:
-            self.flow.add_tracks(gray, K, T_flow, self._map_view(T_flow, K, image.shape)[0])
+            self.flow.add_tracks(gray, K, T_flow, self._map_crop(T_flow, K, image.shape))
         return outcome
 
     def _align_registration(self, image: np.ndarray, gray, K: np.ndarray, stamp_ns: int, res,
@@ -368,14 +393,14 @@ class Localizer:
         aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
         picture = image if gray is None else gray       # grey when the flow made it
         if res.registered:
-            view = self._map_view(res.T_cam_from_cloud, K, image.shape)
+            view = self._color_view(res.T_cam_from_cloud, K, image.shape)
             aligned, align_note, moved = self.flow.align(picture, K, res, view)
             self._corrected(moved)
             note += align_note
         refused = res.reason if not res.registered else \
             "" if aligned is not None else self.rejection(stamp_ns, res, cloud_frame)
         if refused and predicted is not None:
-            view = self._map_view(predicted, K, image.shape)
+            view = self._color_view(predicted, K, image.shape)
             got, aligned, align_note = self.flow.align_prediction(picture, K, predicted, view)
             if got is not None:
                 res, note = got, f" (the network: {refused}{note}){align_note}"
@@ -406,14 +431,46 @@ class Localizer:
             with self.lock:
                 self.accepted = None
 
-    def _map_view(self, T: np.ndarray, K: np.ndarray, shape: tuple):
-        """(the map points in view at ``T`` (the plain crop), their colours or None)."""
+    def _map_crop(self, T: np.ndarray, K: np.ndarray, shape: tuple) -> np.ndarray:
+        """The map points in view at ``T`` (the plain crop): the flow's new tracks."""
         with self.lock:
-            pts, colors, index = self.map_points, self.map_colors, self.map_index
+            pts, index = self.map_points, self.map_index
+        if pts is None:
+            return np.zeros((0, 3))
+        return pts[self._crop(T, K, shape, index, widen=False)[0]]
+
+    def _color_view(self, T: np.ndarray, K: np.ndarray, shape: tuple):
+        """What the alignment renders at ``T``: (the map points in view, their colours), the
+        painted ones of a painted map, or (the points in view, None) when there are no
+        colours to align to."""
+        with self.lock:
+            pts, colors, index, paint = (self.map_points, self.map_colors, self.map_index,
+                                         self.map_paint)
         if pts is None:
             return np.zeros((0, 3)), None
         idx, _ = self._crop(T, K, shape, index, widen=False)
-        return pts[idx], None if colors is None else colors[idx]
+        if colors is not None:
+            return pts[idx], colors[idx]
+        if paint is not None and paint.cfg.enabled:
+            return paint.view(pts, idx)
+        return pts[idx], None
+
+    def _paint(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, seed: bool = False) -> str:
+        """A map without colours, ``paint_map`` on: paint the points ``image`` sees at its
+        accepted pose ``T`` (``map_paint``), once a trusted initial pose (``seed``) has
+        painted first; returns the note for the outcome's message."""
+        with self.lock:
+            pts, index, paint = self.map_points, self.map_index, self.map_paint
+        # the network's poses alone paint their errors in: on the tune rooms, from its first
+        # registration (11-13 cm off in three of four) the alignments then held the pose
+        # there and the checks no longer corrected it (docs/experiments.md)
+        if paint is None or not paint.cfg.enabled or not (seed or paint.num_painted):
+            return ""
+        if self.flow.spacing is None:     # a map of duplicates (set_map measured it)
+            return ""
+        idx, _ = self._crop(T, K, image.shape, index, widen=False)
+        num = paint.paint(image, K, T, pts, idx, self.flow.spacing)
+        return f" (painted {num} map points)" if num else ""
 
     def rejection(self, stamp_ns: int, res, cloud_frame: str) -> str:
         """The acceptance gate (``a2si_core.acceptance``) against the last accepted pose (or,

@@ -59,6 +59,9 @@ class MapFlow:
         # the flow's pose comes from an alignment to the map's colours (its anchor's, or an
         # alignment's correction), and no alignment failed since: no checks (``check_due``)
         self.aligned = False
+        # alignments of flow poses finished so far (aligned or not): a painted map is painted
+        # further after each (a2si_core.localizer)
+        self.alignments = 0
         self.reset()
 
     @property
@@ -152,20 +155,22 @@ class MapFlow:
             and self._job is None
 
     def start_alignment(self, gray: np.ndarray, K: np.ndarray, T_flow: np.ndarray,
-                        T_pose: np.ndarray, view: tuple) -> None:
+                        T_pose: np.ndarray, view: tuple) -> bool:
         """Align ``gray`` at its published pose ``T_pose`` to ``view`` = (map points in view,
         their colours or None), on the worker thread like a check (an alignment costs
         40-100 ms, several camera images at 30 Hz); ``collect`` takes the result: the
-        correction becomes the alignment's own, ``T_true ~ T_flow @ D``."""
+        correction becomes the alignment's own, ``T_true ~ T_flow @ D``. Returns whether it
+        started (not without colours)."""
         self.unaligned = 0
         points, colors = view
         if colors is None or len(points) < 2:
-            return
+            return False
         if self.spacing is None:
             self.spacing = map_spacing(points)
         future = self._pool.submit(self.aligner.align, gray, K, T_pose, points, colors,
                                    self.spacing)
         self._job = (future, T_flow, self._anchor_id)
+        return True
 
     @property
     def needs_tracks(self) -> bool:
@@ -228,6 +233,7 @@ class MapFlow:
     def _aligned(self, out: Alignment, T_flow: np.ndarray) -> tuple[str, float]:
         """A finished alignment of an image the flow posed at ``T_flow``: its correction
         replaces the anchor's (and is the sample later checks are compared with)."""
+        self.alignments += 1
         if not out.aligned:
             self.aligned = False          # the checks resume
             return f"; not aligned to the map's colours: {out.reason}", 0.0

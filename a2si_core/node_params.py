@@ -14,6 +14,7 @@ from a2si_core import frames
 from a2si_core.flow_tracking import FlowConfig
 from a2si_core.frames import OPTICAL_RPY
 from a2si_core.map_alignment import AlignConfig
+from a2si_core.map_paint import PaintConfig
 from a2si_core.pose_filter import PoseFilterConfig
 from a2si_core.tracking import PRIOR_USES, TrackingConfig
 from a2si_core.view_search import ViewSearchConfig
@@ -213,6 +214,11 @@ PARAMETERS: dict[str, tuple] = {
                       "(a2si_core/map_alignment.py); an aligned registration's inliers count "
                       "for min_inliers, with no pose from the network the prediction is aligned, "
                       "and a recovery or search result must align", None, False),
+    "paint_map": (False, "map mode, a map without colours (a lidar's): paint the map points "
+                  "each accepted pose's camera sees with the image's colours (a point keeps "
+                  "its first), so that map_alignment has colours to align the optical flow's "
+                  "poses to (a2si_core/map_paint.py); a wrong pose paints wrong colours that "
+                  "stay: for a start you trust, as trust_initial_pose", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),
@@ -317,6 +323,11 @@ def flow_config(values: dict) -> FlowConfig:
                       predict=values["flow_predict"],
                       correction_radius=values["flow_correction_radius"],
                       correction_support=values["flow_correction_support"])
+
+
+def paint_config(values: dict) -> PaintConfig:
+    """The painting of a map without colours from the parameters."""
+    return PaintConfig(enabled=values["paint_map"])
 
 
 def align_config(values: dict) -> AlignConfig:

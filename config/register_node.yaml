@@ -234,6 +234,11 @@ register_node:
     # inliers count for min_inliers; with no pose from the network (or one the gate refuses),
     # the prediction aligned; a recovery or search result must align to be accepted.
     map_alignment: true
+    # A map without colours (a lidar's): paint the map points each accepted pose's camera
+    # sees with the image's colours (a point keeps its first; a2si_core/map_paint.py), so
+    # that map_alignment has colours to align the optical flow's poses to. A wrong pose
+    # paints wrong colours that stay: for a start you trust, as trust_initial_pose.
+    paint_map: false
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the

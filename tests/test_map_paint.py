@@ -1,0 +1,142 @@
+"""Painting a map without colours from the camera's images (a2si_core.map_paint) and the
+Localizer's use of it: the textured plane of test_flow_tracking, whose map points carry no
+colours, seen from known poses."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from a2si_core.geometry import make_transform
+from a2si_core.localizer import REGISTERED, Localizer
+from a2si_core.map_paint import MapPaint, PaintConfig
+from a2si_core.node_params import defaults
+from tests.test_flow_tracking import (DEPTH, K, SECOND, SHAPE, _errors, _plane_points, _pose,
+                                      _Registrar, _texture, _view)
+
+
+def _two_planes() -> np.ndarray:
+    """The plane z = DEPTH, and a second one 1 m behind it that the camera cannot see."""
+    front = _plane_points(0.01)
+    back = front + [0.0, 0.0, 1.0]
+    return np.vstack([front, back]).astype(np.float32)
+
+
+def _projection(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pixel rows and columns of ``points`` seen by the identity camera), not rounded."""
+    uv = points[:, :2] / points[:, 2:] * K[0, 0] + K[:2, 2]
+    return uv[:, 1], uv[:, 0]
+
+
+def test_the_points_in_front_take_the_images_colours_and_the_hidden_ones_none():
+    texture = _texture()
+    points = _two_planes()
+    n_front = len(points) // 2
+    paint = MapPaint(len(points), PaintConfig(enabled=True))
+    num = paint.paint(np.dstack([texture] * 3), K, np.eye(4), points, np.arange(len(points)),
+                      0.01)
+    assert num == paint.num_painted > 1000
+    assert not paint.painted[n_front:].any()             # behind the front plane
+    painted = np.flatnonzero(paint.painted)
+    rows, cols = _projection(points[painted])
+    # the image's colour where each point projects (between pixels: interpolated), away
+    # from the border
+    expected = cv2.remap(texture, cols.astype(np.float32)[None], rows.astype(np.float32)[None],
+                         cv2.INTER_LINEAR)[0]
+    assert np.abs(paint.colors[painted, 0].astype(int) - expected).max() <= 1
+    b = paint.cfg.border_px
+    assert cols.min() >= b and cols.max() <= SHAPE[1] - 1 - b
+    assert rows.min() >= b and rows.max() <= SHAPE[0] - 1 - b
+    # every front point well inside the image is painted
+    rows, cols = _projection(points[:n_front])
+    inner = (cols > b + 1) & (cols < SHAPE[1] - b - 2) & (rows > b + 1) & (rows < SHAPE[0] - b - 2)
+    assert paint.painted[:n_front][inner].all()
+
+
+def test_a_painted_point_keeps_its_first_colour():
+    texture = _texture()
+    points = _two_planes()
+    paint = MapPaint(len(points), PaintConfig(enabled=True))
+    paint.paint(np.dstack([texture] * 3), K, np.eye(4), points, np.arange(len(points)), 0.01)
+    before = paint.colors.copy()
+    # a grey image, from a camera moved sideways: only the points it newly sees are painted
+    moved = _pose(0.0, [-0.2, 0.0, 0.0])
+    num = paint.paint(255 - texture, K, moved, points, np.arange(len(points)), 0.01)
+    assert 0 < num < 0.3 * paint.num_painted
+    old = before.any(axis=1)
+    assert np.array_equal(paint.colors[old], before[old])
+    new = paint.painted & ~old
+    assert (paint.colors[new, 0] == paint.colors[new, 2]).all()       # grey as grey
+
+
+def test_the_view_is_the_painted_part_of_a_crop():
+    texture = _texture()
+    points = _two_planes()
+    paint = MapPaint(len(points), PaintConfig(enabled=True))
+    crop = np.arange(len(points))
+    view_points, view_colors = paint.view(points, crop)
+    assert view_colors is None and len(view_points) == len(points)
+    paint.paint(np.dstack([texture] * 3), K, np.eye(4), points, crop, 0.01)
+    view_points, view_colors = paint.view(points, crop)
+    assert len(view_points) == len(view_colors) == paint.num_painted
+    assert np.array_equal(view_colors, paint.colors[paint.painted])
+
+
+def test_bad_input_and_settings_are_named():
+    with pytest.raises(ValueError, match="map of 10 points"):
+        MapPaint(10).paint(_texture(), K, np.eye(4), np.zeros((11, 3)), np.arange(3), 0.01)
+    for field, value in (("scale", 0.0), ("surface_tolerance", -1.0), ("min_view_points", 0)):
+        with pytest.raises(ValueError, match=field):
+            PaintConfig(**{field: value})
+
+
+def _localizer(reg, **params):
+    p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
+         "map_alignment": True, "trust_initial_pose": True, "paint_map": True, **params}
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(_plane_points(0.01).astype(np.float32), None, "map")     # no colours
+    loc.set_prior(np.eye(4))
+    return loc
+
+
+@pytest.mark.parametrize("paint_map, trust", [(True, True), (False, True), (True, False)])
+def test_a_trusted_start_paints_the_map_and_the_registration_is_aligned_to_it(paint_map, trust):
+    texture = _texture()
+    off = _pose(1.5, [0.08, 0.0, 0.0])           # the network's pose, 8 cm off the start
+    loc = _localizer(_Registrar(off), paint_map=paint_map, trust_initial_pose=trust)
+    out = loc.localize(np.dstack([texture] * 3), K, SECOND)
+    assert out.status == REGISTERED, out.message
+    position = _errors(out.T_cam_from_cloud, np.eye(4))[0]
+    if paint_map and trust:
+        assert position < 0.015 and "aligned to the map's colours" in out.message
+        assert "painted" in out.message and loc.map_paint.num_painted > 1000
+    else:
+        # the network's pose as it was; the network alone paints nothing
+        assert position == pytest.approx(0.08, abs=1e-6) and "aligned" not in out.message
+        assert loc.map_paint.num_painted == 0
+
+
+def test_the_flow_is_aligned_to_the_painted_map_and_paints_further():
+    texture = _texture()
+    loc = _localizer(_Registrar(np.eye(4)), map_alignment_interval=2, max_speed=0.0,
+                     max_translation_jump=0.0)
+    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
+    painted_first = loc.map_paint.num_painted
+    # the flow's anchor made 8 cm off, as a drift the colourless map could not mend
+    loc.flow.D = make_transform(np.eye(3), [0.08, 0.0, 0.0])
+    errors = []
+    for step in range(1, 6):
+        T_true = _pose(0.5 * step, [0.03 * step, 0.0, 0.0])
+        out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K,
+                           SECOND + step * SECOND // 10)
+        assert out.status == REGISTERED and "optical flow" in out.message, out.message
+        errors.append(_errors(out.T_cam_from_cloud, T_true)[0])
+    assert errors[0] > 0.07 and max(errors[1:]) < 0.015, errors
+    # painted further after each alignment, from the corrected poses
+    assert loc.map_paint.num_painted > painted_first
+    # a new map (colourless) starts unpainted; a map with colours has no paint
+    loc.set_map(_plane_points(0.02).astype(np.float32), None, "map")
+    assert loc.map_paint.num_painted == 0
+    points = _plane_points(0.02).astype(np.float32)
+    loc.set_map(points, np.full((len(points), 3), 100, np.uint8), "map")
+    assert loc.map_paint is None
