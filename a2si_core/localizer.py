@@ -275,10 +275,12 @@ class Localizer:
         if res is None:
             self.on_failure()
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
-        painted = ""
-        if seed is not None and self.p["trust_initial_pose"]:
-            # a start the user trusts paints first, so the registration is aligned to it
-            painted = self._paint(image, K, seed, seed=True)
+        if getattr(res, "pose_source", "") == "initial pose":
+            # trusted on a map it paints: the colours come from it, nothing to align it to
+            outcome = self._accept(stamp_ns, res, cloud_frame, "the initial pose, trusted "
+                                   "(trust_initial_pose; the map is painted from it)"
+                                   + self._paint(image, K, seed, seed=True), t0)
+            return self._anchor(gray, K, image.shape, res, True, outcome)
         res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
                                                                     res, cloud_frame, note)
         if unconfirmed:
@@ -295,11 +297,16 @@ class Localizer:
                                    f"the initial pose, trusted (trust_initial_pose; "
                                    f"{outcome.message})", t0)
         if outcome.status == REGISTERED:
-            outcome.message += painted + self._paint(image, K, res.T_cam_from_cloud)
-            if self.flow.cfg.enabled:
-                self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
-                                 self._map_crop(res.T_cam_from_cloud, K, image.shape),
-                                 aligned is not None)
+            outcome.message += self._paint(image, K, res.T_cam_from_cloud)
+        return self._anchor(gray, K, image.shape, res, aligned is not None, outcome)
+
+    def _anchor(self, gray, K: np.ndarray, shape: tuple, res, aligned: bool,
+                outcome: Outcome) -> Outcome:
+        """An accepted registration (``outcome``) anchors the flow's tracks anew at its pose
+        (``aligned``: that pose was aligned to the map's colours); returns ``outcome``."""
+        if outcome.status == REGISTERED and self.flow.cfg.enabled:
+            self.flow.anchor(gray, K, res.T_cam_from_cloud, res.points[res.inliers],
+                             self._map_crop(res.T_cam_from_cloud, K, shape), aligned)
         return outcome
 
     def _judge(self, stamp_ns: int, res, cloud_frame: str, note: str, t0: float) -> Outcome:
@@ -392,18 +399,27 @@ class Localizer:
         why it is unconfirmed or '')."""
         aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
         picture = image if gray is None else gray       # grey when the flow made it
+        contradicted = ""
         if res.registered:
             view = self._color_view(res.T_cam_from_cloud, K, image.shape)
             aligned, align_note, moved = self.flow.align(picture, K, res, view)
             self._corrected(moved)
             note += align_note
-        refused = res.reason if not res.registered else \
-            "" if aligned is not None else self.rejection(stamp_ns, res, cloud_frame)
+            if aligned is None and view[1] is not None and self.map_colors is None:
+                # the colours were painted from the trusted start and the poses since: a
+                # network pose they do not confirm contradicts them (the tune rooms: a
+                # registration 2 m off after the flow was lost, accepted and painted from)
+                contradicted = "the colours painted on the map do not confirm it"
+        refused = res.reason if not res.registered else "" if aligned is not None else \
+            contradicted or self.rejection(stamp_ns, res, cloud_frame)
         if refused and predicted is not None:
             view = self._color_view(predicted, K, image.shape)
             got, aligned, align_note = self.flow.align_prediction(picture, K, predicted, view)
             if got is not None:
                 res, note = got, f" (the network: {refused}{note}){align_note}"
+                contradicted = ""
+        if contradicted:
+            return res, None, note, contradicted
         if predicted is None and aligned is None and res.registered and \
                 self.flow.aligner.cfg.enabled and self.map_colors is not None and \
                 getattr(res, "pose_source", "") != "view":
@@ -455,6 +471,11 @@ class Localizer:
             return paint.view(pts, idx)
         return pts[idx], None
 
+    def _paints(self) -> bool:
+        """The map has no colours and ``paint_map`` is on: its colours are painted."""
+        paint = self.map_paint
+        return paint is not None and paint.cfg.enabled
+
     def _paint(self, image: np.ndarray, K: np.ndarray, T: np.ndarray, seed: bool = False) -> str:
         """A map without colours, ``paint_map`` on: paint the points ``image`` sees at its
         accepted pose ``T`` (``map_paint``), once a trusted initial pose (``seed``) has
@@ -505,6 +526,13 @@ class Localizer:
                     self.accepted = (stamp_ns, external, map_frame)
                     self.accepted_slack = (0.0, 0.0) if uncertainty is None else \
                         frames.prior_jump_slack(uncertainty, self._seed_extrinsic())
+        if external is not None and p["trust_initial_pose"] and self._paints():
+            # the start the user trusts is the pose, and the map is painted from it: the
+            # network's registration of the first image could only disagree (rooms never
+            # trained on: 0.5-0.7 m off from a start 2 cm off, docs/experiments.md)
+            res = RegistrationResult.without_matches(True, external, pose_source="initial pose",
+                                                     pnp_seeding="the initial pose, trusted")
+            return res, map_frame, ""
         prior = tracker.prior(stamp_s)
         lost_note = "no prior pose and global_search is off"
         if prior is None:

@@ -100,16 +100,19 @@ def _localizer(reg, **params):
 
 
 @pytest.mark.parametrize("paint_map, trust", [(True, True), (False, True), (True, False)])
-def test_a_trusted_start_paints_the_map_and_the_registration_is_aligned_to_it(paint_map, trust):
+def test_a_trusted_start_is_the_pose_and_paints_the_map(paint_map, trust):
     texture = _texture()
     off = _pose(1.5, [0.08, 0.0, 0.0])           # the network's pose, 8 cm off the start
-    loc = _localizer(_Registrar(off), paint_map=paint_map, trust_initial_pose=trust)
+    reg = _Registrar(off)
+    loc = _localizer(reg, paint_map=paint_map, trust_initial_pose=trust)
     out = loc.localize(np.dstack([texture] * 3), K, SECOND)
     assert out.status == REGISTERED, out.message
     position = _errors(out.T_cam_from_cloud, np.eye(4))[0]
     if paint_map and trust:
-        assert position < 0.015 and "aligned to the map's colours" in out.message
-        assert "painted" in out.message and loc.map_paint.num_painted > 1000
+        # the trusted start is the pose, the network does not run
+        assert position < 0.005 and reg.calls == 0, out.message
+        assert "the initial pose, trusted" in out.message and "painted" in out.message
+        assert loc.map_paint.num_painted > 1000
     else:
         # the network's pose as it was; the network alone paints nothing
         assert position == pytest.approx(0.08, abs=1e-6) and "aligned" not in out.message
