@@ -214,11 +214,15 @@ PARAMETERS: dict[str, tuple] = {
                       "(a2si_core/map_alignment.py); an aligned registration's inliers count "
                       "for min_inliers, with no pose from the network the prediction is aligned, "
                       "and a recovery or search result must align", None, False),
-    "paint_map": (False, "map mode, a map without colours (a lidar's): paint the map points "
-                  "each accepted pose's camera sees with the image's colours (a point keeps "
-                  "its first), so that map_alignment has colours to align the optical flow's "
-                  "poses to (a2si_core/map_paint.py); a wrong pose paints wrong colours that "
-                  "stay: for a start you trust, as trust_initial_pose", None, False),
+    "paint_map": (True, "map mode, a map without colours (a lidar's), with "
+                  "trust_initial_pose: the initial pose is the first image's pose and paints "
+                  "the map points that image sees with its colours, later accepted poses paint "
+                  "the points not yet painted (a point keeps its first colour), map_alignment "
+                  "aligns the optical flow's poses to them, and a network pose they do not "
+                  "confirm is refused (a2si_core/map_paint.py; on 8 unseen rooms from starts "
+                  "exact or 2 cm / 0.5 deg off: 711 instead of 396 of 800 images within 10 cm, "
+                  "none > 0.5 m off instead of 55, docs/experiments.md); the poses are as good "
+                  "as the start: a start a few degrees off stays off", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),

@@ -234,11 +234,15 @@ register_node:
     # inliers count for min_inliers; with no pose from the network (or one the gate refuses),
     # the prediction aligned; a recovery or search result must align to be accepted.
     map_alignment: true
-    # A map without colours (a lidar's): paint the map points each accepted pose's camera
-    # sees with the image's colours (a point keeps its first; a2si_core/map_paint.py), so
-    # that map_alignment has colours to align the optical flow's poses to. A wrong pose
-    # paints wrong colours that stay: for a start you trust, as trust_initial_pose.
-    paint_map: false
+    # A map without colours (a lidar's), with trust_initial_pose: the initial pose is the
+    # first image's pose and paints the map points that image sees with its colours; later
+    # accepted poses paint the points not yet painted (a point keeps its first colour);
+    # map_alignment aligns the optical flow's poses to them, and a network pose they do not
+    # confirm is refused (a2si_core/map_paint.py). On 8 unseen rooms from starts exact or
+    # 2 cm / 0.5 deg off: 711 instead of 396 of 800 images within 10 cm, none > 0.5 m off
+    # instead of 55 (docs/experiments.md). The poses are as good as the start: a start a
+    # few degrees off stays off.
+    paint_map: true
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
