@@ -12,10 +12,11 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 600 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 680 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the catch-up after a slow registration, a trusted
-initial pose, the gate's bookkeeping) reads in one place, a method a step; the maths are in the modules it calls
-(map_flow, map_alignment, acceptance, tracking, localization).
+initial pose, the painting of a colourless map, the gate's bookkeeping) reads in one place,
+a method a step; the maths are in the modules it calls (map_flow, map_alignment, map_paint,
+acceptance, tracking, localization).
 """
 from __future__ import annotations
 
@@ -395,8 +396,9 @@ class Localizer:
         """The map's colours applied to a network result (``map_alignment``): its pose
         aligned; when the gate would refuse it (or there is none) and the tracker predicts a
         pose, that prediction aligned instead; a re-initialisation (no prediction: recovery,
-        search) that does not align is unconfirmed. Returns (result, alignment or None, note,
-        why it is unconfirmed or '')."""
+        search) that does not align is unconfirmed, and so is, on a painted map, a pose that
+        does not align to the painted points in its view when the prediction does not either.
+        Returns (result, alignment or None, note, why it is unconfirmed or '')."""
         aligned, predicted = None, self.tracker.prior(stamp_ns * 1e-9)
         picture = image if gray is None else gray       # grey when the flow made it
         contradicted = ""

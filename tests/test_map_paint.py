@@ -11,7 +11,7 @@ from a2si_core.geometry import make_transform
 from a2si_core.localizer import REGISTERED, Localizer
 from a2si_core.map_paint import MapPaint, PaintConfig
 from a2si_core.node_params import defaults
-from tests.test_flow_tracking import (DEPTH, K, SECOND, SHAPE, _errors, _plane_points, _pose,
+from tests.test_flow_tracking import (K, SECOND, SHAPE, _errors, _plane_points, _pose,
                                       _Registrar, _texture, _view)
 
 
