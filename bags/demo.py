@@ -11,8 +11,10 @@
    replays at real time (1x): the node keeps the latest image and drops what arrives while
    it is busy, so the summary's drops and latency are what a camera at that rate would see on
    this machine; it starts from the first image's true pose (a user's "2D Pose Estimate"),
-   or with ``--search`` from nothing (the node searches the whole map first). Fragment mode
-   replays at 0.1x (a registration per image, ~0.5-0.9 s here).
+   or with ``--search`` from nothing (the node searches the whole map first). With
+   ``--colorless`` the node ignores the map's colours, as for a lidar's map, and trusts the
+   true start (``trust_initial_pose``): it paints the map from the images (``paint_map``).
+   Fragment mode replays at 0.1x (a registration per image, ~0.5-0.9 s here).
 3. Prints the summary and where the JSON, CSV and plots are.
 
 ROS settings for the processes it starts (when not set already): loopback-only discovery,
@@ -70,6 +72,19 @@ def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = Fals
     return bag, f"synthetic room, {SYNTH_FRAMES} rendered frames (every {SYNTH_STRIDE}th image)"
 
 
+def node_arguments(map_mode: bool, search: bool, colorless: bool, work: Path
+                   ) -> list[str] | None:
+    """The node's ``-p`` arguments for the demo's mode (None: fragment mode's defaults)."""
+    if not map_mode:
+        return None
+    args = ["-p", "mode:=map"]
+    if search:
+        args += ["-p", f"view_index_cache:={work / 'view_index'}"]
+    if colorless:
+        args += ["-p", "use_cloud_color:=false", "-p", "trust_initial_pose:=true"]
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     """``a2si-demo``: build the input bag, replay it live through the node, print the summary.
     Returns 0, or 2 when the input or the run failed (the error is printed)."""
@@ -87,14 +102,22 @@ def main(argv: list[str] | None = None) -> int:
                         "index is built first, offline (minutes the first time, then kept "
                         "in OUT_DIR/view_index), so that the live node loads it at once; a "
                         "search takes seconds, so --rate 0.25 lets the 5-s clip show it")
+    p.add_argument("--colorless", action="store_true",
+                   help="map mode: the node ignores the map's colours (a lidar's map) and "
+                        "trusts the true start (trust_initial_pose), so it paints the map from "
+                        "the camera's images (paint_map) and aligns the optical flow to them")
     p.add_argument("--checkpoint", default=None, help="model (default: the shipped one)")
     p.add_argument("--synthetic", action="store_true",
                    help="a synthetic room in fragment mode even when the real frames are there")
     a = p.parse_args(argv)
     real = (SHARED_DATA / "7scenes" / "redkitchen").is_dir()
     map_mode = real and not (a.fragment or a.synthetic)
-    if a.search and not map_mode:
-        p.error("--search is map mode's (the real frames, without --fragment / --synthetic)")
+    for flag, given in (("--search", a.search), ("--colorless", a.colorless)):
+        if given and not map_mode:
+            p.error(f"{flag} is map mode's (the real frames, without --fragment / --synthetic)")
+    if a.search and a.colorless:
+        p.error("--search needs the map's colours (the node searches the map by its views), "
+                "--colorless removes them")
     t0 = time.monotonic()
     os.environ.update(ros_environment())
     work = Path(a.out_dir).resolve()
@@ -114,9 +137,8 @@ def main(argv: list[str] | None = None) -> int:
         bag, what = build_input(work, a.synthetic, map_mode)
         print(f"[a2si-demo] input: {what}\n[a2si-demo] bag: {bag}\n[a2si-demo] model: {model}")
         rate = a.rate or (MAP_RATE if map_mode else DEMO_RATE)
-        node_args = ["-p", "mode:=map"] if map_mode else None
+        node_args = node_arguments(map_mode, a.search, a.colorless, work)
         if a.search:
-            node_args += ["-p", f"view_index_cache:={work / 'view_index'}"]
             print("[a2si-demo] --search: the map's view index first (offline; minutes on a "
                   "2-core CPU the first time, kept for the next run) ...")
             outcome = build_view_index(bag, node_args, checkpoint)

@@ -31,3 +31,20 @@ def test_map_demo_without_the_real_frames_says_what_is_missing(tmp_path, monkeyp
     monkeypatch.setattr(demo, "SHARED_DATA", tmp_path / "absent")
     with pytest.raises(ValueError, match="redkitchen"):
         demo.build_input(tmp_path / "work", map_mode=True)
+
+
+def test_the_colorless_demo_asks_the_node_to_ignore_the_colours_and_trust_the_start(tmp_path):
+    args = demo.node_arguments(True, False, True, tmp_path)
+    assert args == ["-p", "mode:=map", "-p", "use_cloud_color:=false",
+                    "-p", "trust_initial_pose:=true"]
+    assert demo.node_arguments(False, False, False, tmp_path) is None
+    assert f"view_index_cache:={tmp_path / 'view_index'}" in demo.node_arguments(
+        True, True, False, tmp_path)
+
+
+@pytest.mark.parametrize("argv, message", [(["--colorless", "--search"], "needs the map's colours"),
+                                           (["--colorless", "--fragment"], "map mode's")])
+def test_demo_options_that_cannot_go_together_are_refused(shared, argv, message, capsys):
+    with pytest.raises(SystemExit):
+        demo.main(argv)
+    assert message in capsys.readouterr().err
