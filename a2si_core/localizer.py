@@ -491,6 +491,11 @@ class Localizer:
             return ""
         if self.flow.spacing is None:     # a map of duplicates (set_map measured it)
             return ""
+        if seed:
+            # a new start the user trusts is the authority: the colours painted since the
+            # last one would pull the flow back to where it was, which may be why they
+            # gave a new one
+            paint.clear()
         idx, _ = self._crop(T, K, image.shape, index, widen=False)
         num = paint.paint(image, K, T, pts, idx, self.flow.spacing)
         return f" (painted {num} map points)" if num else ""

@@ -74,6 +74,11 @@ class MapPaint:
         """How many of the map's points have a colour."""
         return int(self.painted.sum())
 
+    def clear(self) -> None:
+        """Forget every colour (a new start the user trusts paints anew)."""
+        self.painted[:] = False
+        self.colors[:] = 0
+
     def paint(self, image: np.ndarray, K: np.ndarray, T_cam_from_map: np.ndarray,
               points: np.ndarray, idx: np.ndarray, spacing: float) -> int:
         """Paint the points ``points[idx]`` that ``image`` sees in front at ``T_cam_from_map``

@@ -137,6 +137,12 @@ def test_the_flow_is_aligned_to_the_painted_map_and_paints_further():
     assert errors[0] > 0.07 and max(errors[1:]) < 0.015, errors
     # painted further after each alignment, from the corrected poses
     assert loc.map_paint.num_painted > painted_first
+    # a new trusted start paints anew: nothing of the old colours is kept
+    loc.flow.D = np.eye(4)
+    loc.set_prior(_pose(0.0, [0.05, 0.0, 0.0]))
+    out = loc.localize(np.full((*SHAPE, 3), 200, np.uint8), K, 2 * SECOND)
+    assert out.status == REGISTERED and "the initial pose, trusted" in out.message
+    assert (loc.map_paint.colors[loc.map_paint.painted] == 200).all()
     # a new map (colourless) starts unpainted; a map with colours has no paint
     loc.set_map(_plane_points(0.02).astype(np.float32), None, "map")
     assert loc.map_paint.num_painted == 0
