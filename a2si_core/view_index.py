@@ -12,6 +12,7 @@ import os
 import tempfile
 import threading
 import time
+import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ from a2si_core.data.novel_views import (ColoredCloud, RenderConfig, render_view,
 from a2si_core.geometry import invert_transform, lift_pixels
 from a2si_core.localization import MapIndex
 from a2si_core.map_alignment import map_spacing
+from a2si_core.mapped_npz import mapped_npz
 from a2si_core.model.matching import mutual_topk_mask
 from a2si_core.pnp import solve_pnp
 from a2si_core.view_matching import ViewMatcher, front_depth
@@ -236,12 +238,16 @@ class ViewIndex:
         """The index cached at ``path`` when it is this ``key``'s, else None (a missing,
         unreadable or other index is rebuilt, never trusted)."""
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["key"]) != key:
-                    return None
-                return cls(key, z["T"], z["D"], z["X"], z["n"], cfg,
-                           Vocabulary(z["words"], z["idf"], z["view_vectors"]))
-        except (OSError, KeyError, ValueError) as exc:
+            # mapped, not read: the search reads the pages of the views it scores
+            z = mapped_npz(path)
+            if z is None:
+                with np.load(path, allow_pickle=False) as stored:
+                    z = {name: stored[name] for name in stored.files}
+            if str(z["key"]) != key:
+                return None
+            return cls(key, z["T"], z["D"], z["X"], z["n"], cfg,
+                       Vocabulary(z["words"], z["idf"], z["view_vectors"]))
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
             log.info("view index cache %s not used: %s", path, exc)
             return None
 

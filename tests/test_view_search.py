@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from a2si_core.config import ViewMatchConfig
 from a2si_core.data.novel_views import ColoredCloud, RenderConfig, render_view
@@ -194,6 +195,17 @@ def test_the_cache_round_trips_and_never_trusts_another_index(tmp_path):
     for name in ("words", "idf", "view_vectors"):                     # the vocabulary too
         assert np.array_equal(getattr(again.vocabulary, name), getattr(index.vocabulary, name))
     assert ViewIndex.load(tmp_path / "abc.npz", "other", cfg) is None
+    # a kitchen's index (~250 MB) is mapped, not read: the search reads what it scores
+    big = ViewIndex("big", np.tile(np.eye(4), (40, 1, 1)),
+                    rng.normal(size=(40, 1024, 128)).astype(np.float16),
+                    rng.normal(size=(40, 1024, 3)).astype(np.float32), np.full(40, 1024), cfg)
+    big.save(tmp_path / "big.npz")
+    loaded = ViewIndex.load(tmp_path / "big.npz", "big", cfg)
+    assert isinstance(loaded.descriptors, np.memmap)
+    assert np.array_equal(loaded.descriptors, big.descriptors)
+    q = torch.nn.functional.normalize(torch.from_numpy(big.descriptors[3, :50].astype(np.float32)),
+                                      dim=1)
+    assert np.array_equal(loaded.scores(q), big.scores(q))
     (tmp_path / "bad.npz").write_bytes(b"not an npz")
     assert ViewIndex.load(tmp_path / "bad.npz", "bad", cfg) is None
     # the key changes with the map, the camera and the settings
