@@ -191,10 +191,11 @@ PARAMETERS: dict[str, tuple] = {
                           None, False),
     "trust_initial_pose": (False, "map mode: when the image after an initial pose "
                            "(prior_pose_topic, /initialpose) gets no registration, that pose "
-                           "is accepted as its own and the optical flow follows from it; for "
-                           "a map without colours (a lidar's) and an exact start, e.g. a "
-                           "robot at its dock: a wrong initial pose is then followed as "
-                           "given, with nothing to correct it", None, False),
+                           "is accepted as its own and the optical flow follows from it (on a "
+                           "map without colours with paint_map, it is the pose at once and "
+                           "paints the map); for a map without colours (a lidar's) and an "
+                           "exact start, e.g. a robot at its dock: a wrong initial pose is "
+                           "then followed as given", None, False),
     "flow_predict": (True, "map mode, optical flow: start each track where the motion "
                      "model's predicted pose moves it, not where it was (for images far "
                      "apart, as after a slow registration; on unseen rooms at 6 Hz 162 "

@@ -215,9 +215,10 @@ register_node:
     # each other correct it (one alone never moves the pose). 0 = never.
     flow_check_interval: 10
     # When the image after an initial pose (prior_pose_topic, /initialpose) gets no
-    # registration, accept that pose as its own and follow it by optical flow: for a map
+    # registration, accept that pose as its own and follow it by optical flow (on a map
+    # without colours with paint_map, it is the pose at once and paints the map): for a map
     # without colours and an exact start (a robot at its dock). A wrong initial pose is then
-    # followed as given, with nothing to correct it.
+    # followed as given.
     trust_initial_pose: false
     # Optical flow: start each track where the motion model's predicted pose moves it, not
     # where it was (images far apart, as after a slow registration: on eight unseen rooms at
