@@ -5,16 +5,11 @@ call offline; what the index is and how it searches: ``view_search``, ``view_ind
 from __future__ import annotations
 
 import threading
-import time
 from typing import Callable
 
 from a2si_core.view_index import ViewIndex
 from a2si_core.view_index_cache import cache_path, cached_or_built
 from a2si_core.view_search import ViewSearchConfig
-
-# A cached index is mapped in milliseconds (a2si_core.mapped_npz): the image that starts its
-# loading waits this long (s) for it, and is searched, rather than answered "loading".
-_LOAD_WAIT_S = 0.5
 
 
 class _Build:
@@ -106,9 +101,6 @@ class MapViewSearch:
                     self._pending.cancelled.set()
                 path = cache_path(cache_dir, key)       # known before the thread starts
                 self._pending = pending = _Build(key, job, path is not None and path.exists())
-        deadline = time.monotonic() + _LOAD_WAIT_S
-        while pending.loading and not pending.done.wait(0.005) and time.monotonic() < deadline:
-            pass                   # until loaded, or found to be another's and built anew
         if pending.done.is_set():
             with self._lock:
                 if self._pending is pending:

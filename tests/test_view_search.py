@@ -283,8 +283,8 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
 
 
 def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch):
-    """A cached index that takes longer than the first image waits for it (a disk that is
-    slow to map): the images meanwhile are told so, not that viewpoints are being chosen."""
+    """Reading a cached index takes a second or two for a kitchen: the images meanwhile are
+    told so, not that viewpoints are being chosen."""
     cfg = ViewSearchConfig()
     _tiny_index("k").save(tmp_path / "k.npz")
     release = []
@@ -305,11 +305,6 @@ def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch)
         if index is not None:
             break
         time.sleep(0.01)
-    assert index is not None and index.key == "k" and note == ""
-    # mapped at once: the image that starts the loading gets the index
-    search = MapViewSearch(background=True)
-    monkeypatch.setattr(ViewIndex, "load", staticmethod(real_load))
-    index, note = search.index("k", never, str(tmp_path), cfg)
     assert index is not None and index.key == "k" and note == ""
 
 
