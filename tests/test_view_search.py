@@ -283,8 +283,9 @@ def test_the_node_builds_the_index_on_a_worker_and_says_so_meanwhile():
 
 
 def test_a_cached_index_says_it_is_loading_while_it_loads(tmp_path, monkeypatch):
-    """Reading a cached index takes a second or two for a kitchen: the images meanwhile are
-    told so, not that viewpoints are being chosen."""
+    """A cached index is loaded beside the image that asked for it (mapped in milliseconds,
+    or slower from a slow disk): the images meanwhile are told so, not that viewpoints are
+    being chosen."""
     cfg = ViewSearchConfig()
     _tiny_index("k").save(tmp_path / "k.npz")
     release = []
