@@ -15,8 +15,9 @@ flow; where it returns to what the first images painted, the drift since is corr
     paint.paint(image, K, T_cam_from_map, map_points, crop_idx, spacing)
     points, colors = paint.view(map_points, crop_idx)   # the painted points of a crop
 
-A wrong pose paints wrong colours, and they stay: painting is a user's choice for a start
-they trust or a network they trust in their room (``paint_map``), like ``trust_initial_pose``.
+A wrong pose paints wrong colours, and they stay. So the Localizer paints only from a start
+the user trusts (``trust_initial_pose``, ``paint_map``) and from the poses that follow it,
+and a new trusted start clears the colours (``clear``).
 """
 from __future__ import annotations
 
