@@ -69,16 +69,18 @@ class MapPaint:
         self.cfg = cfg or PaintConfig()
         self.colors = np.zeros((int(num_points), 3), np.uint8)
         self.painted = np.zeros(int(num_points), bool)
+        self._num_painted = 0      # painted.sum(), kept: a map may hold millions of points
 
     @property
     def num_painted(self) -> int:
         """How many of the map's points have a colour."""
-        return int(self.painted.sum())
+        return self._num_painted
 
     def clear(self) -> None:
         """Forget every colour (a new start the user trusts paints anew)."""
         self.painted[:] = False
         self.colors[:] = 0
+        self._num_painted = 0
 
     def paint(self, image: np.ndarray, K: np.ndarray, T_cam_from_map: np.ndarray,
               points: np.ndarray, idx: np.ndarray, spacing: float) -> int:
@@ -132,7 +134,9 @@ class MapPaint:
         self.colors[idx[seen]] = _bilinear(picture, uv[seen])[:, :3] if picture.shape[2] >= 3 \
             else np.repeat(_bilinear(picture, uv[seen]), 3, axis=1)
         self.painted[idx[seen]] = True
-        return int(seen.sum())
+        num = int(seen.sum())
+        self._num_painted += num
+        return num
 
     def view(self, points: np.ndarray, idx: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray | None]:
