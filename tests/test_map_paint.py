@@ -149,3 +149,24 @@ def test_the_flow_is_aligned_to_the_painted_map_and_paints_further():
     points = _plane_points(0.02).astype(np.float32)
     loc.set_map(points, np.full((len(points), 3), 100, np.uint8), "map")
     assert loc.map_paint is None
+
+
+def test_a_network_pose_the_painted_colours_do_not_confirm_is_refused():
+    texture = _texture()
+    far = _pose(0.0, [0.6, 0.0, 0.0])            # the network's pose, 0.6 m off
+    loc = _localizer(_Registrar(far, far), max_speed=0.0, max_translation_jump=0.0,
+                     max_rotation_jump=0.0)
+    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
+    # the flow's tracks are dropped (as when they are lost): the network registers the image
+    T_true = _pose(0.3, [0.01, 0.0, 0.0])
+    loc.flow_stale = True
+    out = loc.localize(np.dstack([_view(texture, T_true)] * 3), K, SECOND + SECOND // 10)
+    # refused; the prediction, aligned to the painted colours, is the pose
+    assert out.status == REGISTERED, out.message
+    assert "the colours painted on the map do not confirm it" in out.message
+    assert _errors(out.T_cam_from_cloud, T_true)[0] < 0.015
+    # an image the prediction does not align to either: rejected, saying why
+    loc.flow_stale = True
+    out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + 2 * SECOND // 10)
+    assert out.status != REGISTERED
+    assert "the colours painted on the map do not confirm it" in out.message
