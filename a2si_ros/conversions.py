@@ -349,9 +349,11 @@ def cloud_to_numpy(msg: PointCloud2, max_points: int | None = None, *,
         raise ConversionError(f"point cloud data has {len(buf)} bytes, {w}x{h} points with "
                               f"point_step {pstep} and row_step {rstep} need {need}")
     out = np.empty((h, w, 3), np.float32)
-    for axis, (offset, dtype) in enumerate(layout):
-        out[:, :, axis] = np.ndarray(shape=(h, w), dtype=dtype, buffer=buf, offset=offset,
-                                     strides=(rstep, pstep))
+    # a float64 coordinate beyond float32's range becomes inf, dropped below as not finite
+    with np.errstate(over="ignore"):
+        for axis, (offset, dtype) in enumerate(layout):
+            out[:, :, axis] = np.ndarray(shape=(h, w), dtype=dtype, buffer=buf, offset=offset,
+                                         strides=(rstep, pstep))
     out = out.reshape(-1, 3)
     finite = np.isfinite(out).all(axis=1)
     if not with_colors:
