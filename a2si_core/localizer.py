@@ -278,8 +278,8 @@ class Localizer:
             return Outcome(NOT_REGISTERED, note, None, "", time.monotonic() - t0)
         if getattr(res, "pose_source", "") == "initial pose":
             # trusted on a map it paints: the colours come from it, nothing to align it to
-            outcome = self._accept(stamp_ns, res, cloud_frame, "the initial pose, trusted "
-                                   "(trust_initial_pose; the map is painted from it)"
+            outcome = self._accept(stamp_ns, res, cloud_frame, "registered: the initial pose, "
+                                   "trusted (trust_initial_pose; the map is painted from it)"
                                    + self._paint(image, K, seed, seed=True), t0)
             return self._anchor(gray, K, image.shape, res, True, outcome)
         res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
@@ -295,7 +295,7 @@ class Localizer:
             res = RegistrationResult.without_matches(True, seed, pose_source="initial pose",
                                                      pnp_seeding="the initial pose, trusted")
             outcome = self._accept(stamp_ns, res, cloud_frame,
-                                   f"the initial pose, trusted (trust_initial_pose; "
+                                   f"registered: the initial pose, trusted (trust_initial_pose; "
                                    f"{outcome.message})", t0)
         if outcome.status == REGISTERED:
             outcome.message += self._paint(image, K, res.T_cam_from_cloud)

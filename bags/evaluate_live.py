@@ -43,6 +43,9 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 NODE_START_TIMEOUT_S = 120.0      # model loading on a busy 2-core machine
 DISCOVERY_SETTLE_S = 1.0         # after the node subscribes: let discovery finish both ways
 DRAIN_TIMEOUT_S = 20.0            # after the last image: wait this long for late answers
+# Every image answered: wait at most this long for the reports of the last poses, which the
+# node publishes after the pose (their counters are the summary's node_counts)
+REPORT_TIMEOUT_S = 2.0
 PRIOR_TOPIC = "/prior_pose"       # the node's prior_pose_topic (default), read as a camera pose
 PRIOR_ACK_TIMEOUT_S = 10.0        # for the node to log the prior's receipt
 PRIOR_RESEND_S = 0.5              # resent at this period until then (a first send may be lost)
@@ -136,6 +139,13 @@ def _outcomes(diagnostics: list[tuple[float, dict]]) -> dict[int, tuple[float, s
         except ValueError:
             continue
     return out
+
+
+def _registered_reports(diagnostics: list[tuple[float, dict]]) -> set[int]:
+    """Image stamps the node reported as registered (a pose's own report, late ones too)."""
+    return {int(v["image_stamp"]) for _, v in diagnostics
+            if str(v.get("image_stamp", "")).isdigit()
+            and v.get("_message", "").startswith("registered")}
 
 
 def _answered(poses: dict, diagnostics: list[tuple[float, dict]]) -> int:
@@ -304,6 +314,15 @@ def _drain(proc, recorder: _Recorder) -> None:
         if done != last_done:          # still answering: keep waiting
             last_done, deadline = done, time.time() + DRAIN_TIMEOUT_S
         time.sleep(0.1)
+    # a pose goes out before its report: without this wait the last report was sometimes
+    # lost, and with it the last registration in node_counts (a fresh clone's suite, 4 of 5)
+    deadline = time.time() + REPORT_TIMEOUT_S
+    while time.time() < deadline and proc.poll() is None:
+        with recorder.lock:
+            unreported = set(recorder.poses) - _registered_reports(recorder.diagnostics)
+        if not unreported:
+            break
+        time.sleep(0.05)
 
 
 def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, published: dict,
