@@ -31,6 +31,7 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.environment import ros_environment
 from a2si_ros.sync import BUSY_DROPS
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
+from bags.live_answers import answered, outcomes, registered_reports, reports
 from bags.records import LATE, FrameRecord, frame_record, map_from_cloud
 from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
                          read_static_transforms)
@@ -113,51 +114,6 @@ class _Recorder:
         if topic == TOPIC_IMAGE:
             with self.lock:
                 self.published[stamp_ns] = wall
-
-
-def _reports(diagnostics: list[tuple[float, dict]]) -> dict[int, dict]:
-    """The node's first per-image report for each image stamp (``image_stamp`` key)."""
-    out = {}
-    for _, v in diagnostics:
-        stamp = v.get("image_stamp")
-        if stamp and stamp.isdigit():
-            out.setdefault(int(stamp), v)
-    return out
-
-
-def _outcomes(diagnostics: list[tuple[float, dict]]) -> dict[int, tuple[float, str]]:
-    """Image stamps the node reported on without a pose (not registered, rejected, bad
-    input): {stamp: (wall time of the report, the node's reason)}; the node's per-image
-    reports carry ``image_stamp``."""
-    out = {}
-    for wall, v in diagnostics:
-        stamp = v.get("image_stamp")
-        if not stamp or v.get("_message", "").startswith("registered"):
-            continue
-        try:
-            out.setdefault(int(stamp), (wall, v.get("_message", "")))
-        except ValueError:
-            continue
-    return out
-
-
-def _registered_reports(diagnostics: list[tuple[float, dict]]) -> set[int]:
-    """Image stamps the node reported as registered (a pose's own report, late ones too)."""
-    return {int(v["image_stamp"]) for _, v in diagnostics
-            if str(v.get("image_stamp", "")).isdigit()
-            and v.get("_message", "").startswith("registered")}
-
-
-def _answered(poses: dict, diagnostics: list[tuple[float, dict]]) -> int:
-    """Images answered: a pose or a report each, plus the drops in the node's last counters
-    (busy, unsynchronised) with no report of their own (a busy drop has both; counted twice,
-    it ended the drain early: 2026-12-25)."""
-    outcomes = _outcomes(diagnostics)
-    counted = next((sum(int(n) for k, n in v.items() if str(n).isdigit() and
-                        (k == "dropped.busy" or k.startswith("dropped.image.")))
-                    for _, v in reversed(diagnostics) if "dropped.busy" in v), 0)
-    reported = sum(reason in BUSY_DROPS for _, reason in outcomes.values())
-    return len(set(poses) | set(outcomes)) + max(0, counted - reported)
 
 
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
@@ -308,7 +264,7 @@ def _drain(proc, recorder: _Recorder) -> None:
     deadline, last_done = time.time() + DRAIN_TIMEOUT_S, 0
     while time.time() < deadline and proc.poll() is None:
         with recorder.lock:
-            done = _answered(recorder.poses, recorder.diagnostics)
+            done = answered(recorder.poses, recorder.diagnostics)
         if done >= len(recorder.published):
             break
         if done != last_done:          # still answering: keep waiting
@@ -319,7 +275,7 @@ def _drain(proc, recorder: _Recorder) -> None:
     deadline = time.time() + REPORT_TIMEOUT_S
     while time.time() < deadline and proc.poll() is None:
         with recorder.lock:
-            unreported = set(recorder.poses) - _registered_reports(recorder.diagnostics)
+            unreported = set(recorder.poses) - registered_reports(recorder.diagnostics)
         if not unreported:
             break
         time.sleep(0.05)
@@ -329,8 +285,8 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
                 diagnostics: list[tuple[float, dict]]) -> list[FrameRecord]:
     """Each image of the bag scored by what the node answered: a pose (registered; late after
     a drop answer), a report without one (failed, or dropped), or nothing (dropped)."""
-    failed = _outcomes(diagnostics)
-    reports = _reports(diagnostics)
+    failed = outcomes(diagnostics)
+    by_stamp = reports(diagnostics)
     # Scored in a second pass over the bag, so a long bag is never held in memory.
     records, t0 = [], None
     for i, f in enumerate(read_frames(bag, info)):
@@ -341,7 +297,7 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
             wall, frame_id, T_frame_from_cam = got
             T_est = _to_cam_from_cloud(frame_id, T_frame_from_cam, f.cloud_frame, static)
             latency = (wall - published.get(f.stamp_ns, math.nan)) * 1e3
-            inliers = reports.get(f.stamp_ns, {}).get("inliers", "-1")
+            inliers = by_stamp.get(f.stamp_ns, {}).get("inliers", "-1")
             status, reason, first_latency = "registered", "", latency
             first = failed.get(f.stamp_ns)
             if first is not None and first[1] in BUSY_DROPS and first[0] < wall:
@@ -353,7 +309,7 @@ def _score_live(bag: str | Path, info: BagInfo, static: dict, poses: dict, publi
         elif f.stamp_ns in failed:
             wall, reason = failed[f.stamp_ns]
             latency = (wall - published.get(f.stamp_ns, math.nan)) * 1e3
-            inliers = reports.get(f.stamp_ns, {}).get("inliers", "0")
+            inliers = by_stamp.get(f.stamp_ns, {}).get("inliers", "0")
             status = "dropped" if reason in BUSY_DROPS else "failed"  # dropped: said at once
             records.append(frame_record(i, f, t0, None, status, latency,
                                         int(inliers) if inliers.isdigit() else 0, reason,

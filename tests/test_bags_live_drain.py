@@ -3,7 +3,7 @@ whether the node posed it, reported on it, or only counted it as dropped."""
 from __future__ import annotations
 
 from a2si_ros.sync import BUSY_DROP
-from bags.evaluate_live import _answered, _registered_reports
+from bags.live_answers import answered, registered_reports
 from _bags import tiny_map_bag  # noqa: F401 (fixture)
 
 
@@ -20,7 +20,7 @@ def test_a_reported_busy_drop_counts_once():
     poses = {10: None, 11: None}
     diagnostics = [_report(12, BUSY_DROP), _report(13, BUSY_DROP), _counters(busy=2, unmatched=0)]
     # four images answered; the busy drops are in the reports and in the counter
-    assert _answered(poses, diagnostics) == 4
+    assert answered(poses, diagnostics) == 4
 
 
 def test_drops_without_a_report_of_their_own_count_from_the_counters():
@@ -28,13 +28,13 @@ def test_drops_without_a_report_of_their_own_count_from_the_counters():
     diagnostics = [_report(11, BUSY_DROP), _report(12, "rejected: 3 inliers < min_inliers 20"),
                    _counters(busy=1, unmatched=2)]
     # a pose, a busy drop, a rejection, and two images the synchroniser never matched
-    assert _answered(poses, diagnostics) == 5
+    assert answered(poses, diagnostics) == 5
 
 
 def test_an_image_posed_and_reported_counts_once():
     poses = {10: None}
     diagnostics = [_report(10, "registered: 120 inliers"), _report(10, "not registered: x")]
-    assert _answered(poses, diagnostics) == 1
+    assert answered(poses, diagnostics) == 1
 
 
 def test_the_drain_waits_for_the_reports_of_poses_registered_late_or_trusted_too():
@@ -42,7 +42,7 @@ def test_the_drain_waits_for_the_reports_of_poses_registered_late_or_trusted_too
                    _report(10, "registered late (the flow caught up through it ...)"),
                    _report(12, "registered: the initial pose, trusted (trust_initial_pose)"),
                    _report(13, "rejected: 3 inliers < min_inliers 20"), _counters(1, 0)]
-    assert _registered_reports(diagnostics) == {10, 11, 12}
+    assert registered_reports(diagnostics) == {10, 11, 12}
 
 
 def test_a_pose_after_a_drop_answer_is_late_and_kept_out_of_the_latency(tiny_map_bag):
