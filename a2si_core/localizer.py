@@ -205,6 +205,18 @@ class Localizer:
             self.relocalize_requested = self.map_mode
             self.flow_stale = True
 
+    def painted_map(self) -> tuple[np.ndarray, np.ndarray, str, int] | None:
+        """The map painted so far (``paint_map`` on a map without colours): (P, 3) points,
+        (P, 3) uint8 RGB colours, the map's frame, and the paint's version (it grows with
+        each painting; a new map or a cleared paint starts again); None when nothing is
+        painted."""
+        with self.lock:
+            points, paint, frame = self.map_points, self.map_paint, self.map_frame
+        if paint is None or points is None or not paint.num_painted:
+            return None
+        pts, colors = paint.painted_cloud(points)
+        return pts, colors, frame, paint.version
+
     def has_prior(self) -> bool:
         """A prior is pending or the tracker follows a pose (reported in the diagnostics)."""
         return self.prior is not None or self.tracker.state is TrackingState.TRACKING

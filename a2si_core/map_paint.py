@@ -18,9 +18,15 @@ flow; where it returns to what the first images painted, the drift since is corr
 A wrong pose paints wrong colours, and they stay. So the Localizer paints only from a start
 the user trusts (``trust_initial_pose``, ``paint_map``) and from the poses that follow it,
 and a new trusted start clears the colours (``clear``).
+
+The painted points with their colours (``painted_cloud``) are a coloured map of what the
+camera saw: kept (the node's ``painted_map`` topic, ``a2si-bag-eval --save-painted-map``),
+they are the map of a later run, which then has what a coloured map has: the view step, the
+alignment, and the search from no start in what was painted.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +68,10 @@ class PaintConfig:
                              f"{self.border_px}, {self.min_view_points}")
 
 
+# Numbers the changes of every MapPaint: a paint's ``version`` names its state, across maps.
+_CHANGES = itertools.count(1)
+
+
 class MapPaint:
     """The colours painted so far on one map's points (see the module docstring)."""
 
@@ -70,6 +80,9 @@ class MapPaint:
         self.colors = np.zeros((int(num_points), 3), np.uint8)
         self.painted = np.zeros(int(num_points), bool)
         self._num_painted = 0      # painted.sum(), kept: a map may hold millions of points
+        # changes with each painting and clearing, and differs between MapPaints: whoever
+        # keeps the painted map (the node's topic) writes it again only when it changed
+        self.version = next(_CHANGES)
 
     @property
     def num_painted(self) -> int:
@@ -81,6 +94,7 @@ class MapPaint:
         self.painted[:] = False
         self.colors[:] = 0
         self._num_painted = 0
+        self.version = next(_CHANGES)
 
     def paint(self, image: np.ndarray, K: np.ndarray, T_cam_from_map: np.ndarray,
               points: np.ndarray, idx: np.ndarray, spacing: float) -> int:
@@ -136,7 +150,19 @@ class MapPaint:
         self.painted[idx[seen]] = True
         num = int(seen.sum())
         self._num_painted += num
+        self.version = next(_CHANGES)
         return num
+
+    def painted_cloud(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(P, 3) the painted points of the map ``points`` (its N points, in its frame) and
+        (P, 3) uint8 RGB their colours. Safe beside a ``paint`` on another thread: a point's
+        colour is written before it is marked painted, so a point read as painted has its
+        colour (a point painted meanwhile is in the next snapshot)."""
+        if len(points) != len(self.painted):
+            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
+                             f"{len(points)}")
+        idx = np.flatnonzero(self.painted)
+        return np.asarray(points)[idx], self.colors[idx]
 
     def view(self, points: np.ndarray, idx: np.ndarray
              ) -> tuple[np.ndarray, np.ndarray | None]:

@@ -53,6 +53,9 @@ PARAMETERS: dict[str, tuple] = {
     "pose_topic": ("pose", "geometry_msgs/PoseStamped output", None, True),
     "pose_cov_topic": ("pose_with_covariance", "PoseWithCovarianceStamped output", None, True),
     "match_image_topic": ("match_image", "match visualisation output", None, True),
+    "painted_map_topic": ("painted_map", "map mode, paint_map: the painted points with their "
+                          "colours (PointCloud2 x, y, z, rgb; latched), the map of a later run",
+                          None, True),
     "frame_id": ("", "frame of the published poses; empty = the cloud's/map's header frame; "
                  "non-empty = clouds/maps/priors in another (non-empty) frame are rejected",
                  None, True),
@@ -263,6 +266,9 @@ PARAMETERS: dict[str, tuple] = {
     "log_throttle": (5.0, "seconds between terminal WARN lines of one rejection reason or "
                      "bad-input kind (the rest are counted in the next line); 0 = every one",
                      (0.0, 3600.0), False),
+    "painted_map_period": (5.0, "seconds between publications of the painted map on "
+                           "painted_map_topic, when it changed since the last; 0 = none",
+                           (0.0, 3600.0), True),
     "status_log_period": (5.0, "seconds between one-line INFO status reports (rates, "
                           "counts, drops); 0 = none", (0.0, 3600.0), True),
 }

@@ -115,6 +115,7 @@ class LifecycleMixin:
         if p["status_log_period"] > 0:
             self._timers.append(self.create_timer(p["status_log_period"],
                                                   g("status_log", self._status_log)))
+        self._setup_painted_map()
         self._active: list = []    # what activate creates and deactivate destroys
 
     def _watch_busy_wait(self) -> None:
@@ -210,6 +211,9 @@ class LifecycleMixin:
         """Destroy what configure made (whatever part of it exists), inference first: it
         publishes on what follows."""
         self._stop_inference()
+        if getattr(self, "pub_painted", None) is not None:
+            # what was painted since the timer's last publication, before the publisher goes
+            self._guarded("painted_map", self.publish_painted_map)()
         for sub, _ in getattr(self, "_sized", {}).values():
             self.destroy_subscription(sub)
         self._sized = {}
@@ -219,7 +223,7 @@ class LifecycleMixin:
         for timer in getattr(self, "_timers", []):
             self.destroy_timer(timer)
         self._timers, self._busy_timer = [], None
-        for name in ("pub_pose", "pub_cov", "pub_diag", "pub_match", "pub_tf"):
+        for name in ("pub_pose", "pub_cov", "pub_diag", "pub_match", "pub_tf", "pub_painted"):
             if getattr(self, name, None) is not None:
                 self.destroy_publisher(getattr(self, name))
                 setattr(self, name, None)

@@ -59,6 +59,7 @@ from a2si_ros.conversions import (ConversionError, make_pose_stamped,
 from a2si_ros.diagnostics import DiagnosticsMixin
 from a2si_ros.inputs import T_OPTICAL_FROM_BODY, Frame, InputsMixin
 from a2si_ros.lifecycle import LifecycleMixin
+from a2si_ros.painted_map import PaintedMapMixin
 from a2si_ros.sync import LATE_POSE
 from a2si_ros.tf import TfMixin
 
@@ -96,7 +97,8 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
     return d
 
 
-class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, LifecycleNode):
+class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, PaintedMapMixin,
+                   LifecycleNode):
     """The ``register_node`` node; docs/ros.md has its topics, parameters and frames.
 
     A managed (lifecycle) node, nav2's way: ``configure`` loads the model, creates the

@@ -22,6 +22,7 @@ from a2si_core import frames as a2si_frames
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
+from a2si_core.map_file import read_map_file, write_map_file
 from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
 from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
@@ -65,19 +66,28 @@ def node_parameters(node_args: list[str] | None) -> dict:
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
                      progress: bool = True, node_args: list[str] | None = None,
                      initial_pose: bool = False,
-                     initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> list[FrameRecord]:
+                     initial_pose_error: tuple[float, float] = (0.0, 0.0),
+                     map_file: str | Path | None = None,
+                     painted_map: str | Path | None = None) -> list[FrameRecord]:
     """Run every synchronised input of the bag through the node's ``Localizer`` (fragment or
     map mode from the bag's clouds, as ``a2si-bag-eval --live`` starts the node) with the
     node's parameters (``node_args``' ``-p name:=value`` pairs over its defaults, the
     ``pnp_*`` overrides included). ``initial_pose`` (map bags): the first image's true pose
     is the localizer's prior before the first image, as the node's prior topic makes it;
     ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``),
-    and the prior then carries ``ROUGH_POSE_UNCERTAINTY``, as an /initialpose would."""
+    and the prior then carries ``ROUGH_POSE_UNCERTAINTY``, as an /initialpose would.
+    ``map_file`` (map bags): the localizer's map is that file's (``a2si_core.map_file``, in the
+    bag's map frame; its colours when ``use_cloud_color``) instead of the bag's; the poses are
+    still scored on the bag's. ``painted_map``: after the run, the map painted from the images
+    (``paint_map``) is written there; a warning says so when nothing was painted."""
     params = node_parameters(node_args)
     from a2si_core.registrar import InputError
     info = inspect_bag(bag)
     static = read_static_transforms(bag)
     map_mode = info.clouds == "map"
+    if (map_file or painted_map) and not map_mode:
+        raise ValueError(f"bag '{bag}' has no map: --map and --save-painted-map are map mode's")
+    file_map = read_map_file(map_file) if map_file else None
     params["mode"] = "map" if map_mode else "fragment"    # as node_command sets it
     localizer = _node_localizer(params, map_mode, checkpoint, device)
     # fragment mode: the node registers in the camera's frame when TF links it to the cloud's
@@ -106,7 +116,11 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         colors = f.colors if params["use_cloud_color"] else None
         if map_mode and f.points is not map_points:
             map_points = f.points
-            _take_map(localizer, f, colors)
+            if file_map is None:
+                _take_map(localizer, f.points, colors, f.cloud_frame)
+            else:
+                _take_map(localizer, file_map[0],
+                          file_map[1] if params["use_cloud_color"] else None, f.cloud_frame)
         start = time.perf_counter()
         try:
             out = localizer.localize(f.image, f.K, f.stamp_ns, f.points, f.cloud_frame, colors,
@@ -121,7 +135,21 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
                                     "registered" if ok else "failed", latency, inliers,
                                     "" if ok else out.message,
                                     map_from_cloud(static, f.cloud_frame)))
+    if painted_map:
+        _save_painted(localizer, painted_map)
     return records
+
+
+def _save_painted(localizer: Localizer, path: str | Path) -> None:
+    """Write the localizer's painted map to ``path``; a warning naming why when none."""
+    painted = localizer.painted_map()
+    if painted is None:
+        warnings.warn(f"nothing was painted, so '{path}' is not written: painting needs a map "
+                      "without colours (or use_cloud_color:=false), trust_initial_pose:=true, "
+                      "paint_map:=true and --initial-pose")
+        return
+    points, colors, _, _ = painted
+    write_map_file(path, points, colors)
 
 
 def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | None = None,
@@ -143,7 +171,7 @@ def build_view_index(bag: str | Path, node_args: list[str], checkpoint: str | No
         raise ValueError(f"bag '{bag}' has no image or its map no colours")
     params["mode"] = "map"
     localizer = _node_localizer(params, True, checkpoint, device)
-    _take_map(localizer, first, first.colors)
+    _take_map(localizer, first.points, first.colors, first.cloud_frame)
     out = localizer.localize(first.image, first.K, first.stamp_ns)
     return out.message
 
@@ -159,9 +187,8 @@ def _node_localizer(params: dict, map_mode: bool, checkpoint: str | None, device
     return Localizer(reg, params, map_mode)
 
 
-def _take_map(localizer: Localizer, frame, colors) -> None:
-    """The latched map of ``frame``, taken as the node's map callback does: far outliers
-    dropped (from ``colors`` too, None for a colourless map)."""
-    far = far_outliers(frame.points)
-    localizer.set_map(frame.points[~far], None if colors is None else colors[~far],
-                      frame.cloud_frame)
+def _take_map(localizer: Localizer, points, colors, frame: str) -> None:
+    """A latched map, taken as the node's map callback does: far outliers dropped (from
+    ``colors`` too, None for a colourless map)."""
+    far = far_outliers(points)
+    localizer.set_map(points[~far], None if colors is None else colors[~far], frame)

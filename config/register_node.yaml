@@ -47,6 +47,11 @@ register_node:
     pose_cov_topic: pose_with_covariance
     # Output sensor_msgs/Image (rgb8) with inliers green, outliers red (publish_match_image).
     match_image_topic: match_image
+    # Output sensor_msgs/PointCloud2 (x, y, z, rgb; latched) of a map without colours painted
+    # from the images (paint_map): the painted points only, in the map's frame. Record it
+    # (ros2 bag record) and give it as the map of a later run, which then has a coloured
+    # map's view step, alignment and search from no start where it was painted.
+    painted_map_topic: painted_map
     # ---------------------------------------------------------------- frames (read-only)
     # Frame of the published poses; "" = the cloud's/map's header frame_id. When set, clouds,
     # maps and priors stamped with another non-empty frame are rejected (diagnostic).
@@ -282,6 +287,9 @@ register_node:
     covariance_min_pixel_sigma: 1.0
     # Publish the match visualisation image.
     publish_match_image: false
+    # Seconds between publications of the painted map (painted_map_topic), each only when
+    # more was painted since the last; 0 = never published (read-only).
+    painted_map_period: 5.0
     # Seconds between periodic /diagnostics (events are reported at once too; read-only).
     diagnostics_period: 1.0
     # Terminal: at most one WARN/ERROR line per this many seconds for each kind of bad input

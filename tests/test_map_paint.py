@@ -82,6 +82,32 @@ def test_the_view_is_the_painted_part_of_a_crop():
     assert np.array_equal(view_colors, paint.colors[paint.painted])
 
 
+def test_the_painted_cloud_is_the_painted_points_and_each_change_is_a_new_version():
+    texture = _texture()
+    points = _two_planes()
+    paint = MapPaint(len(points), PaintConfig(enabled=True))
+    other = MapPaint(len(points), PaintConfig(enabled=True))
+    assert paint.version != other.version               # two maps' paints never share one
+    empty_points, empty_colors = paint.painted_cloud(points)
+    assert empty_points.shape == (0, 3) and empty_colors.shape == (0, 3)
+    before = paint.version
+    paint.paint(np.dstack([texture] * 3), K, np.eye(4), points, np.arange(len(points)), 0.01)
+    assert paint.version != before
+    cloud, colors = paint.painted_cloud(points)
+    assert len(cloud) == len(colors) == paint.num_painted
+    assert np.array_equal(cloud, points[paint.painted])
+    assert np.array_equal(colors, paint.colors[paint.painted]) and colors.dtype == np.uint8
+    # nothing new painted: the same version; cleared: a new one and nothing painted
+    painted = paint.version
+    assert paint.paint(np.dstack([texture] * 3), K, np.eye(4), points,
+                       np.arange(len(points)), 0.01) == 0
+    assert paint.version == painted
+    paint.clear()
+    assert paint.version != painted and len(paint.painted_cloud(points)[0]) == 0
+    with pytest.raises(ValueError, match="map of"):
+        paint.painted_cloud(points[:5])
+
+
 def test_bad_input_and_settings_are_named():
     with pytest.raises(ValueError, match="map of 10 points"):
         MapPaint(10).paint(_texture(), K, np.eye(4), np.zeros((11, 3)), np.arange(3), 0.01)
@@ -143,12 +169,17 @@ def test_the_flow_is_aligned_to_the_painted_map_and_paints_further():
     out = loc.localize(np.full((*SHAPE, 3), 200, np.uint8), K, 2 * SECOND)
     assert out.status == REGISTERED and "the initial pose, trusted" in out.message
     assert (loc.map_paint.colors[loc.map_paint.painted] == 200).all()
+    # the painted map: the painted points, their colours, the map's frame and its version
+    points, colors, frame, version = loc.painted_map()
+    assert len(points) == len(colors) == loc.map_paint.num_painted and frame == "map"
+    assert np.array_equal(points, loc.map_points[loc.map_paint.painted])
+    assert (colors == 200).all() and version == loc.map_paint.version
     # a new map (colourless) starts unpainted; a map with colours has no paint
     loc.set_map(_plane_points(0.02).astype(np.float32), None, "map")
-    assert loc.map_paint.num_painted == 0
+    assert loc.map_paint.num_painted == 0 and loc.painted_map() is None
     points = _plane_points(0.02).astype(np.float32)
     loc.set_map(points, np.full((len(points), 3), 100, np.uint8), "map")
-    assert loc.map_paint is None
+    assert loc.map_paint is None and loc.painted_map() is None
 
 
 def test_a_network_pose_the_painted_colours_do_not_confirm_is_refused():

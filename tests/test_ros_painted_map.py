@@ -1,0 +1,52 @@
+"""register_node publishes the map it painted (``painted_map_topic``): a map without colours
+and a trusted start at the camera's true pose; the painted points come out latched, with the
+image's colours, and only when more was painted."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from _ros import make_scene, ros, wait_for  # noqa: F401
+from test_ros_node import WORLD, Harness
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+
+from a2si_core.geometry import invert_transform, project, transform_points  # noqa: E402
+from a2si_ros.conversions import cloud_to_numpy, make_pose_stamped, numpy_to_cloud  # noqa: E402
+
+
+def test_the_painted_map_is_published_with_the_images_colours(ros):
+    scene = make_scene(frames=(0,), max_points=6000)
+    h = Harness(ros, {"mode": "map", "trust_initial_pose": True, "painted_map_period": 0.2},
+                map_mode=True)
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    painted = h.c.collect(PointCloud2, "painted_map", latched)
+    h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))     # no colours
+    h.pub_prior.publish(make_pose_stamped(invert_transform(scene.T_cam_from_cloud), WORLD,
+                                          h.c.now_stamp()))
+    assert wait_for(lambda: h.diag_with("has_prior", "True") and
+                    h.diag_with("map_points", str(len(scene.points))), 30), h.node.output()[-3000:]
+    ns, kind, got = h.process(scene, cloud_msg=False)
+    assert kind == "pose", (kind, h.node.output()[-3000:])
+    assert wait_for(lambda: painted, 10), "no painted map was published"
+    msg = painted[0][1]
+    assert msg.header.frame_id == WORLD
+    points, colors = cloud_to_numpy(msg, with_colors=True)
+    assert colors is not None and 100 < len(points) <= len(scene.points)
+    # every painted point is a map point, coloured as the image is where it projects
+    uv, z = project(scene.K, transform_points(scene.T_cam_from_cloud, points))
+    assert (z > 0).all()
+    h_img, w_img = scene.image.shape[:2]
+    col = np.clip(np.round(uv[:, 0]).astype(int), 0, w_img - 1)
+    row = np.clip(np.round(uv[:, 1]).astype(int), 0, h_img - 1)
+    error = np.abs(colors.astype(int) - scene.image[row, col].astype(int)).mean(axis=1)
+    assert np.median(error) < 25, np.median(error)
+    # nothing painted since: not published again
+    time.sleep(1.0)
+    assert len(painted) == 1, len(painted)
