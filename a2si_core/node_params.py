@@ -46,6 +46,9 @@ PARAMETERS: dict[str, tuple] = {
     "camera_info_topic": ("camera_info", "sensor_msgs/CameraInfo input", None, True),
     "cloud_topic": ("cloud", "fragment mode: local sensor_msgs/PointCloud2", None, True),
     "map_topic": ("map_cloud", "map mode: latched (transient-local) map PointCloud2", None, True),
+    "map_file": ("", "map mode: read the map from this PLY/PCD file at configure (in "
+                 "frame_id, else map_frame; its colours if it has them and use_cloud_color) "
+                 "instead of subscribing to map_topic; empty = map_topic", None, True),
     "prior_pose_topic": ("prior_pose", "map mode: geometry_msgs/PoseStamped prior camera pose",
                          None, True),
     "initialpose_topic": ("initialpose", "map mode: PoseWithCovarianceStamped prior (RViz)",
@@ -266,6 +269,9 @@ PARAMETERS: dict[str, tuple] = {
     "log_throttle": (5.0, "seconds between terminal WARN lines of one rejection reason or "
                      "bad-input kind (the rest are counted in the next line); 0 = every one",
                      (0.0, 3600.0), False),
+    "painted_map_file": ("", "map mode, paint_map: also write the painted map to this PLY/PCD "
+                         "file (atomically) when it is published; a later run's map_file; "
+                         "empty = none", None, True),
     "painted_map_period": (5.0, "seconds between publications of the painted map on "
                            "painted_map_topic, when it changed since the last; 0 = none",
                            (0.0, 3600.0), True),

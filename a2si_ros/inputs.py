@@ -279,33 +279,39 @@ class InputsMixin:
         except ConversionError as exc:
             self._bad_input("map", DiagnosticStatus.ERROR, str(exc))
             return
+        if self._frame_ok("map", msg.header.frame_id, self.p["frame_id"]):
+            self._take_map(pts, colors, msg.header.frame_id, "map received")
+
+    def _take_map(self, pts: np.ndarray, colors: np.ndarray | None, frame: str,
+                  what: str) -> str:
+        """A map from the topic or ``map_file``, checked and indexed: '', or why it was refused
+        (reported as a bad map input too)."""
         # Stray far points would size the global search grid and the crops around them.
         far = localization.far_outliers(pts)
         if far.any():
             pts = pts[~far]
             colors = None if colors is None else colors[~far]
         if len(pts) < self.p["min_cloud_points"]:
-            self._bad_input("map", DiagnosticStatus.WARN,
-                            f"{len(pts)} finite points < min_cloud_points")
-            return
+            return self._refuse_map(DiagnosticStatus.WARN,
+                                    f"{len(pts)} finite points < min_cloud_points")
         reach = float(np.abs(pts).max())
         if reach > localization.MAX_COORDINATE_M:
-            self._bad_input("map", DiagnosticStatus.ERROR,
-                            f"map coordinates reach {reach:.3g} m, beyond "
-                            f"{localization.MAX_COORDINATE_M:g} m from its origin, where float32 "
-                            "points are coarser than the model's voxels; publish it in a local "
-                            "frame")
-            return
-        if not self._frame_ok("map", msg.header.frame_id, self.p["frame_id"]):
-            return
+            return self._refuse_map(DiagnosticStatus.ERROR,
+                                    f"map coordinates reach {reach:.3g} m, beyond "
+                                    f"{localization.MAX_COORDINATE_M:g} m from its origin, where "
+                                    "float32 points are coarser than the model's voxels; give "
+                                    "it in a local frame")
         try:
-            indexed = self.localizer.set_map(pts, colors, msg.header.frame_id)
+            indexed = self.localizer.set_map(pts, colors, frame)
         except ValueError as exc:
-            self._bad_input("map", DiagnosticStatus.ERROR, f"cannot index the map: {exc}")
-            return
+            return self._refuse_map(DiagnosticStatus.ERROR, f"cannot index the map: {exc}")
         dropped = f", {int(far.sum())} far outlier point(s) dropped" if far.any() else ""
-        self.get_logger().info(f"map received: {len(pts)} points in '{msg.header.frame_id}'"
-                               f"{dropped}; {indexed}")
+        self.get_logger().info(f"{what}: {len(pts)} points in '{frame}'{dropped}; {indexed}")
+        return ""
+
+    def _refuse_map(self, level, reason: str) -> str:
+        self._bad_input("map", level, reason)
+        return reason
 
     def _on_initialpose(self, msg: PoseWithCovarianceStamped) -> None:
         """RViz's "2D Pose Estimate": with ``initialpose_frame: base_link`` a pose of the base,

@@ -104,8 +104,11 @@ class LifecycleMixin:
             latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
-            self._sized_subscription("map", PointCloud2, p["map_topic"], self._on_map, latched,
-                                     "max_cloud_points")
+            if p["map_file"]:
+                self._load_map_file()
+            else:
+                self._sized_subscription("map", PointCloud2, p["map_topic"], self._on_map,
+                                         latched, "max_cloud_points")
         self._setup_tf()
         self.busy = False          # inference is processing a set (the slot's waiting one waits)
         self._timers = [self.create_timer(p["diagnostics_period"],

@@ -59,7 +59,7 @@ from a2si_ros.conversions import (ConversionError, make_pose_stamped,
 from a2si_ros.diagnostics import DiagnosticsMixin
 from a2si_ros.inputs import T_OPTICAL_FROM_BODY, Frame, InputsMixin
 from a2si_ros.lifecycle import LifecycleMixin
-from a2si_ros.painted_map import PaintedMapMixin
+from a2si_ros.map_io import MapIOMixin
 from a2si_ros.sync import LATE_POSE
 from a2si_ros.tf import TfMixin
 
@@ -97,7 +97,7 @@ def _descriptor(name, default, text, spec, read_only) -> ParameterDescriptor:
     return d
 
 
-class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, PaintedMapMixin,
+class RegisterNode(LifecycleMixin, InputsMixin, DiagnosticsMixin, TfMixin, MapIOMixin,
                    LifecycleNode):
     """The ``register_node`` node; docs/ros.md has its topics, parameters and frames.
 

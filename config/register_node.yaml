@@ -37,6 +37,10 @@ register_node:
     cloud_topic: cloud
     # Map mode: the map PointCloud2, reliable + transient-local (latched), depth 1.
     map_topic: map_cloud
+    # Map mode: read the map from this PLY/PCD file at configure (in frame_id, else map_frame;
+    # its colours if it has them and use_cloud_color) instead of subscribing to map_topic;
+    # a file that cannot be read fails configure. "" = map_topic.
+    map_file: ""
     # Map mode: geometry_msgs/PoseStamped prior camera pose in the map frame.
     prior_pose_topic: prior_pose
     # Map mode: geometry_msgs/PoseWithCovarianceStamped prior (RViz "2D Pose Estimate").
@@ -52,6 +56,9 @@ register_node:
     # (ros2 bag record) and give it as the map of a later run, which then has a coloured
     # map's view step, alignment and search from no start where it was painted.
     painted_map_topic: painted_map
+    # Also write the painted map to this PLY/PCD file (atomically: a complete file or the one
+    # before) each time it is published; give it as map_file to a later run. "" = none.
+    painted_map_file: ""
     # ---------------------------------------------------------------- frames (read-only)
     # Frame of the published poses; "" = the cloud's/map's header frame_id. When set, clouds,
     # maps and priors stamped with another non-empty frame are rejected (diagnostic).

@@ -1,6 +1,7 @@
-"""register_node publishes the map it painted (``painted_map_topic``): a map without colours
-and a trusted start at the camera's true pose; the painted points come out latched, with the
-image's colours, and only when more was painted."""
+"""register_node's maps beside map_topic (a2si_ros.map_io): the map it painted from a
+trusted start on a map without colours comes out latched on ``painted_map_topic``, with the
+image's colours, only when more was painted, and into ``painted_map_file``; ``map_file`` is
+read at configure as the map, and the painted map is a coloured map for the next run."""
 from __future__ import annotations
 
 import time
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from _ros import make_scene, ros, wait_for  # noqa: F401
+from test_ros_lifecycle import managed  # noqa: F401 (fixture)
 from test_ros_node import WORLD, Harness
 
 rclpy = pytest.importorskip("rclpy")
@@ -50,3 +52,34 @@ def test_the_painted_map_is_published_with_the_images_colours(ros):
     # nothing painted since: not published again
     time.sleep(1.0)
     assert len(painted) == 1, len(painted)
+
+
+def test_a_map_file_is_the_map_and_the_painted_map_is_written(managed, tmp_path):
+    """In process: ``map_file`` is read at configure (no map subscription), and with
+    ``painted_map_file`` the painted map is written where the next run's ``map_file`` reads
+    it; a map file that cannot be read fails configure, naming it."""
+    from a2si_core.map_file import read_map_file, write_map_file
+    from test_ros_lifecycle import FAILURE, SUCCESS, _topics
+    scene = make_scene(frames=(0,), max_points=6000)
+    gray = write_map_file(tmp_path / "lidar.pcd", scene.points)
+    painted = tmp_path / "painted.ply"
+    node = managed(mode="map", map_file=str(gray), painted_map_file=str(painted),
+                   trust_initial_pose=True)
+    assert node.trigger_configure() == SUCCESS
+    assert "map_cloud" not in _topics(node)
+    assert len(node.localizer.map_points) == len(scene.points) and node.localizer.map_frame == "map"
+    assert node.localizer.map_colors is None
+    assert not node.publish_painted_map() and not painted.exists()       # nothing painted yet
+    node.localizer.set_prior(scene.T_cam_from_cloud)
+    out = node.localizer.localize(scene.image, scene.K, 1)
+    assert "painted" in out.message, out.message
+    assert node.publish_painted_map() and not node.publish_painted_map()  # once per change
+    points, colors = read_map_file(painted)
+    assert colors is not None and 100 < len(points) < len(scene.points)
+    # the next run: the painted map is a coloured map
+    again = managed(mode="map", map_file=str(painted))
+    assert again.trigger_configure() == SUCCESS
+    assert np.array_equal(again.localizer.map_colors, colors)
+    bad = managed(mode="map", map_file=str(tmp_path / "missing.ply"))
+    assert bad.trigger_configure() == FAILURE
+    assert "map_file" in str(bad._configure_error) and "missing.ply" in str(bad._configure_error)
