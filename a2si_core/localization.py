@@ -147,8 +147,9 @@ class MapIndex:
 
     def __init__(self, points: np.ndarray, cell_size: float = MAP_CELL_M,
                  key: str | None = None):
-        """``points`` (N,3) finite map points, kept by reference (not copied); ``key`` their
-        ``map_content_hash`` when the caller has it already."""
+        """``points`` (N,3) finite map points, kept by reference (not copied); ``key`` what
+        tells their content from another map's (default their ``map_content_hash``; the
+        Localizer adds its colours' where the map has them)."""
         points = np.asarray(points)
         if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
             raise ValueError(f"points must be a non-empty (N,3) array, got shape {points.shape}")

@@ -85,6 +85,9 @@ class Localizer:
         # a map without colours: the colours its points were painted with from the camera's
         # images (``paint_map``), made with the map, used only while painting is on
         self.map_paint: MapPaint | None = None
+        # a map without colours given the paint of an earlier run: (points, colours, index) of
+        # that paint, the map the global search runs on (frozen: its view index is built once)
+        self.search_map: tuple[np.ndarray, np.ndarray, localization.MapIndex] | None = None
         self.map_frame = ""
         self.map_crops: list[np.ndarray] | None = None
         # per-map cell index for the frustum crop, built when the map arrives (content-keyed)
@@ -146,32 +149,50 @@ class Localizer:
         """Stop background work that outlives an image (the view index's build)."""
         self.view_search.close()
 
-    def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str) -> str:
+    def set_map(self, points: np.ndarray, colors: np.ndarray | None, frame: str,
+                paint: tuple[np.ndarray, np.ndarray] | None = None) -> str:
         """Take a map (already filtered); returns how it was indexed. The same content again
         (a latched map re-sent, a renewed subscription) keeps its index and search crops; a new
-        one is indexed once, here, not per image. ValueError when it cannot be indexed."""
+        one is indexed once, here, not per image. ``paint``: (P, 3) points and (P, 3) uint8
+        colours an earlier run painted on this map without colours (``MapPaint.seed``); the
+        search runs on them. ValueError when the map cannot be indexed or takes no paint."""
         t0 = time.monotonic()
+        if paint is not None and colors is not None:
+            raise ValueError("a map with colours takes no paint (map_paint_file is for a map "
+                             "without colours)")
         key = localization.map_content_hash(points)
+        if colors is not None:       # the view index renders the colours: they key it too
+            key += localization.map_content_hash(colors)
         index = self.map_index
+        # the same map again keeps what it has, the paint grown since included
         same = index is not None and index.key == key
         if not same:
             index = localization.MapIndex(points, key=key)
+        spacing = self.flow.spacing if same else _spacing_or_none(points)
+        seeded, search_map = None, None
+        if colors is None and not same:
+            seeded = MapPaint(len(points), paint_config(self.p))
+            if paint is not None:
+                # half the spacing: the points themselves, not their neighbours (a point
+                # fused again lies within it)
+                seeded.seed(points, paint[0], paint[1], 0.5 * (spacing or 0.0))
+                search_map = _painted_map(points, seeded)
         with self.lock:
             self.map_points, self.map_frame, self.map_colors = points, frame, colors
             self.map_index = index
-            if not same or (colors is None) != (self.map_paint is not None):
-                self.map_paint = (None if colors is not None else
-                                  MapPaint(len(points), paint_config(self.p)))
             if not same:
+                self.map_paint, self.search_map = seeded, search_map
                 self.map_crops = None
                 self.view_search.forget()
                 # once per map, not per registration; read by the inference thread without
                 # the lock: at worst one rendering uses the old map's spacing
-                self.flow.spacing = _spacing_or_none(points)
+                self.flow.spacing = spacing
             self.accepted = None
             self.flow_stale = True
+        carried = "" if search_map is None else \
+            f", {len(search_map[0])} points painted as before"
         return ("same content as the current map, index kept" if same else
-                f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s")
+                f"indexed in {index.num_cells} cells in {time.monotonic() - t0:.2f} s{carried}")
 
     def set_prior(self, T_cam_from_map: np.ndarray,
                   uncertainty: frames.PlanarUncertainty | None = None,
@@ -585,8 +606,12 @@ class Localizer:
             tracker.begin_search()
         with self.lock:
             self.accepted = None   # a relocalization is a re-initialisation, not a jump
-        if self._view_search_applies(colors):
-            out = self._search_views(image, K, pts, colors, index, map_frame)
+        searched = (pts, colors, index)
+        if colors is None and self.search_map is not None and self._paints():
+            # the paint carried over from an earlier run: its points are a coloured map
+            searched = self.search_map
+        if self._view_search_applies(searched[1]):
+            out = self._search_views(image, K, *searched, map_frame)
             if out is not None:
                 return out
             # the map's views could not be indexed (too large for the position budget):
@@ -689,6 +714,17 @@ class Localizer:
         widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
+
+
+def _painted_map(points: np.ndarray, paint: MapPaint
+             ) -> tuple[np.ndarray, np.ndarray, localization.MapIndex] | None:
+    """The painted points of ``points`` as a coloured map with its index, or None when too
+    few are painted to crop."""
+    painted, colors = paint.painted_cloud(points)
+    if len(painted) < paint.cfg.min_view_points:
+        return None
+    key = localization.map_content_hash(painted) + localization.map_content_hash(colors)
+    return painted, colors, localization.MapIndex(painted, key=key)
 
 
 def _spacing_or_none(points: np.ndarray) -> float | None:

@@ -20,9 +20,12 @@ the user trusts (``trust_initial_pose``, ``paint_map``) and from the poses that 
 and a new trusted start clears the colours (``clear``).
 
 The painted points with their colours (``painted_cloud``) are a coloured map of what the
-camera saw: kept (the node's ``painted_map`` topic, ``a2si-bag-eval --save-painted-map``),
-they are the map of a later run, which then has what a coloured map has: the view step, the
-alignment, and the search from no start in what was painted.
+camera saw, worth keeping (the node's ``painted_map`` topic and ``painted_map_file``,
+``a2si-bag-eval --save-painted-map``). A later run gives them back in either of two ways: as
+its map (only what was painted, with what a coloured map has: the view step, the alignment,
+the search from no start), or as the paint of the same colourless map (``seed``;
+``map_paint_file``), which keeps the map's whole geometry: the search runs on what was
+painted, and the painting goes on from there.
 """
 from __future__ import annotations
 
@@ -149,6 +152,32 @@ class MapPaint:
             else np.repeat(_bilinear(picture, uv[seen]), 3, axis=1)
         self.painted[idx[seen]] = True
         num = int(seen.sum())
+        self._num_painted += num
+        self.version = next(_CHANGES)
+        return num
+
+    def seed(self, points: np.ndarray, painted_points: np.ndarray, painted_colors: np.ndarray,
+             max_distance: float) -> int:
+        """Paint the map ``points`` with the colours an earlier run painted (``painted_cloud``
+        of the same map, kept in a file): each map point within ``max_distance`` (m) of a
+        painted point takes the nearest one's colour. Returns how many were painted."""
+        from scipy.spatial import cKDTree
+
+        if len(points) != len(self.painted):
+            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
+                             f"{len(points)}")
+        painted_points = np.asarray(painted_points, np.float64).reshape(-1, 3)
+        if len(painted_colors) != len(painted_points):
+            raise ValueError(f"{len(painted_points)} painted points and {len(painted_colors)} "
+                             "colours")
+        if not len(painted_points):
+            return 0
+        distance, nearest = cKDTree(painted_points).query(
+            np.asarray(points, np.float64), distance_upper_bound=max_distance)
+        near = np.isfinite(distance) & ~self.painted
+        self.colors[near] = np.asarray(painted_colors, np.uint8)[nearest[near]]
+        self.painted[near] = True
+        num = int(near.sum())
         self._num_painted += num
         self.version = next(_CHANGES)
         return num

@@ -269,6 +269,10 @@ PARAMETERS: dict[str, tuple] = {
     "log_throttle": (5.0, "seconds between terminal WARN lines of one rejection reason or "
                      "bad-input kind (the rest are counted in the next line); 0 = every one",
                      (0.0, 3600.0), False),
+    "map_paint_file": ("", "map mode, a map without colours: the colours an earlier run "
+                       "painted on it (its painted_map_file), put on the map's points when it "
+                       "arrives; the global search runs on them, and paint_map paints on from "
+                       "the poses found; empty = none", None, True),
     "painted_map_file": ("", "map mode, paint_map: also write the painted map to this PLY/PCD "
                          "file (atomically) when it is published; a later run's map_file; "
                          "empty = none", None, True),

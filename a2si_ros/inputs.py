@@ -302,7 +302,8 @@ class InputsMixin:
                                     "float32 points are coarser than the model's voxels; give "
                                     "it in a local frame")
         try:
-            indexed = self.localizer.set_map(pts, colors, frame)
+            indexed = self.localizer.set_map(pts, colors, frame,
+                                             None if colors is not None else self.carried_paint)
         except ValueError as exc:
             return self._refuse_map(DiagnosticStatus.ERROR, f"cannot index the map: {exc}")
         dropped = f", {int(far.sum())} far outlier point(s) dropped" if far.any() else ""

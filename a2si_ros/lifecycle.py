@@ -104,6 +104,7 @@ class LifecycleMixin:
             latched = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
                                  reliability=ReliabilityPolicy.RELIABLE,
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            self._load_map_paint_file()
             if p["map_file"]:
                 self._load_map_file()
             else:

@@ -1,14 +1,16 @@
 """Maps in and out of the node beside ``map_topic``: a map read from a file at configure
-(``map_file``), and the map painted from the camera's images (``paint_map`` on a map without
+(``map_file``), the paint an earlier run gave a map without colours (``map_paint_file``),
+and the map painted from the camera's images (``paint_map`` on a map without
 colours, a2si_core/map_paint.py) published and written so that it outlives the run.
 
 Every ``painted_map_period`` seconds, when more was painted since the last time, the painted
 points and their colours go out on ``painted_map_topic`` (PointCloud2 x, y, z, rgb in the
 map's frame, latched: a late subscriber, ``ros2 bag record``, gets the newest) and, with
 ``painted_map_file``, into that file (PLY/PCD, written atomically); once more when the node
-stops. Given back as the map of a later run (``map_file``, or on ``map_topic``), it is a
-coloured map: the view step, the alignment to its colours and the view search from no start
-work where it was painted, from any start.
+stops. A later run takes it back as its map (``map_file``, or on ``map_topic``): a coloured
+map of what was painted, with the view step, the alignment and the search from no start;
+or as the paint of the same map without colours (``map_paint_file``): the whole map's
+geometry, the search on what was painted, and the painting goes on from there.
 """
 from __future__ import annotations
 
@@ -43,6 +45,24 @@ class MapIOMixin:
                                  f"map read from '{path}'")
         if problem:
             raise RuntimeError(f"map_file '{path}' refused: {problem}")
+
+    def _load_map_paint_file(self) -> None:
+        """At configure (map mode): ``map_paint_file``'s points and colours, the paint an
+        earlier run gave this map without colours (``carried_paint``, put on each map that
+        arrives without colours); None without the parameter. RuntimeError naming the problem
+        when the file cannot be read or has no colours (configure fails)."""
+        self.carried_paint = None
+        path = self.p["map_paint_file"]
+        if not self.map_mode or not path:
+            return
+        try:
+            points, colors = read_map_file(path)
+        except ValueError as exc:
+            raise RuntimeError(f"map_paint_file: {exc}") from None
+        if colors is None:
+            raise RuntimeError(f"map_paint_file '{path}' has no colours: it is the painted map "
+                               "of an earlier run (painted_map_file)")
+        self.carried_paint = (points, colors)
 
     def _setup_painted_map(self) -> None:
         """At configure (map mode, ``painted_map_period`` > 0): the latched publisher and the

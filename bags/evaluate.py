@@ -52,22 +52,14 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    out_dir: str | Path | None = None, node_args: list[str] | None = None,
                    domain_id: int | None = None, progress: bool = True,
                    initial_pose: bool = False,
-                   initial_pose_error: tuple[float, float] = (0.0, 0.0),
-                   map_file: str | Path | None = None,
-                   painted_map: str | Path | None = None) -> dict:
+                   initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
     ``initial_pose`` (map bags): the node (or, offline, its localizer) gets the first image's
     true pose as its prior first, offline moved and turned by ``initial_pose_error``
-    (metres, degrees) and given RViz's covariance (a ValueError live). Offline only
-    (``evaluate_offline``): ``map_file``, the map to localize against instead of the bag's;
-    ``painted_map``, where to write the map painted from the images."""
+    (metres, degrees) and given RViz's covariance (a ValueError live)."""
     if live and any(initial_pose_error):
         raise ValueError("a rough initial pose is offline only: live, it would go to "
                          "/initialpose with a covariance, which the replay does not send yet")
-    if live and (map_file or painted_map):
-        raise ValueError("--map and --save-painted-map are offline only: live, the replay "
-                         "publishes the bag's map, and the node publishes what it painted on "
-                         "its painted_map topic")
     node_args = legacy_map_up(inspect_bag(bag).custom, node_args)
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
@@ -80,11 +72,12 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     else:
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
                                    node_args=node_args, initial_pose=initial_pose,
-                                   initial_pose_error=initial_pose_error, map_file=map_file,
-                                   painted_map=painted_map)
+                                   initial_pose_error=initial_pose_error)
         extras = {"initial_pose": initial_pose_text(initial_pose, initial_pose_error)}
-        if map_file:
-            extras["map_file"] = str(map_file)
+    params = node_parameters(node_args)
+    for name in ("map_file", "map_paint_file"):
+        if params[name]:
+            extras[name] = params[name]
     if not records:
         raise ValueError(f"bag '{bag}' has no image with camera_info and a cloud before it")
     summary = summarize(records, live, extras)
@@ -141,14 +134,6 @@ def main(argv: list[str] | None = None) -> int:
                    help="with --initial-pose, offline: move that pose M metres sideways and "
                         "turn it DEG degrees, and give it RViz's 2D Pose Estimate covariance "
                         "(0.5 m, 15 deg), as a person's rough initial pose comes")
-    p.add_argument("--map", default=None, metavar="FILE",
-                   help="map bags, offline: localize against this map (PLY/PCD in the bag's "
-                        "map frame, e.g. one written by --save-painted-map) instead of the "
-                        "bag's; the poses are still scored against the bag's ground truth")
-    p.add_argument("--save-painted-map", default=None, metavar="FILE",
-                   help="map bags, offline: write the map painted from the images "
-                        "(paint_map: a map without colours or use_cloud_color:=false, with "
-                        "trust_initial_pose:=true and --initial-pose) to this PLY/PCD file")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
@@ -159,8 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             error = _pose_error(a.initial_pose_error)
         run_evaluation(a.bag, a.json, live=a.live, rate=a.rate, checkpoint=a.checkpoint,
                        out_dir=a.out_dir, node_args=a.node_arg, progress=not a.no_progress,
-                       initial_pose=a.initial_pose, initial_pose_error=error,
-                       map_file=a.map, painted_map=a.save_painted_map)
+                       initial_pose=a.initial_pose, initial_pose_error=error)
     except (ValueError, RuntimeError) as exc:
         print(f"a2si-bag-eval: error: {exc}", file=sys.stderr)
         return 2

@@ -66,9 +66,7 @@ def node_parameters(node_args: list[str] | None) -> dict:
 def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str = "cpu",
                      progress: bool = True, node_args: list[str] | None = None,
                      initial_pose: bool = False,
-                     initial_pose_error: tuple[float, float] = (0.0, 0.0),
-                     map_file: str | Path | None = None,
-                     painted_map: str | Path | None = None) -> list[FrameRecord]:
+                     initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> list[FrameRecord]:
     """Run every synchronised input of the bag through the node's ``Localizer`` (fragment or
     map mode from the bag's clouds, as ``a2si-bag-eval --live`` starts the node) with the
     node's parameters (``node_args``' ``-p name:=value`` pairs over its defaults, the
@@ -76,18 +74,24 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     is the localizer's prior before the first image, as the node's prior topic makes it;
     ``initial_pose_error`` (metres, degrees) moves and turns it (``replay.initial_prior``),
     and the prior then carries ``ROUGH_POSE_UNCERTAINTY``, as an /initialpose would.
-    ``map_file`` (map bags): the localizer's map is that file's (``a2si_core.map_file``, in the
-    bag's map frame; its colours when ``use_cloud_color``) instead of the bag's; the poses are
-    still scored on the bag's. ``painted_map``: after the run, the map painted from the images
-    (``paint_map``) is written there; a warning says so when nothing was painted."""
+    The node's map files are honoured as the node does (a2si_ros/map_io.py): ``map_file``,
+    the localizer's map instead of the bag's (in the bag's map frame; the poses are still
+    scored on the bag's map), ``map_paint_file``, an earlier run's paint on a map without
+    colours, and ``painted_map_file``, written after the run (a warning when nothing was
+    painted)."""
     params = node_parameters(node_args)
     from a2si_core.registrar import InputError
     info = inspect_bag(bag)
     static = read_static_transforms(bag)
     map_mode = info.clouds == "map"
-    if (map_file or painted_map) and not map_mode:
-        raise ValueError(f"bag '{bag}' has no map: --map and --save-painted-map are map mode's")
-    file_map = read_map_file(map_file) if map_file else None
+    files = [name for name in ("map_file", "map_paint_file", "painted_map_file") if params[name]]
+    if files and not map_mode:
+        raise ValueError(f"bag '{bag}' has no map: {', '.join(files)} are map mode's")
+    file_map = _read_map(params["map_file"], "map_file")
+    paint = _read_map(params["map_paint_file"], "map_paint_file")
+    if paint is not None and paint[1] is None:
+        raise ValueError(f"map_paint_file '{params['map_paint_file']}' has no colours: it is "
+                         "the painted map of an earlier run (painted_map_file)")
     params["mode"] = "map" if map_mode else "fragment"    # as node_command sets it
     localizer = _node_localizer(params, map_mode, checkpoint, device)
     # fragment mode: the node registers in the camera's frame when TF links it to the cloud's
@@ -116,11 +120,11 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         colors = f.colors if params["use_cloud_color"] else None
         if map_mode and f.points is not map_points:
             map_points = f.points
-            if file_map is None:
-                _take_map(localizer, f.points, colors, f.cloud_frame)
-            else:
-                _take_map(localizer, file_map[0],
-                          file_map[1] if params["use_cloud_color"] else None, f.cloud_frame)
+            points = f.points
+            if file_map is not None:
+                points, colors = file_map[0], file_map[1] if params["use_cloud_color"] else None
+            _take_map(localizer, points, colors, f.cloud_frame,
+                      None if colors is not None else paint)
         start = time.perf_counter()
         try:
             out = localizer.localize(f.image, f.K, f.stamp_ns, f.points, f.cloud_frame, colors,
@@ -135,18 +139,28 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
                                     "registered" if ok else "failed", latency, inliers,
                                     "" if ok else out.message,
                                     map_from_cloud(static, f.cloud_frame)))
-    if painted_map:
-        _save_painted(localizer, painted_map)
+    if params["painted_map_file"]:
+        _save_painted(localizer, params["painted_map_file"])
     return records
+
+
+def _read_map(path: str, name: str):
+    """(points, colours or None) of the node parameter ``name``'s file, None when unset."""
+    if not path:
+        return None
+    try:
+        return read_map_file(path)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from None
 
 
 def _save_painted(localizer: Localizer, path: str | Path) -> None:
     """Write the localizer's painted map to ``path``; a warning naming why when none."""
     painted = localizer.painted_map()
     if painted is None:
-        warnings.warn(f"nothing was painted, so '{path}' is not written: painting needs a map "
-                      "without colours (or use_cloud_color:=false), trust_initial_pose:=true, "
-                      "paint_map:=true and --initial-pose")
+        warnings.warn(f"nothing was painted, so painted_map_file '{path}' is not written: "
+                      "painting needs a map without colours (or use_cloud_color:=false) and "
+                      "trust_initial_pose:=true with --initial-pose, or map_paint_file")
         return
     points, colors, _, _ = painted
     write_map_file(path, points, colors)
@@ -187,8 +201,9 @@ def _node_localizer(params: dict, map_mode: bool, checkpoint: str | None, device
     return Localizer(reg, params, map_mode)
 
 
-def _take_map(localizer: Localizer, points, colors, frame: str) -> None:
+def _take_map(localizer: Localizer, points, colors, frame: str, paint=None) -> None:
     """A latched map, taken as the node's map callback does: far outliers dropped (from
-    ``colors`` too, None for a colourless map)."""
+    ``colors`` too, None for a colourless map); ``paint``: an earlier run's, for a map without
+    colours."""
     far = far_outliers(points)
-    localizer.set_map(points[~far], None if colors is None else colors[~far], frame)
+    localizer.set_map(points[~far], None if colors is None else colors[~far], frame, paint)

@@ -59,6 +59,11 @@ register_node:
     # Also write the painted map to this PLY/PCD file (atomically: a complete file or the one
     # before) each time it is published; give it as map_file to a later run. "" = none.
     painted_map_file: ""
+    # Map mode, a map without colours: the colours an earlier run painted on it (its
+    # painted_map_file), put on the map's points when it arrives. The global search (from no
+    # start) runs on them as on a coloured map, and paint_map paints on from the poses found.
+    # A file that cannot be read, or has no colours, fails configure. "" = none.
+    map_paint_file: ""
     # ---------------------------------------------------------------- frames (read-only)
     # Frame of the published poses; "" = the cloud's/map's header frame_id. When set, clouds,
     # maps and priors stamped with another non-empty frame are rejected (diagnostic).

@@ -108,6 +108,47 @@ def test_the_painted_cloud_is_the_painted_points_and_each_change_is_a_new_versio
         paint.painted_cloud(points[:5])
 
 
+def test_a_seed_paints_the_map_points_an_earlier_paint_holds():
+    texture = _texture()
+    points = _two_planes()
+    earlier = MapPaint(len(points), PaintConfig(enabled=True))
+    earlier.paint(np.dstack([texture] * 3), K, np.eye(4), points, np.arange(len(points)), 0.01)
+    kept_points, kept_colors = earlier.painted_cloud(points)
+    paint = MapPaint(len(points), PaintConfig(enabled=True))
+    # the same map again, its points a little moved (fused anew): each takes its colour
+    moved = points + np.float32([0.002, 0.0, 0.0])
+    assert paint.seed(moved, kept_points, kept_colors, 0.005) == earlier.num_painted
+    assert np.array_equal(paint.painted, earlier.painted)
+    assert np.array_equal(paint.colors, earlier.colors)
+    # painting goes on around what was seeded; a seed keeps what is painted
+    assert paint.seed(moved, kept_points[:10], np.zeros((10, 3), np.uint8), 0.005) == 0
+    with pytest.raises(ValueError, match="colours"):
+        paint.seed(moved, kept_points, kept_colors[:3], 0.005)
+
+
+def test_the_global_search_runs_on_the_paint_an_earlier_run_gave_the_map():
+    texture = _texture()
+    points = _plane_points(0.01).astype(np.float32)
+    earlier = MapPaint(len(points), PaintConfig(enabled=True))
+    earlier.paint(np.dstack([texture] * 3), K, np.eye(4), points, np.arange(len(points)), 0.01)
+    kept = earlier.painted_cloud(points)
+    p = {**defaults(), "mode": "map", "global_search": True, "view_matching": "on"}
+    loc = Localizer(_Registrar(np.eye(4)), p, map_mode=True)
+    searched = []
+    loc._search_views = lambda image, K, pts, colors, index, frame: (
+        searched.append((pts, colors)) or (None, "", "stand-in search"))
+    message = loc.set_map(points, None, "map", kept)
+    assert f"{len(kept[0])} points painted as before" in message
+    assert loc.map_paint.num_painted == len(kept[0]) and loc.map_colors is None
+    loc.localize(np.dstack([texture] * 3), K, SECOND)
+    assert np.array_equal(searched[0][0], kept[0]) and np.array_equal(searched[0][1], kept[1])
+    # the same map again keeps its paint; a map with colours takes none
+    loc.set_map(points, None, "map", kept)
+    assert loc.map_paint.num_painted == len(kept[0])
+    with pytest.raises(ValueError, match="takes no paint"):
+        loc.set_map(points, np.zeros((len(points), 3), np.uint8), "map", kept)
+
+
 def test_bad_input_and_settings_are_named():
     with pytest.raises(ValueError, match="map of 10 points"):
         MapPaint(10).paint(_texture(), K, np.eye(4), np.zeros((11, 3)), np.arange(3), 0.01)

@@ -80,6 +80,13 @@ def test_a_map_file_is_the_map_and_the_painted_map_is_written(managed, tmp_path)
     again = managed(mode="map", map_file=str(painted))
     assert again.trigger_configure() == SUCCESS
     assert np.array_equal(again.localizer.map_colors, colors)
+    # or the paint of the same map without colours
+    carried = managed(mode="map", map_file=str(gray), map_paint_file=str(painted))
+    assert carried.trigger_configure() == SUCCESS
+    assert carried.localizer.map_colors is None
+    assert len(carried.localizer.search_map[0]) >= len(points)
+    bad = managed(mode="map", map_file=str(gray), map_paint_file=str(gray))
+    assert bad.trigger_configure() == FAILURE and "has no colours" in str(bad._configure_error)
     bad = managed(mode="map", map_file=str(tmp_path / "missing.ply"))
     assert bad.trigger_configure() == FAILURE
     assert "map_file" in str(bad._configure_error) and "missing.ply" in str(bad._configure_error)

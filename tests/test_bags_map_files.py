@@ -1,6 +1,8 @@
-"""``a2si-bag-eval --save-painted-map`` and ``--map`` (offline): the tiny room's map without
-its colours is painted from the images at a trusted start, written as a coloured PLY, and
-then localized against as a coloured map; and the errors that name a wrong use."""
+"""The node's map files in ``a2si-bag-eval`` (offline, as the node honours them):
+``painted_map_file``, the tiny room's map without its colours painted from the images at a
+trusted start and written as a coloured PLY; ``map_file``, that PLY localized against as a
+coloured map; ``map_paint_file``, the same paint put back on the map without colours; and
+the errors that name a wrong use."""
 from __future__ import annotations
 
 import warnings
@@ -21,6 +23,10 @@ PAINT = ["--node-arg=-p", "--node-arg=use_cloud_color:=false",
          "--node-arg=-p", "--node-arg=trust_initial_pose:=true"]
 
 
+def _param(name: str, value) -> list[str]:
+    return ["--node-arg=-p", f"--node-arg={name}:={value}"]
+
+
 @pytest.fixture
 def random_weights(monkeypatch):
     # the painting and the flow need no trained network: the trusted start is the first pose
@@ -32,7 +38,7 @@ def test_the_painted_map_has_the_rooms_colours_and_is_a_map_again(tiny_map_bag, 
                                                                    random_weights, monkeypatch):
     painted = tmp_path / "painted.ply"
     assert evaluate.main([str(tiny_map_bag), "--json", str(tmp_path / "a.json"), "--no-progress",
-                          "--initial-pose", "--save-painted-map", str(painted), *PAINT]) == 0
+                          "--initial-pose", *_param("painted_map_file", painted), *PAINT]) == 0
     points, colors = read_map_file(painted)
     first = next(read_frames(tiny_map_bag))
     assert colors is not None and 1000 < len(points) <= len(first.points)
@@ -45,12 +51,26 @@ def test_the_painted_map_has_the_rooms_colours_and_is_a_map_again(tiny_map_bag, 
     # the painted map as the map of another run: the localizer gets its points and colours
     got = []
     original = Localizer.set_map
-    monkeypatch.setattr(Localizer, "set_map", lambda self, p, c, f:
-                        got.append((p, c)) or original(self, p, c, f))
+    monkeypatch.setattr(Localizer, "set_map", lambda self, p, c, f, paint=None:
+                        got.append((p, c)) or original(self, p, c, f, paint))
     summary = evaluate.run_evaluation(tiny_map_bag, tmp_path / "b.json", progress=False,
-                                      map_file=painted, initial_pose=True)
+                                      node_args=["-p", f"map_file:={painted}"],
+                                      initial_pose=True)
     assert len(got[0][0]) == len(points) and np.array_equal(got[0][1], colors)
     assert summary["map_file"] == str(painted) and summary["frames"] == 5
+    # the paint put back on the bag's map without colours: its painted points, as painted
+    loc = []
+    monkeypatch.setattr(Localizer, "set_map", lambda self, p, c, f, paint=None:
+                        loc.append(self) or original(self, p, c, f, paint))
+    evaluate.run_evaluation(tiny_map_bag, tmp_path / "c.json", progress=False,
+                            node_args=["-p", f"map_paint_file:={painted}",
+                                       "-p", "use_cloud_color:=false"])
+    search_points, search_colors, _ = loc[0].search_map
+    assert loc[0].map_colors is None
+    assert len(points) <= len(search_points) <= 1.05 * len(points)
+    # each painted point has its colour again
+    distance, nearest = cKDTree(search_points).query(points)
+    assert distance.max() < 1e-6 and np.array_equal(search_colors[nearest], colors)
 
 
 def test_nothing_painted_writes_nothing_and_says_why(tiny_map_bag, tmp_path, random_weights):
@@ -60,7 +80,7 @@ def test_nothing_painted_writes_nothing_and_says_why(tiny_map_bag, tmp_path, ran
         # colours used: nothing to paint
         assert evaluate.main([str(tiny_map_bag), "--json", str(tmp_path / "a.json"),
                               "--no-progress", "--initial-pose",
-                              "--save-painted-map", str(painted)]) == 0
+                              *_param("painted_map_file", painted)]) == 0
     assert not painted.exists()
     assert any("nothing was painted" in str(w.message) for w in caught)
 
@@ -68,10 +88,10 @@ def test_nothing_painted_writes_nothing_and_says_why(tiny_map_bag, tmp_path, ran
 def test_wrong_uses_are_named(tiny_bag, tiny_map_bag, tmp_path, capsys):
     out = str(tmp_path / "x.json")
     write_map_file(tmp_path / "m.ply", np.zeros((10, 3)))
-    for argv in ([str(tiny_map_bag), "--live", "--map", str(tmp_path / "m.ply")],
-                 [str(tiny_map_bag), "--live", "--save-painted-map", str(tmp_path / "p.ply")],
-                 [str(tiny_bag), "--map", str(tmp_path / "m.ply")],
-                 [str(tiny_map_bag), "--map", str(tmp_path / "missing.ply")]):
+    for argv in ([str(tiny_bag), *_param("map_file", tmp_path / "m.ply")],
+                 [str(tiny_map_bag), *_param("map_file", tmp_path / "missing.ply")],
+                 [str(tiny_map_bag), *_param("map_paint_file", tmp_path / "m.ply")]):
         assert evaluate.main([*argv, "--json", out, "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "offline only" in err and "has no map" in err and "does not exist" in err
+    assert "has no map: map_file" in err and "map_file: map file" in err
+    assert "does not exist" in err and "has no colours" in err
