@@ -200,7 +200,18 @@ class LifecycleMixin:
         """Stop the inference thread before the node goes (whoever destroys it: the
         executable, a test, a container)."""
         self._stop_inference()
+        self._last_painted_map()
         return super().destroy_node()
+
+    def _last_painted_map(self) -> None:
+        """What was painted since the timer's last publication, before the publisher goes
+        (the node's end, a cleanup): written to painted_map_file, and published if it can."""
+        if getattr(self, "pub_painted", None) is None or self.localizer is None:
+            return
+        try:
+            self.publish_painted_map(publish=self.context.ok())
+        except Exception as exc:    # noqa: BLE001 - reported; the node is going either way
+            self.get_logger().error(f"the painted map's last publication failed: {exc}")
 
     def _stop_inference(self) -> None:
         """A running inference finishes (the thread is joined), then no other starts; a view
@@ -215,9 +226,7 @@ class LifecycleMixin:
         """Destroy what configure made (whatever part of it exists), inference first: it
         publishes on what follows."""
         self._stop_inference()
-        if getattr(self, "pub_painted", None) is not None:
-            # what was painted since the timer's last publication, before the publisher goes
-            self._guarded("painted_map", self.publish_painted_map)()
+        self._last_painted_map()
         for sub, _ in getattr(self, "_sized", {}).values():
             self.destroy_subscription(sub)
         self._sized = {}

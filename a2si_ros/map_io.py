@@ -77,19 +77,22 @@ class MapIOMixin:
         self._timers.append(self.create_timer(
             period, self._guarded("painted_map", self.publish_painted_map)))
 
-    def publish_painted_map(self) -> bool:
-        """Publish the painted map, and write it to ``painted_map_file``, if it changed since
-        the last time; True if it did. Runs on the executor beside the inference thread's
-        painting: the paint's snapshot is consistent (``MapPaint.painted_cloud``)."""
+    def publish_painted_map(self, publish: bool = True) -> bool:
+        """Publish the painted map (unless not ``publish``: the node's end, its context gone),
+        and write it to ``painted_map_file``, if it changed since the last time; True if it
+        did. Runs on the executor beside the inference thread's painting: the paint's
+        snapshot is consistent (``MapPaint.painted_cloud``)."""
         if self.pub_painted is None:
             return False
         painted = self.localizer.painted_map()
         if painted is None or painted[3] == self._painted_version:
             return False
         points, colors, frame, version = painted
-        self.pub_painted.publish(numpy_to_cloud(points, frame, self.get_clock().now().to_msg(),
-                                                colors=colors))
         self._painted_version = version
         if self.p["painted_map_file"]:
             write_map_file(self.p["painted_map_file"], points, colors)
+        if publish:
+            self.pub_painted.publish(numpy_to_cloud(points, frame,
+                                                    self.get_clock().now().to_msg(),
+                                                    colors=colors))
         return True

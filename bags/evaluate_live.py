@@ -31,6 +31,7 @@ from a2si_core.geometry import invert_transform
 from a2si_ros.environment import ros_environment
 from a2si_ros.sync import BUSY_DROPS
 from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
+from bags.evaluate_offline import node_parameters
 from bags.live_answers import answered, outcomes, registered_reports, reports
 from bags.records import LATE, FrameRecord, frame_record, map_from_cloud
 from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
@@ -225,8 +226,11 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
                                     stderr=subprocess.STDOUT, start_new_session=True)
         # Not waited for on /clock: the node's clock subscription is made before its inputs'
         # and /clock flows all along (and `-p use_sim_time:=false` has none).
-        _wait_for_node(proc, replayer, [TOPIC_IMAGE, TOPIC_CAMERA_INFO, info.cloud_topic],
-                       log_path)
+        # a node given map_file reads its map there and does not subscribe to the bag's
+        inputs = [TOPIC_IMAGE, TOPIC_CAMERA_INFO] + \
+            ([] if info.clouds == "map" and node_parameters(node_args)["map_file"]
+             else [info.cloud_topic])
+        _wait_for_node(proc, replayer, inputs, log_path)
         if prior is not None:
             _send_prior(node, prior, proc, log_path)
         t_start = time.time()

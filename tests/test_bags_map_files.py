@@ -17,7 +17,7 @@ from a2si_core.map_file import read_map_file, write_map_file
 from a2si_core.registrar import Registrar
 from bags import evaluate
 from bags.replay import read_frames
-from _bags import tiny_bag, tiny_map_bag  # noqa: F401 (fixtures)
+from _bags import ros_env, tiny_bag, tiny_map_bag  # noqa: F401 (fixtures)
 
 PAINT = ["--node-arg=-p", "--node-arg=use_cloud_color:=false",
          "--node-arg=-p", "--node-arg=trust_initial_pose:=true"]
@@ -95,3 +95,21 @@ def test_wrong_uses_are_named(tiny_bag, tiny_map_bag, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "has no map: map_file" in err and "map_file: map file" in err
     assert "does not exist" in err and "has no colours" in err
+
+
+def test_live_the_node_reads_its_map_file_and_writes_what_it_painted(ros_env, tiny_map_bag,
+                                                                     tmp_path):
+    """Live: the node given map_file (the bag's map without colours, as a lidar's file)
+    does not wait for the bag's map, and writes the painted map when it stops."""
+    first = next(read_frames(tiny_map_bag))
+    lidar = write_map_file(tmp_path / "lidar.ply", first.points)
+    painted = tmp_path / "painted.ply"
+    records, extras = evaluate.evaluate_live(
+        tiny_map_bag, rate=0.5, out_dir=tmp_path / "live", progress=False, initial_pose=True,
+        node_args=["-p", f"map_file:={lidar}", "-p", f"painted_map_file:={painted}",
+                   "-p", "trust_initial_pose:=true", "-p", "painted_map_period:=60.0"])
+    log = extras["node_log"]
+    assert extras["node_exit_code"] == 0, log
+    assert len(records) == 5 and sum(r.status == "registered" for r in records) >= 1
+    points, colors = read_map_file(painted)          # written at the stop: the period is 60 s
+    assert colors is not None and len(points) > 1000
