@@ -13,7 +13,8 @@
    this machine; it starts from the first image's true pose (a user's "2D Pose Estimate"),
    or with ``--search`` from nothing (the node searches the whole map first). With
    ``--colorless`` the node ignores the map's colours, as for a lidar's map, and trusts the
-   true start (``trust_initial_pose``): it paints the map from the images (``paint_map``).
+   true start (``trust_initial_pose``): it paints the map from the images (``paint_map``)
+   and writes what it painted to ``painted_map.ply`` (``painted_map_file``).
    Fragment mode replays at 0.1x (a registration per image, ~0.5-0.9 s here).
 3. Prints the summary and where the JSON, CSV and plots are.
 
@@ -72,6 +73,10 @@ def build_input(work: Path, force_synthetic: bool = False, map_mode: bool = Fals
     return bag, f"synthetic room, {SYNTH_FRAMES} rendered frames (every {SYNTH_STRIDE}th image)"
 
 
+# --colorless: where the node writes the map it painted (painted_map_file)
+PAINTED_MAP = "painted_map.ply"
+
+
 def node_arguments(map_mode: bool, search: bool, colorless: bool, work: Path
                    ) -> list[str] | None:
     """The node's ``-p`` arguments for the demo's mode (None: fragment mode's defaults)."""
@@ -81,7 +86,8 @@ def node_arguments(map_mode: bool, search: bool, colorless: bool, work: Path
     if search:
         args += ["-p", f"view_index_cache:={work / 'view_index'}"]
     if colorless:
-        args += ["-p", "use_cloud_color:=false", "-p", "trust_initial_pose:=true"]
+        args += ["-p", "use_cloud_color:=false", "-p", "trust_initial_pose:=true",
+                 "-p", f"painted_map_file:={work / PAINTED_MAP}"]
     return args
 
 
@@ -138,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[a2si-demo] input: {what}\n[a2si-demo] bag: {bag}\n[a2si-demo] model: {model}")
         rate = a.rate or (MAP_RATE if map_mode else DEMO_RATE)
         node_args = node_arguments(map_mode, a.search, a.colorless, work)
+        (work / PAINTED_MAP).unlink(missing_ok=True)    # only this run's, if it paints
         if a.search:
             print("[a2si-demo] --search: the map's view index first (offline; minutes on a "
                   "2-core CPU the first time, kept for the next run) ...")
@@ -162,6 +169,10 @@ def main(argv: list[str] | None = None) -> int:
           f"[a2si-demo] error plot:      {summary['error_plot']}\n"
           f"[a2si-demo] per-frame CSV:   {summary['csv']}\n"
           f"[a2si-demo] node log:        {summary['node_log']}")
+    painted = work / PAINTED_MAP
+    if a.colorless and painted.is_file():
+        print(f"[a2si-demo] painted map:     {painted} (a later run's map_paint_file for the "
+              "same map without colours)")
     return 0
 
 

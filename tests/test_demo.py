@@ -36,7 +36,8 @@ def test_map_demo_without_the_real_frames_says_what_is_missing(tmp_path, monkeyp
 def test_the_colorless_demo_asks_the_node_to_ignore_the_colours_and_trust_the_start(tmp_path):
     args = demo.node_arguments(True, False, True, tmp_path)
     assert args == ["-p", "mode:=map", "-p", "use_cloud_color:=false",
-                    "-p", "trust_initial_pose:=true"]
+                    "-p", "trust_initial_pose:=true",
+                    "-p", f"painted_map_file:={tmp_path / 'painted_map.ply'}"]
     assert demo.node_arguments(False, False, False, tmp_path) is None
     assert f"view_index_cache:={tmp_path / 'view_index'}" in demo.node_arguments(
         True, True, False, tmp_path)
