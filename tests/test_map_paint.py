@@ -242,3 +242,25 @@ def test_a_network_pose_the_painted_colours_do_not_confirm_is_refused():
     out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + 2 * SECOND // 10)
     assert out.status != REGISTERED
     assert "the colours painted on the map do not confirm it" in out.message
+
+
+def test_a_view_step_pose_on_the_painted_colours_is_not_refused_by_them():
+    """A view-step pose (the search on an earlier run's paint) was matched to the painted
+    colours themselves: confirmed by them, as on a coloured map, even where the alignment's
+    corners do not follow (a blank image here)."""
+    class _ViewRegistrar(_Registrar):
+        def register(self, *args, **kwargs):
+            res = super().register(*args, **kwargs)
+            res.pose_source, res.view_inliers = "view", 100
+            return res
+
+    texture = _texture()
+    off = _pose(0.0, [0.02, 0.0, 0.0])
+    loc = _localizer(_ViewRegistrar(off, off), max_speed=0.0, max_translation_jump=0.0,
+                     max_rotation_jump=0.0)
+    assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
+    loc.flow_stale = True
+    out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + SECOND // 10)
+    assert out.status == REGISTERED, out.message
+    assert "do not confirm" not in out.message
+    assert _errors(out.T_cam_from_cloud, off)[0] < 1e-6
