@@ -619,6 +619,12 @@ class Localizer:
                 return out
             # the map's views could not be indexed (too large for the position budget):
             # the network's crop search instead
+        if not p["network_search"]:
+            return None, "", ("no pose to start from: the map has no colours to search by its "
+                              "views, and network_search is off (the network's search of a map "
+                              "is wrong far more often than right in rooms it never saw); send "
+                              "an initial pose, or give the paint of an earlier run "
+                              "(map_paint_file)")
         if self.map_crops is None:
             try:
                 self.map_crops = localization.grid_crops(pts, p["global_crop_size"],

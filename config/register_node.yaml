@@ -165,6 +165,11 @@ register_node:
     crop_margin: 0.25
     # Without a prior (or with an empty prior crop): register against map crops, best inliers win.
     global_search: true
+    # When the map cannot be searched by its views (no colours and no map_paint_file, or
+    # too large to index): search it with the network over global_crop_size crops. false = no
+    # pose until a prior arrives: in unseen rooms the network's search put no image within
+    # 10 cm and most > 0.5 m off (docs/experiments.md).
+    network_search: true
     # Global search: side (m) of each cubic map crop.
     global_crop_size: 4.0
     # Global search: pitch (m) of the crop-centre grid (< crop size gives overlap).

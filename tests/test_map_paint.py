@@ -264,3 +264,20 @@ def test_a_view_step_pose_on_the_painted_colours_is_not_refused_by_them():
     assert out.status == REGISTERED, out.message
     assert "do not confirm" not in out.message
     assert _errors(out.T_cam_from_cloud, off)[0] < 1e-6
+
+
+@pytest.mark.parametrize("network_search", [True, False])
+def test_without_colours_or_paint_the_network_search_is_a_choice(network_search):
+    """network_search off: a map without colours and no start gets no search (the network's
+    is mostly wrong in unseen rooms), and the message says what would start it."""
+    reg = _Registrar(np.eye(4))
+    p = {**defaults(), "mode": "map", "global_search": True, "network_search": network_search,
+         "global_crop_size": 4.0, "global_stride": 4.0, "global_max_crops": 1}
+    loc = Localizer(reg, p, map_mode=True)
+    loc.set_map(_plane_points(0.01).astype(np.float32), None, "map")
+    out = loc.localize(np.dstack([_texture()] * 3), K, SECOND)
+    if network_search:
+        assert reg.calls >= 1 and "global search" in out.message, out.message
+    else:
+        assert reg.calls == 0 and out.status != REGISTERED
+        assert "network_search is off" in out.message and "map_paint_file" in out.message
