@@ -440,13 +440,13 @@ class Localizer:
             aligned, align_note, moved = self.flow.align(picture, K, res, view)
             self._corrected(moved)
             note += align_note
-            if aligned is None and view[1] is not None and self.map_colors is None and \
-                    getattr(res, "pose_source", "") != "view":
+            if aligned is None and view[1] is not None and self.map_colors is None:
                 # the colours were painted from the trusted start and the poses since: a
                 # network pose they do not confirm contradicts them (the tune rooms: a
                 # registration 2 m off after the flow was lost, accepted and painted from).
-                # A view-step pose (the search on an earlier run's paint) was matched to
-                # those colours themselves: confirmed by them, as on a coloured map (below)
+                # A view-step pose too (the search on an earlier run's paint): a paint holds
+                # only what was seen, and a look-alike of it was found 0.6 m off in an
+                # unseen room when such poses were let through (docs/experiments.md)
                 contradicted = "the colours painted on the map do not confirm it"
         refused = res.reason if not res.registered else "" if aligned is not None else \
             contradicted or self.rejection(stamp_ns, res, cloud_frame)

@@ -244,10 +244,10 @@ def test_a_network_pose_the_painted_colours_do_not_confirm_is_refused():
     assert "the colours painted on the map do not confirm it" in out.message
 
 
-def test_a_view_step_pose_on_the_painted_colours_is_not_refused_by_them():
-    """A view-step pose (the search on an earlier run's paint) was matched to the painted
-    colours themselves: confirmed by them, as on a coloured map, even where the alignment's
-    corners do not follow (a blank image here)."""
+def test_a_view_step_pose_the_painted_colours_do_not_confirm_is_refused_too():
+    """A view-step pose (the search on an earlier run's paint) is held to the painted colours
+    as a network pose is: a paint holds only what was seen, and its look-alikes fool the view
+    step (a blank image here: nothing aligns)."""
     class _ViewRegistrar(_Registrar):
         def register(self, *args, **kwargs):
             res = super().register(*args, **kwargs)
@@ -261,9 +261,8 @@ def test_a_view_step_pose_on_the_painted_colours_is_not_refused_by_them():
     assert loc.localize(np.dstack([texture] * 3), K, SECOND).status == REGISTERED
     loc.flow_stale = True
     out = loc.localize(np.full((*SHAPE, 3), 128, np.uint8), K, SECOND + SECOND // 10)
-    assert out.status == REGISTERED, out.message
-    assert "do not confirm" not in out.message
-    assert _errors(out.T_cam_from_cloud, off)[0] < 1e-6
+    assert out.status != REGISTERED
+    assert "the colours painted on the map do not confirm it" in out.message
 
 
 @pytest.mark.parametrize("network_search", [True, False])
