@@ -141,11 +141,12 @@ PARAMETERS: dict[str, tuple] = {
                     (0.0, 5.0), False),
     "global_search": (True, "map mode without prior (or an empty prior crop): search map crops",
                       None, False),
-    "network_search": (True, "map mode, global_search: when the map cannot be searched by its "
-                       "views (no colours and no map_paint_file, or too large to index), search "
-                       "it with the network over global_crop_size crops; false = no pose until "
-                       "a prior arrives (docs/experiments.md: in unseen rooms the network's "
-                       "search put no image within 10 cm and most > 0.5 m off)", None, False),
+    "network_search": (False, "map mode, global_search: when the map cannot be searched by "
+                       "its views (no colours and no map_paint_file, or too large to index), "
+                       "true = search it with the network over global_crop_size crops; false "
+                       "(default since 2026-12-25) = no pose until a prior arrives: in 4 unseen "
+                       "rooms the network's search put no image within 10 cm and most > 0.5 m "
+                       "off (docs/experiments.md)", None, False),
     "global_crop_size": (4.0, "global search cube side (m)", (0.1, 1000.0), False),
     "global_stride": (2.0, "global search crop-centre pitch (m)", (0.05, 1000.0), False),
     "global_max_crops": (50, "global search: at most this many crops (most populated)",

@@ -166,10 +166,11 @@ register_node:
     # Without a prior (or with an empty prior crop): register against map crops, best inliers win.
     global_search: true
     # When the map cannot be searched by its views (no colours and no map_paint_file, or
-    # too large to index): search it with the network over global_crop_size crops. false = no
-    # pose until a prior arrives: in unseen rooms the network's search put no image within
-    # 10 cm and most > 0.5 m off (docs/experiments.md).
-    network_search: true
+    # too large to index): true = search it with the network over global_crop_size crops;
+    # false (the default since 2026-12-25) = no pose until a prior arrives: in 4 unseen rooms
+    # the network's search put no image within 10 cm and most > 0.5 m off
+    # (docs/experiments.md).
+    network_search: false
     # Global search: side (m) of each cubic map crop.
     global_crop_size: 4.0
     # Global search: pitch (m) of the crop-centre grid (< crop size gives overlap).

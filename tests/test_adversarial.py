@@ -277,7 +277,7 @@ def test_map_too_spread_for_a_dense_grid_is_searched_over_its_occupied_cells(mak
     """Two halves 90 km apart (neither an outlier): a dense grid of crop centres would have
     1e14 of them; the search visits the occupied cells only, at most global_max_crops
     registrations. A stride too fine for the bounded counter is an outcome naming it."""
-    n = make_node(mode="map", global_max_crops=2)
+    n = make_node(mode="map", global_max_crops=2, network_search=True)
     spread = np.concatenate([CLOUD, CLOUD + np.float32([9e4, 9e4, 9e4])])
     n.raw("map", numpy_to_cloud(spread, WORLD, ns_to_stamp(n.now())))
     assert len(n.node.localizer.map_points) == len(spread)

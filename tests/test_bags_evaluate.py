@@ -222,7 +222,8 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     # colours (tests/test_map_alignment.py) would move the poses the prediction comes from
     records = evaluate.evaluate_offline(tiny_map_bag, progress=False,
                                         node_args=["-p", "flow_tracking:=false",
-                                                   "-p", "map_alignment:=false"])
+                                                   "-p", "map_alignment:=false",
+                                                   "-p", "network_search:=true"])
     assert [r.status for r in records] == ["registered"] * 5 and all(r.success for r in records)
     assert all(r.reason == "" for r in records)
     searched = len(reg.priors) - 4                   # the first image: one call per map crop
@@ -239,7 +240,7 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
     # aligned registration's inliers would count for the floor: no alignment)
     records = evaluate.evaluate_offline(tiny_map_bag, progress=False, node_args=[
         "-p", "pnp_iterations:=77", "-p", "pnp_guided:='off'", "-p", "min_inliers:=60",
-        "-p", "map_alignment:=false"])
+        "-p", "map_alignment:=false", "-p", "network_search:=true"])
     assert reg.cfg.pnp.iterations == 77 and reg.cfg.pnp.guided is False
     assert all(r.status == "failed" for r in records) and all(p is None for p in reg.priors)
     assert all(r.reason.startswith("rejected: 50 inliers < min_inliers 60 (global search, best of")

@@ -96,7 +96,8 @@ def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch
     np.testing.assert_allclose(calls[0][0], first.T_cam_from_cloud_gt, atol=1e-9)
     assert calls[0][1] is None                          # a crop registration, not the search
     calls.clear()
-    evaluate.evaluate_offline(tiny_map_bag, progress=False)
+    evaluate.evaluate_offline(tiny_map_bag, progress=False,
+                              node_args=["-p", "network_search:=true"])
     assert calls[0][0] is None and calls[0][1] is not None    # the global search's crops
 
 

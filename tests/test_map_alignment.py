@@ -277,7 +277,8 @@ def test_a_search_result_must_align_on_a_map_with_colours(pose, with_colors, acc
     # the network's crop search (a coloured map's global search is otherwise the view search,
     # whose poses confirm themselves: tests/test_ros_localizer.py)
     p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 2,
-         "flow_tracking": True, "map_alignment": True, "view_search": False}
+         "flow_tracking": True, "map_alignment": True, "view_search": False,
+         "network_search": True}
     loc = Localizer(_Always(T), p, map_mode=True)
     loc.set_map(points.astype(np.float32), colors if with_colors else None, "map")
     out = loc.localize(np.dstack([texture] * 3), K, SECOND)          # no prior: the search

@@ -212,7 +212,8 @@ def test_use_cloud_color_false_ignores_the_colour(make_node):
 
 
 def test_map_colour_follows_the_crop_and_the_global_search(make_node):
-    n = make_node(mode="map", global_crop_size=1.0, global_stride=0.5, global_max_crops=4)
+    n = make_node(mode="map", global_crop_size=1.0, global_stride=0.5, global_max_crops=4,
+                  network_search=True)
     far = np.array([[500.0, 0.0, 3.0]], np.float32)     # a far outlier, dropped with its colour
     pts = np.concatenate([CLOUD, far])
     n.raw("map", numpy_to_cloud(pts, WORLD, ns_to_stamp(n.now()), colors=colour_of(pts)))

@@ -107,7 +107,8 @@ def test_the_global_search_runs_without_the_second_hypothesis():
     """Each map crop is a hypothesis of its own: the search asks the registrar for one pose per
     crop (global_hypothesis=False), with one image cache for all of them; registering at a
     prior leaves the choice to the model."""
-    p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 4}
+    p = {**defaults(), "mode": "map", "global_search": True, "global_max_crops": 4,
+         "network_search": True}
     rng = np.random.default_rng(0)
     wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
     reg = Registrar(*[result(0.0, inliers=1)] * 8)
@@ -131,7 +132,7 @@ def test_lost_map_mode_recovers_around_the_last_accepted_pose_before_the_search(
     wall = np.column_stack([rng.uniform(-1, 1, (3000, 2)), np.full(3000, 3.0)]).astype(np.float32)
     for search in (True, False):
         p = {**defaults(), "mode": "map", "global_search": search, "global_max_crops": 1,
-             "max_rejections": 1, "recovery_frames": 2}
+             "max_rejections": 1, "recovery_frames": 2, "network_search": True}
         reg = Registrar(result(0.0), *[result(0.0, inliers=1)] * 4, result(0.1))
         loc = Localizer(reg, p, map_mode=True)
         loc.set_map(wall, None, "map")
@@ -299,7 +300,7 @@ def test_without_a_prior_a_coloured_map_is_searched_by_its_views(monkeypatch):
     reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
     reg.view_matcher = lambda: SimpleNamespace(image_features=lambda image: features)
     p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False,
-         "view_index_cache": ""}                 # the stand-in index is not saved
+         "view_index_cache": "", "network_search": True}  # the stand-in index is not saved
     loc = Localizer(reg, p, map_mode=True, background_checks=True)
     loc.set_map(wall, colors, "map")
     first = loc.localize(IMAGE, K, SECOND)
@@ -341,7 +342,7 @@ def test_a_map_whose_views_cannot_be_indexed_is_searched_by_the_network(monkeypa
     reg.cfg = SimpleNamespace(view=SimpleNamespace(enabled=True))
     reg.view_matcher = lambda: SimpleNamespace(image_features=lambda image: None)
     p = {**defaults(), "mode": "map", "flow_tracking": False, "map_alignment": False,
-         "global_max_crops": 2}
+         "global_max_crops": 2, "network_search": True}
     loc = Localizer(reg, p, map_mode=True)
     loc.set_map(wall, np.full((3000, 3), 128, np.uint8), "map")
     for n in (1, 2):

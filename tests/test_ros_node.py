@@ -225,7 +225,8 @@ def test_map_mode_pose_within_tolerance(ros):
 
 def test_map_mode_global_search_without_prior(ros):
     scene = make_scene(frames=(0,), max_points=6000)
-    h = Harness(ros, {"mode": "map", "min_inliers": 6, "global_crop_size": 3.0,
+    h = Harness(ros, {"mode": "map", "min_inliers": 6, "network_search": True,
+                      "global_crop_size": 3.0,
                       "global_stride": 3.0, "global_max_crops": 3}, map_mode=True)
     h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
     assert wait_for(lambda: [1 for _, a in h.diags if diag_values(a).get("map_points") != "0"], 15)
@@ -245,6 +246,7 @@ def test_map_mode_lost_after_max_rejections_searches_and_relocalize_forces_a_sea
     from std_srvs.srv import Trigger
     scene = make_scene(frames=MAP_FRAMES, max_points=6000)
     h = Harness(ros, {"mode": "map", "min_inliers": 1_000_000, "max_rejections": 2,
+                      "network_search": True,
                       "recovery_frames": 1, "global_crop_size": 3.0, "global_stride": 3.0, "global_max_crops": 1},
                 map_mode=True)
     h.pub_map.publish(numpy_to_cloud(scene.points, WORLD, h.c.now_stamp()))
