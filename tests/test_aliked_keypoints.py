@@ -302,10 +302,16 @@ def test_fast_path_equals_full_map_path(request, pretrained, height, width):
     # Same keypoints in the same order, up to float rounding: the score maps differ by ~1e-6,
     # which can move a soft-argmax by a float step (measured 1.5e-5 px), and a step on a score
     # peak's slope moves its interpolated score by up to ~1e-5 (measured 7e-6); descriptors:
-    # measured 1.5e-6.
-    torch.testing.assert_close(keypoints, want_kp, atol=1e-4, rtol=0)
-    torch.testing.assert_close(descriptors, want_desc, atol=1e-5, rtol=0)
-    torch.testing.assert_close(scores, want_scores, atol=2e-5, rtol=0)
+    # measured 1.5e-6. Two peaks whose detection scores tie to ~1e-6 may trade places (on one
+    # CPU, keypoints 155 and 156 of the 240 x 320 image): each keypoint is matched to the
+    # reference's, which must lie within two places of it.
+    distance = torch.cdist(keypoints.double(), want_kp.double())
+    order = distance.argmin(dim=1)
+    assert distance.min(dim=1).values.max() < 1e-4
+    assert torch.equal(order.sort().values, torch.arange(n))           # one to one
+    assert (order - torch.arange(n)).abs().max() <= 2
+    torch.testing.assert_close(descriptors, want_desc[order], atol=1e-5, rtol=0)
+    torch.testing.assert_close(scores, want_scores[order], atol=2e-5, rtol=0)
 
 
 def test_pretrained_loads_offline_and_outputs_the_contract(extractor):
