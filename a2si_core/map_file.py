@@ -46,6 +46,16 @@ def read_map_file(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     return points[finite], colors
 
 
+def read_paint_file(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The painted map an earlier run wrote (``painted_map_file``), as ``read_map_file``;
+    ValueError also when it has no colours."""
+    points, colors = read_map_file(path)
+    if colors is None:
+        raise ValueError(f"map file '{path}' has no colours: a map_paint_file is the painted "
+                         "map of an earlier run (painted_map_file)")
+    return points, colors
+
+
 def write_map_file(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None
                    ) -> Path:
     """Write (N, 3) ``points`` with (N, 3) uint8 RGB ``colors`` (or none) to ``path`` (binary

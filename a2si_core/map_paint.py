@@ -87,6 +87,11 @@ class MapPaint:
         # keeps the painted map (the node's topic) writes it again only when it changed
         self.version = next(_CHANGES)
 
+    def _check_map(self, points: np.ndarray) -> None:
+        if len(points) != len(self.painted):
+            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
+                             f"{len(points)}")
+
     @property
     def num_painted(self) -> int:
         """How many of the map's points have a colour."""
@@ -113,9 +118,7 @@ class MapPaint:
         Returns:
             how many points were painted.
         """
-        if len(points) != len(self.painted):
-            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
-                             f"{len(points)}")
+        self._check_map(points)
         idx = np.asarray(idx, np.int64)
         if self.painted[idx].all():
             return 0
@@ -163,9 +166,7 @@ class MapPaint:
         painted point takes the nearest one's colour. Returns how many were painted."""
         from scipy.spatial import cKDTree
 
-        if len(points) != len(self.painted):
-            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
-                             f"{len(points)}")
+        self._check_map(points)
         painted_points = np.asarray(painted_points, np.float64).reshape(-1, 3)
         if len(painted_colors) != len(painted_points):
             raise ValueError(f"{len(painted_points)} painted points and {len(painted_colors)} "
@@ -187,9 +188,7 @@ class MapPaint:
         (P, 3) uint8 RGB their colours. Safe beside a ``paint`` on another thread: a point's
         colour is written before it is marked painted, so a point read as painted has its
         colour (a point painted meanwhile is in the next snapshot)."""
-        if len(points) != len(self.painted):
-            raise ValueError(f"the paint is for a map of {len(self.painted)} points, got "
-                             f"{len(points)}")
+        self._check_map(points)
         idx = np.flatnonzero(self.painted)
         return np.asarray(points)[idx], self.colors[idx]
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
-from a2si_core.map_file import read_map_file, write_map_file
+from a2si_core.map_file import read_map_file, read_paint_file, write_map_file
 from a2si_ros.conversions import numpy_to_cloud
 
 # Latched: the painted map is published seldom, and whoever subscribes later wants it.
@@ -56,13 +56,9 @@ class MapIOMixin:
         if not self.map_mode or not path:
             return
         try:
-            points, colors = read_map_file(path)
+            self.carried_paint = read_paint_file(path)
         except ValueError as exc:
             raise RuntimeError(f"map_paint_file: {exc}") from None
-        if colors is None:
-            raise RuntimeError(f"map_paint_file '{path}' has no colours: it is the painted map "
-                               "of an earlier run (painted_map_file)")
-        self.carried_paint = (points, colors)
 
     def _setup_painted_map(self) -> None:
         """At configure (map mode, ``painted_map_period`` > 0): the latched publisher and the

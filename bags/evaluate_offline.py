@@ -22,7 +22,7 @@ from a2si_core import frames as a2si_frames
 from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
-from a2si_core.map_file import read_map_file, write_map_file
+from a2si_core.map_file import read_map_file, read_paint_file, write_map_file
 from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
 from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
@@ -87,11 +87,8 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     files = [name for name in ("map_file", "map_paint_file", "painted_map_file") if params[name]]
     if files and not map_mode:
         raise ValueError(f"bag '{bag}' has no map: {', '.join(files)} are map mode's")
-    file_map = _read_map(params["map_file"], "map_file")
-    paint = _read_map(params["map_paint_file"], "map_paint_file")
-    if paint is not None and paint[1] is None:
-        raise ValueError(f"map_paint_file '{params['map_paint_file']}' has no colours: it is "
-                         "the painted map of an earlier run (painted_map_file)")
+    file_map = _read_map(params["map_file"], "map_file", read_map_file)
+    paint = _read_map(params["map_paint_file"], "map_paint_file", read_paint_file)
     params["mode"] = "map" if map_mode else "fragment"    # as node_command sets it
     localizer = _node_localizer(params, map_mode, checkpoint, device)
     # fragment mode: the node registers in the camera's frame when TF links it to the cloud's
@@ -144,12 +141,13 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
     return records
 
 
-def _read_map(path: str, name: str):
-    """(points, colours or None) of the node parameter ``name``'s file, None when unset."""
+def _read_map(path: str, name: str, read):
+    """``read(path)`` of the node parameter ``name``'s file, None when unset; its error names
+    the parameter."""
     if not path:
         return None
     try:
-        return read_map_file(path)
+        return read(path)
     except ValueError as exc:
         raise ValueError(f"{name}: {exc}") from None
 
