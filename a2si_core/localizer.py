@@ -40,6 +40,8 @@ from a2si_core.map_view_search import MapViewSearch
 from a2si_core.view_index import ViewIndex
 
 REGISTERED, NOT_REGISTERED, REJECTED = "registered", "not_registered", "rejected"
+# the pose_source of an initial pose confirmed by the alignment (``align_initial_pose``)
+ALIGNED_INITIAL_POSE = "aligned initial pose"
 # the view_matching switch as Registrar.register's view_match (None = the model config's).
 # The node registers with view_first: the network runs only when the view step from the
 # cloud's frame (map mode: the crop at the prior) fails; the same poses in less time
@@ -315,6 +317,10 @@ class Localizer:
                                    "trusted (trust_initial_pose; the map is painted from it)"
                                    + self._paint(image, K, seed, seed=True), t0)
             return self._anchor(gray, K, image.shape, res, True, outcome)
+        if getattr(res, "pose_source", "") == ALIGNED_INITIAL_POSE:
+            # aligned already, and within the prior gate's limits by construction
+            return self._anchor(gray, K, image.shape, res, True,
+                                self._judge(stamp_ns, res, cloud_frame, note, t0))
         res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
                                                                     res, cloud_frame, note)
         if unconfirmed:
@@ -576,6 +582,10 @@ class Localizer:
             res = RegistrationResult.without_matches(True, external, pose_source="initial pose",
                                                      pnp_seeding="the initial pose, trusted")
             return res, map_frame, ""
+        if external is not None and p["align_initial_pose"]:
+            res, note = self._aligned_initial_pose(image, K, external)
+            if res is not None:
+                return res, map_frame, note
         prior = tracker.prior(stamp_s)
         lost_note = "no prior pose and global_search is off"
         if prior is None:
@@ -639,6 +649,26 @@ class Localizer:
             return None, "", f"global search: none of {out.num_tried} map crops registered"
         return out.result, map_frame, (f" (global search, best of {out.num_tried} crops, "
                                        f"{out.seconds:.1f} s)")
+
+    def _aligned_initial_pose(self, image: np.ndarray, K: np.ndarray, external: np.ndarray):
+        """``align_initial_pose``: (the initial pose aligned to the map's colours, the note)
+        when the alignment confirms it, i.e. moves it less than ``confirm_m`` and
+        ``confirm_deg`` (``AlignConfig``); else (None, ''), and the image is registered around
+        it. One alignment (~50 ms) instead of a registration (0.5-1 s, during which a camera
+        at 10 Hz drops 5-10 images) for a start that was right."""
+        if self.map_colors is None or not self.flow.aligner.cfg.enabled:
+            return None, ""
+        got, out, note = self.flow.align_prediction(image, K, external,
+                                                    self._color_view(external, K, image.shape))
+        if got is None:
+            return None, ""
+        moved_m, moved_deg = localization.pose_jump(external, got.T_cam_from_cloud)
+        cfg = self.flow.aligner.cfg
+        if moved_m >= cfg.confirm_m or moved_deg >= cfg.confirm_deg:
+            return None, ""
+        got.pose_source = ALIGNED_INITIAL_POSE
+        got.pnp_seeding = "the initial pose aligned to the map's colours"
+        return got, f" (prior from topic{note})"
 
     def _view_search_applies(self, colors: np.ndarray | None) -> bool:
         """The global search is the view search: a coloured map, view_search on and the view

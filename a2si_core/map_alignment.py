@@ -87,6 +87,12 @@ class AlignConfig:
     # surface): it is a refinement, not a search.
     max_correction_m: float = 0.5
     max_correction_deg: float = 10.0
+    # An initial pose that the alignment moves less than this is confirmed by it
+    # (``align_initial_pose``): the aligned pose is the image's own. A third of an RViz
+    # 2D Pose Estimate's 0.5 m / 15 deg: a rough start is registered instead, even when it
+    # aligns (a wrong alignment would then be followed).
+    confirm_m: float = 0.15
+    confirm_deg: float = 5.0
     # The point splatting (training's renderer), without inpainting: a pixel no point reaches
     # has no depth, and must not become a corner.
     render: RenderConfig = field(default_factory=lambda: RenderConfig(inpaint_image=False))
@@ -104,7 +110,8 @@ class AlignConfig:
         if self.window < 3 or self.window % 2 == 0:
             raise ValueError(f"alignment window must be an odd number >= 3, got {self.window}")
         for name in ("corner_quality", "max_forward_backward_px", "reprojection_px",
-                     "max_correction_m", "max_correction_deg", "converged_m", "converged_deg"):
+                     "max_correction_m", "max_correction_deg", "converged_m", "converged_deg",
+                     "confirm_m", "confirm_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"alignment {name} must be > 0, got {getattr(self, name)}")
 

@@ -236,6 +236,13 @@ PARAMETERS: dict[str, tuple] = {
                   "exact or 2 cm / 0.5 deg off: 711 instead of 396 of 800 images within 10 cm, "
                   "none > 0.5 m off instead of 55, docs/experiments.md); the poses are as good "
                   "as the start: a start a few degrees off stays off", None, False),
+    "align_initial_pose": (False, "map mode, maps with colours, map_alignment: the image "
+                           "after an initial pose (prior_pose_topic, /initialpose) is first "
+                           "aligned to the map rendered at that pose; when the alignment moves "
+                           "it less than 0.15 m and 5 deg, the aligned pose is the image's at "
+                           "once (~50 ms instead of a 0.5-1 s registration, during which a "
+                           "camera drops images), else the image is registered around it as "
+                           "without this", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),

@@ -269,6 +269,12 @@ register_node:
     paint_map: true
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
+    # Maps with colours, map_alignment: the image after an initial pose (prior_pose_topic,
+    # /initialpose) is first aligned to the map rendered at that pose. When the alignment
+    # moves it less than 0.15 m and 5 deg (a third of RViz's 0.5 m / 15 deg), the aligned
+    # pose is the image's at once: ~50 ms instead of a 0.5-1 s registration, during which a
+    # camera drops images. Else the image is registered around the pose, as when false.
+    align_initial_pose: false
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
     pnp_seeded_iterations: 100
