@@ -236,13 +236,14 @@ PARAMETERS: dict[str, tuple] = {
                   "exact or 2 cm / 0.5 deg off: 711 instead of 396 of 800 images within 10 cm, "
                   "none > 0.5 m off instead of 55, docs/experiments.md); the poses are as good "
                   "as the start: a start a few degrees off stays off", None, False),
-    "align_initial_pose": (False, "map mode, maps with colours, map_alignment: the image "
+    "align_initial_pose": (True, "map mode, maps with colours, map_alignment: the image "
                            "after an initial pose (prior_pose_topic, /initialpose) is first "
                            "aligned to the map rendered at that pose; when the alignment moves "
                            "it less than 0.15 m and 5 deg, the aligned pose is the image's at "
                            "once (~50 ms instead of a 0.5-1 s registration, during which a "
-                           "camera drops images), else the image is registered around it as "
-                           "without this", None, False),
+                           "camera drops images; on 8 unseen rooms from the true start the "
+                           "first pose 1,013 ms sooner, the same poses, docs/experiments.md), "
+                           "else the image is registered around it as when false", None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),
