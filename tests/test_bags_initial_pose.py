@@ -76,8 +76,9 @@ def test_an_initial_pose_needs_a_map_bag(tiny_bag, tmp_path):
 
 
 def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch):
-    """Offline, the first image is registered at the crop around its true pose (the prior),
-    not searched for; without the flag it is searched for (the control)."""
+    """Offline, the first image takes its true pose (the prior) aligned to the map's colours
+    (align_initial_pose), or without that is registered at the crop around it; not searched
+    for either way; without the flag it is searched for (the control)."""
     first = next(read_frames(tiny_map_bag))
     calls = []
 
@@ -92,7 +93,10 @@ def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch
                                    pnp_iterations=0, pnp_seeding="")
 
     monkeypatch.setattr(Registrar, "from_checkpoint", lambda *a, **k: Recorder())
-    evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True)
+    records = evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True)
+    assert not calls and records[0].status == "registered" and records[0].success
+    evaluate.evaluate_offline(tiny_map_bag, progress=False, initial_pose=True,
+                              node_args=["-p", "align_initial_pose:=false"])
     np.testing.assert_allclose(calls[0][0], first.T_cam_from_cloud_gt, atol=1e-9)
     assert calls[0][1] is None                          # a crop registration, not the search
     calls.clear()

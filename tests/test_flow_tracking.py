@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from a2si_core import localizer as localizer_module
 from a2si_core.flow_tracking import AnchorCorrection, FlowConfig, FlowTracker, to_gray
 from a2si_core.geometry import invert_transform, make_transform
 from a2si_core.localizer import REGISTERED, Localizer
@@ -241,14 +242,17 @@ def test_a_trusted_initial_pose_is_followed_when_no_registration_confirms_it(tru
 
 class _SlowRegistrar(_Registrar):
     def register(self, *args, **kwargs):
-        time.sleep(0.3)                   # slower than _CATCH_UP_AFTER_S
+        time.sleep(1.0)                   # slower than the test's _CATCH_UP_AFTER_S
         return super().register(*args, **kwargs)
 
 
-def test_after_a_slow_registration_the_flow_follows_the_dropped_images():
+def test_after_a_slow_registration_the_flow_follows_the_dropped_images(monkeypatch):
     """The node dropped images while the first registration ran: the flow follows them
     (Localizer.catch_up), so the newest image is tracked, not registered at a stale
     prediction; after a quick step there is nothing to catch up."""
+    # a threshold no flow step reaches on a loaded CI machine (the five catch-ups' time
+    # counts towards the next image's), and a registration slower than it
+    monkeypatch.setattr(localizer_module, "_CATCH_UP_AFTER_S", 0.9)
     first = _texture()
     reg = _SlowRegistrar(np.eye(4))
     p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True}
@@ -272,7 +276,7 @@ def test_after_a_slow_registration_the_flow_follows_the_dropped_images():
     assert not loc.slow_registration                                 # a flow pose is quick
     assert loc.catch_up(np.dstack([first] * 3), K, SECOND + 7 * SECOND // 30) is None
     # ... unless catching up before it took long: the images dropped then are followed next
-    loc._caught_up_s = 0.3
+    loc._caught_up_s = 1.0
     T_next = _pose(7.0, [0.28, 0.0, 0.0])
     assert loc.localize(np.dstack([_view(first, T_next)] * 3), K,
                         SECOND + 8 * SECOND // 30).status == REGISTERED

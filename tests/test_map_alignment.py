@@ -92,8 +92,10 @@ def test_config_refuses_bad_values(field, value):
 
 
 def _localizer(reg, **params):
+    # align_initial_pose off: these tests register the image after the prior (its own
+    # tests: tests/test_initial_pose_alignment.py)
     p = {**defaults(), "mode": "map", "global_search": False, "flow_tracking": True,
-         "map_alignment": True, **params}
+         "map_alignment": True, "align_initial_pose": False, **params}
     return Localizer(reg, p, map_mode=True)
 
 
