@@ -12,11 +12,11 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 680 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 780 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the catch-up after a slow registration, a trusted
-initial pose, the painting of a colourless map, the gate's bookkeeping) reads in one place,
-a method a step; the maths are in the modules it calls (map_flow, map_alignment, map_paint,
-acceptance, tracking, localization).
+initial pose and its alignment, the painting of a colourless map, the gate's bookkeeping)
+reads in one place, a method a step; the maths are in the modules it calls (map_flow,
+map_alignment, map_paint, acceptance, tracking, localization).
 """
 from __future__ import annotations
 
