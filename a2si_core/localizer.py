@@ -12,11 +12,11 @@ Threading: subscription callbacks call ``set_map``, ``set_prior``, ``request_rel
 and ``restart`` while the inference thread calls ``localize``; the state they share is under
 ``lock``. The tracker and ``seed_uncertainty`` belong to the inference thread.
 
-About 780 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
+About 810 lines on purpose: map mode's whole per-image policy (flow, alignment, registration
 around the prediction, recovery, search, the catch-up after a slow registration, a trusted
-initial pose and its alignment, the painting of a colourless map, the gate's bookkeeping)
-reads in one place, a method a step; the maths are in the modules it calls (map_flow,
-map_alignment, map_paint, acceptance, tracking, localization).
+initial pose, its alignment and its confirmation, the painting of a colourless map, the
+gate's bookkeeping) reads in one place, a method a step; the maths are in the modules it
+calls (map_flow, map_alignment, map_paint, acceptance, tracking, localization).
 """
 from __future__ import annotations
 
@@ -104,6 +104,10 @@ class Localizer:
         # the external prior the current image's registration applied (inference thread
         # only): with ``trust_initial_pose``, the pose when that registration gives none
         self.seed_applied: np.ndarray | None = None
+        # ``confirm_initial_pose``: an external prior seeded the tracker and no pose was
+        # accepted since (inference thread only): the registrations around it re-initialise,
+        # and on a map with colours must be confirmed by them as a recovery's or a search's
+        self.seed_unconfirmed = False
         # the T_base_from_camera that turned that base pose into the camera prior (its
         # horizontal offset widens the margin); None = the extrinsic parameters
         self.prior_extrinsic: np.ndarray | None = None
@@ -323,12 +327,19 @@ class Localizer:
                                 self._judge(stamp_ns, res, cloud_frame, note, t0))
         res, aligned, note, unconfirmed = self._align_registration(image, gray, K, stamp_ns,
                                                                     res, cloud_frame, note)
+        trusted = seed is not None and self.p["trust_initial_pose"]
+        if unconfirmed and self.seed_unconfirmed and not trusted:
+            res, aligned, note, unconfirmed = self._search_after_prior(
+                image, gray, K, stamp_ns, res, note, unconfirmed)
         if unconfirmed:
             self.on_failure()
-            return Outcome(REJECTED, f"rejected: {unconfirmed}{note}", res, cloud_frame,
-                           time.monotonic() - t0)
-        outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
-        if outcome.status != REGISTERED and seed is not None and self.p["trust_initial_pose"]:
+            outcome = Outcome(REJECTED, f"rejected: {unconfirmed}{note}", res, cloud_frame,
+                              time.monotonic() - t0)
+            if not trusted:
+                return outcome
+        else:
+            outcome = self._judge(stamp_ns, res, cloud_frame, note, t0)
+        if outcome.status != REGISTERED and trusted:
             # no correspondences: its covariance is unknown, and the flow anchors at the
             # corners of the map in its view
             res = RegistrationResult.without_matches(True, seed, pose_source="initial pose",
@@ -376,6 +387,7 @@ class Localizer:
         if self.map_mode:
             self.tracker.on_accepted(stamp_ns * 1e-9, res.T_cam_from_cloud)
             self.seed_uncertainty = None    # the accepted pose, not the seed, is the prior now
+            self.seed_unconfirmed = False
             if reinitialised:               # a seed, recovery or search: nothing to blend with
                 self.smoother.reset()
             T_out = self.smoother.update(stamp_ns * 1e-9, res.T_cam_from_cloud)
@@ -464,17 +476,41 @@ class Localizer:
                 contradicted = ""
         if contradicted:
             return res, None, note, contradicted
-        if predicted is None and aligned is None and res.registered and \
+        reinitialises = predicted is None or self.seed_unconfirmed
+        if reinitialises and aligned is None and res.registered and \
                 self.flow.aligner.cfg.enabled and self.map_colors is not None and \
                 getattr(res, "pose_source", "") != "view":
             # nothing judges a network pose at a recovery or search: on a map with colours,
             # one the alignment cannot confirm was a look-alike more often than not
-            # (docs/experiments.md). A view-step pose is its own confirmation by the map's
+            # (docs/experiments.md). Nor around an initial pose, which the gate widens by
+            # its uncertainty: from RViz's 0.5 m / 15 deg, three unseen rooms of eight took
+            # a network pose 0.6-1.8 m off and followed it for the whole run (2026-12-25,
+            # thirteenth session). A view-step pose is its own confirmation by the map's
             # colours (its matches are to their rendering, by descriptors that tolerate the
             # exposure changes the alignment's corner tracking does not: a map of other
             # frames refused 6 of 6 correct view-search poses, 2-4 cm off)
             return res, None, note, "the map's colours do not confirm this re-initialisation"
         return res, aligned, note, ""
+
+    def _search_after_prior(self, image: np.ndarray, gray, K: np.ndarray, stamp_ns: int, res,
+                            note: str, unconfirmed: str):
+        """A registration around an initial pose that the map's colours do not confirm: the
+        map searched by its views at once (its pose then judged as any, by the prior gate
+        too), rather than registering around that pose again until LOST. Returns
+        ``_align_registration``'s tuple: the search's, or the unconfirmed registration's
+        when the view search does not apply or finds nothing."""
+        with self.lock:
+            pts, colors, index, frame = (self.map_points, self.map_colors, self.map_index,
+                                         self.map_frame)
+        if not (self.p["global_search"] and self._view_search_applies(colors)):
+            return res, None, note, unconfirmed
+        found = self._search_views(image, K, pts, colors, index, frame)
+        if found is None or found[0] is None:
+            why = "the map's views could not be indexed" if found is None else found[2]
+            return res, None, f"{note}; then {why}", unconfirmed
+        first = f" (around the initial pose: {unconfirmed}{note})"
+        return self._align_registration(image, gray, K, stamp_ns, found[0], frame,
+                                        first + found[2])
 
     def _collect_check(self, wait: bool = False) -> str:
         """A finished check or alignment into the flow's correction (``MapFlow.collect``); a
@@ -569,6 +605,7 @@ class Localizer:
         self.seed_applied = external
         if external is not None:
             tracker.seed(stamp_s, external)
+            self.seed_unconfirmed = p["confirm_initial_pose"]
             self.seed_uncertainty, self.seed_extrinsic = uncertainty, extrinsic
             if p["prior_gate"]:
                 with self.lock:     # the prior is the first registration's jump reference

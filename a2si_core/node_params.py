@@ -4,7 +4,9 @@ One table serves the node (a2si_ros.register_node declares every entry with a
 ParameterDescriptor built from it) and the offline evaluator (bags/evaluate_offline.py reads
 the defaults and ranges to accept ``-p name:=value`` the way the node would), so offline
 evaluation needs no rclpy. Every entry is documented again, with its default, in
-config/register_node.yaml (a test holds the two equal).
+config/register_node.yaml (a test holds the two equal). Over 400 lines on purpose: the
+table holds every parameter with its description, and splitting it would give the node
+two places to look a parameter up.
 """
 from __future__ import annotations
 
@@ -244,6 +246,14 @@ PARAMETERS: dict[str, tuple] = {
                            "camera drops images; on 8 unseen rooms from the true start the "
                            "first pose 1,013 ms sooner, the same poses, docs/experiments.md), "
                            "else the image is registered around it as when false", None, False),
+    "confirm_initial_pose": (False, "map mode, maps with colours: until a pose is accepted "
+                             "after an initial pose, a network registration around it that "
+                             "the alignment to the map's colours does not confirm is refused "
+                             "(as a recovery's or a search's is) and the map is searched by "
+                             "its views at once (from RViz's 0.5 m / 15 deg start, 4 of 32 "
+                             "unseen rooms otherwise followed a look-alike 0.6-1.8 m off; two "
+                             "rules did not make it the default, docs/experiments.md)",
+                             None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",
                                (0, 1_000_000), False),

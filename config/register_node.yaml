@@ -269,6 +269,14 @@ register_node:
     paint_map: true
     # One optical-flow pose in this many is aligned; 0 = only the network's registrations.
     map_alignment_interval: 10
+    # Maps with colours: until a pose is accepted after an initial pose, a network
+    # registration around it that the alignment to the map's colours does not confirm is
+    # refused (as a recovery's or a search's is), and the map is searched by its views at
+    # once. From RViz's rough start (0.5 m / 15 deg), 4 of 32 unseen rooms otherwise took a
+    # look-alike 0.6-1.8 m off as their first pose and followed it; with it, none of 24 did.
+    # Off by default: two rules asked for more evidence (docs/experiments.md, 2026-12-25
+    # thirteenth session).
+    confirm_initial_pose: false
     # Maps with colours, map_alignment: the image after an initial pose (prior_pose_topic,
     # /initialpose) is first aligned to the map rendered at that pose. When the alignment
     # moves it less than 0.15 m and 5 deg (a third of RViz's 0.5 m / 15 deg), the aligned
