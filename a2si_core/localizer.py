@@ -482,13 +482,14 @@ class Localizer:
                 getattr(res, "pose_source", "") != "view":
             # nothing judges a network pose at a recovery or search: on a map with colours,
             # one the alignment cannot confirm was a look-alike more often than not
-            # (docs/experiments.md). Nor around an initial pose, which the gate widens by
-            # its uncertainty: from RViz's 0.5 m / 15 deg, three unseen rooms of eight took
-            # a network pose 0.6-1.8 m off and followed it for the whole run (2026-12-25,
-            # thirteenth session). A view-step pose is its own confirmation by the map's
-            # colours (its matches are to their rendering, by descriptors that tolerate the
-            # exposure changes the alignment's corner tracking does not: a map of other
-            # frames refused 6 of 6 correct view-search poses, 2-4 cm off)
+            # (docs/experiments.md). With confirm_initial_pose, nor around an initial pose,
+            # which the gate widens by its uncertainty: from RViz's 0.5 m / 15 deg, 4 of 32
+            # unseen rooms took a network pose 0.6-1.8 m off and followed it for the whole
+            # run (2026-12-25, thirteenth session). A view-step pose is its own
+            # confirmation by the map's colours (its matches are to their rendering, by
+            # descriptors that tolerate the exposure changes the alignment's corner
+            # tracking does not: a map of other frames refused 6 of 6 correct view-search
+            # poses, 2-4 cm off)
             return res, None, note, "the map's colours do not confirm this re-initialisation"
         return res, aligned, note, ""
 
