@@ -692,8 +692,8 @@ class Localizer:
         """``align_initial_pose``: (the initial pose aligned to the map's colours, the note)
         when the alignment confirms it, i.e. moves it less than ``confirm_m`` and
         ``confirm_deg`` (``AlignConfig``); else (None, ''), and the image is registered around
-        it. One alignment (~50 ms) instead of a registration (0.5-1 s, during which a camera
-        at 10 Hz drops 5-10 images) for a start that was right."""
+        it. One alignment (0.1-0.3 s) instead of a registration (0.5-1.2 s, during which a
+        camera at 10 Hz drops 5-10 images) for a start that was right."""
         if self.map_colors is None or not self.flow.aligner.cfg.enabled:
             return None, ""
         got, out, note = self.flow.align_prediction(image, K, external,

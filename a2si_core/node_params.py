@@ -242,7 +242,7 @@ PARAMETERS: dict[str, tuple] = {
                            "after an initial pose (prior_pose_topic, /initialpose) is first "
                            "aligned to the map rendered at that pose; when the alignment moves "
                            "it less than 0.15 m and 5 deg, the aligned pose is the image's at "
-                           "once (~50 ms instead of a 0.5-1 s registration, during which a "
+                           "once (0.1-0.3 s instead of a 0.5-1.2 s registration, during which a "
                            "camera drops images; on 8 unseen rooms from the true start the "
                            "first pose 1,013 ms sooner, the same poses, docs/experiments.md), "
                            "else the image is registered around it as when false", None, False),

@@ -280,10 +280,10 @@ register_node:
     # Maps with colours, map_alignment: the image after an initial pose (prior_pose_topic,
     # /initialpose) is first aligned to the map rendered at that pose. When the alignment
     # moves it less than 0.15 m and 5 deg (a third of RViz's 0.5 m / 15 deg), the aligned
-    # pose is the image's at once: ~50 ms instead of a 0.5-1 s registration, during which a
-    # camera drops images (on 8 unseen rooms from the true start, the first pose 1,013 ms
-    # sooner, the same poses; docs/experiments.md, 2026-12-25 thirteenth session). Else the
-    # image is registered around the pose, as when false.
+    # pose is the image's at once: 0.1-0.3 s instead of a 0.5-1.2 s registration, during
+    # which a camera drops images (on 8 unseen rooms from the true start, the first pose
+    # 1,013 ms sooner, the same poses; docs/experiments.md, 2026-12-25 thirteenth session).
+    # Else the image is registered around the pose, as when false.
     align_initial_pose: true
     # RANSAC iterations when the matches agree with the pose the motion model predicts (the
     # prediction then seeds PnP); otherwise full RANSAC (pnp_iterations). 0 = always full RANSAC.
