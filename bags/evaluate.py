@@ -55,11 +55,8 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
                    initial_pose_error: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Evaluate, print, and write JSON + CSV + plots; returns the summary dict.
     ``initial_pose`` (map bags): the node (or, offline, its localizer) gets the first image's
-    true pose as its prior first, offline moved and turned by ``initial_pose_error``
-    (metres, degrees) and given RViz's covariance (a ValueError live)."""
-    if live and any(initial_pose_error):
-        raise ValueError("a rough initial pose is offline only: live, it would go to "
-                         "/initialpose with a covariance, which the replay does not send yet")
+    true pose as its prior first, moved and turned by ``initial_pose_error`` (metres,
+    degrees) and given RViz's covariance (live: on /initialpose, as RViz sends it)."""
     node_args = legacy_map_up(inspect_bag(bag).custom, node_args)
     json_path = Path(json_path)
     out_dir = Path(out_dir) if out_dir else json_path.parent
@@ -68,7 +65,8 @@ def run_evaluation(bag: str | Path, json_path: str | Path, live: bool = False,
     if live:
         records, extras = evaluate_live(bag, rate=rate, checkpoint=checkpoint, out_dir=out_dir,
                                         node_args=node_args, domain_id=domain_id,
-                                        progress=progress, initial_pose=initial_pose)
+                                        progress=progress, initial_pose=initial_pose,
+                                        initial_pose_error=initial_pose_error)
     else:
         records = evaluate_offline(bag, checkpoint=checkpoint, progress=progress,
                                    node_args=node_args, initial_pose=initial_pose,
@@ -131,9 +129,10 @@ def main(argv: list[str] | None = None) -> int:
                         "would; offline: the localizer's prior), so the run measures tracking, "
                         "not the first global search")
     p.add_argument("--initial-pose-error", default=None, metavar="M,DEG",
-                   help="with --initial-pose, offline: move that pose M metres sideways and "
-                        "turn it DEG degrees, and give it RViz's 2D Pose Estimate covariance "
-                        "(0.5 m, 15 deg), as a person's rough initial pose comes")
+                   help="with --initial-pose: move that pose M metres sideways and turn it "
+                        "DEG degrees, and give it RViz's 2D Pose Estimate covariance (0.5 m, "
+                        "15 deg), as a person's rough initial pose comes (live: sent to "
+                        "/initialpose as the base's pose, as RViz sends it)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:

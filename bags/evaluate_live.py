@@ -10,6 +10,10 @@ it (a newer image replaced it while the node was busy) or said nothing.
 ``initial_pose`` (map mode): before the replay, the first image's ground-truth camera pose goes
 to the node's ``prior_pose`` topic once, what a user's "2D Pose Estimate" in RViz does for a
 robot whose start is known, so the run measures tracking instead of the first global search.
+With ``initial_pose_error`` that pose is moved and turned (``replay.initial_prior``) and goes
+to ``/initialpose`` as RViz sends it: the base's pose with RViz's covariance, through the
+node's camera extrinsic parameters (the node is given ``camera_extrinsic:=parameter``, as the
+offline run uses them).
 """
 from __future__ import annotations
 
@@ -34,8 +38,8 @@ from bags.convert import TOPIC_CAMERA_INFO, TOPIC_IMAGE
 from bags.evaluate_offline import node_parameters
 from bags.live_answers import answered, outcomes, registered_reports, reports
 from bags.records import LATE, FrameRecord, frame_record, map_from_cloud
-from bags.replay import (BagInfo, Replayer, initial_prior, inspect_bag, read_frames,
-                         read_static_transforms)
+from bags.replay import (ROUGH_POSE_COVARIANCE, BagInfo, Replayer, initial_prior, inspect_bag,
+                         read_frames, read_static_transforms)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -120,15 +124,21 @@ class _Recorder:
 def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = None,
                   out_dir: str | Path | None = None, node_args: list[str] | None = None,
                   pose_topic: str = NODE_POSE_TOPIC, domain_id: int | None = None,
-                  progress: bool = True, initial_pose: bool = False
+                  progress: bool = True, initial_pose: bool = False,
+                  initial_pose_error: tuple[float, float] = (0.0, 0.0)
                   ) -> tuple[list[FrameRecord], dict]:
     """Replay ``bag`` through a ``register_node`` process; returns (records, live extras).
     ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
-    bags only; a ValueError otherwise or without ground truth). A rough initial pose
-    (``evaluate_offline``'s ``initial_pose_error``) is offline only: live it would have to go
-    to /initialpose as a base pose with a covariance."""
+    bags only; a ValueError otherwise or without ground truth); ``initial_pose_error``
+    (metres, degrees) moves and turns it, and it goes to /initialpose as a base pose with
+    RViz's covariance (module docstring)."""
     info = inspect_bag(bag)
-    prior = initial_prior(bag, info) if initial_pose else None
+    prior = None
+    if initial_pose:
+        rough = any(initial_pose_error)
+        prior = (*initial_prior(bag, info, initial_pose_error), rough)
+        if rough:     # the base pose is made with the extrinsic parameters: the node's too
+            node_args = [*(node_args or []), "-p", "camera_extrinsic:=parameter"]
     static = read_static_transforms(bag)
     env = ros_environment(domain_id=domain_id)
     # This process joins the same (loopback-only) domain as the node it starts.
@@ -152,7 +162,7 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
     extras = {"node_counts": node_counts, "replay_s": replay_s, "rate": rate,
               "node_log": str(log_path), "node_exit_code": node_rc,
               "images_published": len(published), "diagnostics_received": len(diagnostics),
-              "initial_pose": initial_pose_text(initial_pose, (0.0, 0.0))}
+              "initial_pose": initial_pose_text(initial_pose, initial_pose_error)}
     return records, extras
 
 
@@ -166,15 +176,29 @@ def initial_pose_text(initial_pose: bool, error: tuple[float, float]) -> str:
             f"{error[1]:g} deg")
 
 
-def _send_prior(node, prior: tuple[str, np.ndarray], proc, log_path: Path) -> None:
-    """Publish the prior on ``PRIOR_TOPIC`` until the node's log says it was received (a
-    ``RuntimeError`` after ``PRIOR_ACK_TIMEOUT_S`` or if the node exits)."""
+def _send_prior(node, prior: tuple[str, np.ndarray, bool], params: dict, proc,
+                log_path: Path) -> None:
+    """Publish the prior (map frame, T_map_from_cam, rough) until the node's log says it was
+    received (a ``RuntimeError`` after ``PRIOR_ACK_TIMEOUT_S`` or if the node exits): on
+    ``PRIOR_TOPIC``, or a rough one on the node's ``initialpose_topic`` as RViz sends it,
+    the base's pose (through the node's extrinsic parameters) with RViz's covariance."""
     from rclpy.qos import QoSProfile
-    from geometry_msgs.msg import PoseStamped
-    from a2si_ros.conversions import make_pose_stamped, ns_to_stamp
-    frame, T_map_from_cam = prior
-    pub = node.create_publisher(PoseStamped, PRIOR_TOPIC, QoSProfile(depth=1))
-    msg = make_pose_stamped(T_map_from_cam, frame, ns_to_stamp(0))
+    from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+    from a2si_core.frames import base_from_camera
+    from a2si_ros.conversions import make_pose_stamped, make_pose_with_covariance, ns_to_stamp
+    frame, T_map_from_cam, rough = prior
+    if rough:
+        T_base_from_camera = base_from_camera(params["base_from_camera_xyz_rpy"],
+                                              params["camera_height"])
+        T_map_from_base = T_map_from_cam @ invert_transform(T_base_from_camera)
+        pub = node.create_publisher(PoseWithCovarianceStamped, params["initialpose_topic"],
+                                    QoSProfile(depth=1))
+        msg = make_pose_with_covariance(T_map_from_base, ROUGH_POSE_COVARIANCE.reshape(6, 6),
+                                        frame, ns_to_stamp(0))
+    else:
+        pub = node.create_publisher(PoseStamped, PRIOR_TOPIC, QoSProfile(depth=1))
+        msg = make_pose_stamped(T_map_from_cam, frame, ns_to_stamp(0))
+    topic = pub.topic_name
     deadline = time.monotonic() + PRIOR_ACK_TIMEOUT_S
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -184,14 +208,14 @@ def _send_prior(node, prior: tuple[str, np.ndarray], proc, log_path: Path) -> No
                 return
     finally:
         node.destroy_publisher(pub)
-    raise RuntimeError(f"register_node did not take the initial pose on {PRIOR_TOPIC} within "
+    raise RuntimeError(f"register_node did not take the initial pose on {topic} within "
                        f"{PRIOR_ACK_TIMEOUT_S:.0f} s; its log: {log_path}\n{_tail(log_path)}")
 
 
 def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
                          checkpoint: str | None, node_args: list[str] | None, pose_topic: str,
                          log_path: Path, progress: bool,
-                         prior: tuple[str, np.ndarray] | None = None
+                         prior: tuple[str, np.ndarray, bool] | None = None
                          ) -> tuple[_Recorder, float, int | None]:
     """Start the node (its output to ``log_path``), replay the bag into it, drain, stop it:
     (what was recorded, seconds from the first image to the end of the drain, node exit
@@ -232,7 +256,7 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
              else [info.cloud_topic])
         _wait_for_node(proc, replayer, inputs, log_path)
         if prior is not None:
-            _send_prior(node, prior, proc, log_path)
+            _send_prior(node, prior, node_parameters(node_args), proc, log_path)
         t_start = time.time()
         bar = tqdm(total=info.num_images, desc=f"live x{rate:g}", unit="img",
                    disable=not progress)

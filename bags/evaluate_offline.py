@@ -26,11 +26,12 @@ from a2si_core.map_file import read_map_file, read_paint_file, write_map_file
 from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
 from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
-from bags.replay import initial_prior, inspect_bag, read_frames, read_static_transforms
+from bags.replay import (ROUGH_POSE_COVARIANCE, initial_prior, inspect_bag, read_frames,
+                         read_static_transforms)
 
-# RViz's 2D Pose Estimate covariance (x, y variance 0.25 m^2, yaw 0.0685 rad^2): 0.5 m and
-# 15 deg standard deviations, what a rough initial pose (--initial-pose-error) comes with.
-ROUGH_POSE_UNCERTAINTY = a2si_frames.PlanarUncertainty(0.5, 0.0685 ** 0.5)
+# What a rough initial pose (--initial-pose-error) comes with: RViz's covariance, 0.5 m and
+# 15 deg standard deviations.
+ROUGH_POSE_UNCERTAINTY = a2si_frames.planar_uncertainty(ROUGH_POSE_COVARIANCE)
 
 
 def node_parameters(node_args: list[str] | None) -> dict:

@@ -280,6 +280,13 @@ def read_ground_truth(path: str | Path, info: BagInfo | None = None
     return out
 
 
+# The covariance RViz's 2D Pose Estimate sends (x and y variance 0.25 m^2, yaw 0.0685 rad^2:
+# 0.5 m and 15 deg), given to a rough initial pose (``initial_prior``'s ``error``) offline
+# and live alike.
+ROUGH_POSE_COVARIANCE = np.zeros(36)
+ROUGH_POSE_COVARIANCE[[0, 7, 35]] = (0.25, 0.25, 0.0685)
+
+
 def initial_prior(bag: str | Path, info: BagInfo,
                   error: tuple[float, float] = (0.0, 0.0)) -> tuple[str, np.ndarray]:
     """(map frame, T_map_from_cam) of the bag's first image with ground truth; ``error``

@@ -127,6 +127,22 @@ def test_live_map_mode_starts_from_the_initial_pose(ros_env, tiny_map_bag, tmp_p
     assert extras["node_exit_code"] == 0, log
 
 
+def test_live_a_rough_initial_pose_goes_to_initialpose_as_rviz_sends_it(ros_env, tiny_map_bag,
+                                                                        tmp_path):
+    """Live, a rough initial pose is the base's pose with RViz's covariance on /initialpose
+    (only there: the node's "prior pose received" comes from its /initialpose callback)."""
+    records, extras = evaluate.evaluate_live(
+        tiny_map_bag, rate=0.25, out_dir=tmp_path, progress=False,
+        node_args=["-p", "mode:=map", "-p", "min_inliers:=0"], initial_pose=True,
+        initial_pose_error=(0.5, 15.0))
+    log = Path(extras["node_log"]).read_text(errors="replace")
+    assert extras["node_exit_code"] == 0, log
+    assert extras["initial_pose"] == ("ground truth of the first image moved 0.5 m sideways "
+                                      "and turned 15 deg")
+    assert "prior pose received" in log and "initialpose:" not in log, log
+    assert len(records) == 5
+
+
 def test_the_view_index_can_be_built_before_a_live_replay(tiny_map_bag, tmp_path,
                                                            weights_installed):
     """a2si-demo --search: the first image searched offline with the node's parameters
