@@ -273,7 +273,8 @@ register_node:
     # registration around it that the alignment to the map's colours does not confirm is
     # refused (as a recovery's or a search's is), and the map is searched by its views at
     # once. From RViz's rough start (0.5 m / 15 deg), 4 of 32 unseen rooms otherwise took a
-    # look-alike 0.6-1.8 m off as their first pose and followed it; with it, none of 24 did.
+    # look-alike 0.6-1.8 m off as their first pose and followed it; with it, none of 24 did
+    # offline. Live on four of those rooms it put 8 images > 0.5 m off (the default 43).
     # Off by default: two rules asked for more evidence (docs/experiments.md, 2026-12-25
     # thirteenth session).
     confirm_initial_pose: false
