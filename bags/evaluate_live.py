@@ -8,12 +8,10 @@ registered if the node reported a failure for it, and as dropped when the node s
 it (a newer image replaced it while the node was busy) or said nothing.
 
 ``initial_pose`` (map mode): before the replay, the first image's ground-truth camera pose goes
-to the node's ``prior_pose`` topic once, what a user's "2D Pose Estimate" in RViz does for a
-robot whose start is known, so the run measures tracking instead of the first global search.
-With ``initial_pose_error`` that pose is moved and turned (``replay.initial_prior``) and goes
-to ``/initialpose`` as RViz sends it: the base's pose with RViz's covariance, through the
-node's camera extrinsic parameters (the node is given ``camera_extrinsic:=parameter``, as the
-offline run uses them).
+to the node's ``prior_pose`` topic, what RViz's "2D Pose Estimate" does for a robot whose
+start is known, so the run measures tracking instead of the first global search. Moved and
+turned (``initial_pose_error``), it goes to ``/initialpose`` as RViz sends it: the base's pose
+with RViz's covariance, through the extrinsic parameters (``camera_extrinsic:=parameter``).
 """
 from __future__ import annotations
 
@@ -129,9 +127,8 @@ def evaluate_live(bag: str | Path, rate: float = 1.0, checkpoint: str | None = N
                   ) -> tuple[list[FrameRecord], dict]:
     """Replay ``bag`` through a ``register_node`` process; returns (records, live extras).
     ``initial_pose``: send the first image's ground-truth pose as the node's prior first (map
-    bags only; a ValueError otherwise or without ground truth); ``initial_pose_error``
-    (metres, degrees) moves and turns it, and it goes to /initialpose as a base pose with
-    RViz's covariance (module docstring)."""
+    bags only; a ValueError otherwise or without ground truth), moved and turned by
+    ``initial_pose_error`` (metres, degrees; then on /initialpose: module docstring)."""
     info = inspect_bag(bag)
     prior = None
     if initial_pose:

@@ -35,13 +35,11 @@ def test_an_initial_pose_error_moves_and_turns_the_camera(tiny_map_bag, tmp_path
     np.testing.assert_allclose(R[:, 1], [0, 1, 0], atol=1e-12)
     assert evaluate.initial_pose_text(True, (0.5, 15.0)) == (
         "ground truth of the first image moved 0.5 m sideways and turned 15 deg")
-    # the flag needs --initial-pose, two numbers, and the offline evaluation
+    # the flag needs --initial-pose and two numbers (live too: the test below)
     out = str(tmp_path / "x.json")
     assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose-error", "0.5,15"]) == 2
     assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose",
                           "--initial-pose-error", "0.5"]) == 2
-    assert evaluate.main([str(tiny_map_bag), "--json", out, "--initial-pose", "--live",
-                          "--initial-pose-error", "0.5,15"]) == 2
 
 
 def test_offline_a_rough_initial_pose_comes_with_its_uncertainty(tiny_map_bag, monkeypatch):
