@@ -31,8 +31,8 @@ from a2si_core import acceptance, flow_tracking, frames, localization
 from a2si_core.map_alignment import map_spacing
 from a2si_core.map_flow import MapFlow
 from a2si_core.map_paint import MapPaint
-from a2si_core.node_params import (align_config, flow_config, paint_config, pose_filter_config,
-                                   tracking_config, view_search_config)
+from a2si_core.node_params import (align_config, base_from_camera, flow_config, paint_config,
+                                   pose_filter_config, tracking_config, view_search_config)
 from a2si_core.pose_filter import PoseFilter
 from a2si_core.registrar import RegistrationResult, search_map
 from a2si_core.tracking import Tracker, TrackingState
@@ -779,7 +779,7 @@ class Localizer:
         """T_base_from_camera of the seed's base pose: its own, else the parameters'."""
         if self.seed_extrinsic is not None:
             return self.seed_extrinsic
-        return frames.base_from_camera(self.p["base_from_camera_xyz_rpy"], self.p["camera_height"])
+        return base_from_camera(self.p)
 
     def _register_crop(self, image, K, pts, colors, idx, prior, map_frame, source, margin):
         """Register ``image`` against the crop ``pts[idx]`` at ``prior`` (in its camera frame,

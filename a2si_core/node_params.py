@@ -375,6 +375,12 @@ def paint_config(values: dict) -> PaintConfig:
     return PaintConfig(enabled=values["paint_map"])
 
 
+def base_from_camera(values: dict):
+    """T_base_from_camera (4, 4) as the parameters give it (``base_from_camera_xyz_rpy``,
+    ``camera_height``): the camera extrinsic without TF."""
+    return frames.base_from_camera(values["base_from_camera_xyz_rpy"], values["camera_height"])
+
+
 def align_config(values: dict) -> AlignConfig:
     """The map-mode alignment to the map's colours from the parameters."""
     return AlignConfig(enabled=values["map_alignment"],

@@ -16,7 +16,8 @@ from geometry_msgs.msg import TransformStamped
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from scipy.spatial.transform import Rotation
 
-from a2si_core import base_pose, frames
+from a2si_core import base_pose
+from a2si_core.node_params import base_from_camera
 from a2si_core.tf_tree import TransformMissing, TransformTree
 from a2si_ros.conversions import ConversionError, ns_to_stamp, stamp_to_ns
 
@@ -115,7 +116,7 @@ class TfMixin:
                     return None, str(exc)
         elif p["camera_extrinsic"] == "tf":
             return None, "the image has no frame_id to look the extrinsic up by"
-        return frames.base_from_camera(p["base_from_camera_xyz_rpy"], p["camera_height"]), \
+        return base_from_camera(p), \
             "parameter"
 
     def _camera_from_cloud(self, camera_frame: str, cloud_frame: str, stamp_ns: int

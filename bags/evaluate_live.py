@@ -181,13 +181,11 @@ def _send_prior(node, prior: tuple[str, np.ndarray, bool], params: dict, proc,
     the base's pose (through the node's extrinsic parameters) with RViz's covariance."""
     from rclpy.qos import QoSProfile
     from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
-    from a2si_core.frames import base_from_camera
+    from a2si_core.node_params import base_from_camera
     from a2si_ros.conversions import make_pose_stamped, make_pose_with_covariance, ns_to_stamp
     frame, T_map_from_cam, rough = prior
     if rough:
-        T_base_from_camera = base_from_camera(params["base_from_camera_xyz_rpy"],
-                                              params["camera_height"])
-        T_map_from_base = T_map_from_cam @ invert_transform(T_base_from_camera)
+        T_map_from_base = T_map_from_cam @ invert_transform(base_from_camera(params))
         pub = node.create_publisher(PoseWithCovarianceStamped, params["initialpose_topic"],
                                     QoSProfile(depth=1))
         msg = make_pose_with_covariance(T_map_from_base, ROUGH_POSE_COVARIANCE.reshape(6, 6),
@@ -248,12 +246,12 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
         # Not waited for on /clock: the node's clock subscription is made before its inputs'
         # and /clock flows all along (and `-p use_sim_time:=false` has none).
         # a node given map_file reads its map there and does not subscribe to the bag's
+        params = node_parameters(node_args)
         inputs = [TOPIC_IMAGE, TOPIC_CAMERA_INFO] + \
-            ([] if info.clouds == "map" and node_parameters(node_args)["map_file"]
-             else [info.cloud_topic])
+            ([] if info.clouds == "map" and params["map_file"] else [info.cloud_topic])
         _wait_for_node(proc, replayer, inputs, log_path)
         if prior is not None:
-            _send_prior(node, prior, node_parameters(node_args), proc, log_path)
+            _send_prior(node, prior, params, proc, log_path)
         t_start = time.time()
         bar = tqdm(total=info.num_images, desc=f"live x{rate:g}", unit="img",
                    disable=not progress)

@@ -23,7 +23,7 @@ from a2si_core.geometry import invert_transform
 from a2si_core.localization import far_outliers
 from a2si_core.localizer import NOT_REGISTERED, REGISTERED, Localizer, Outcome
 from a2si_core.map_file import read_map_file, read_paint_file, write_map_file
-from a2si_core.node_params import cross_check, normalize_value, pnp_overrides
+from a2si_core.node_params import base_from_camera, cross_check, normalize_value, pnp_overrides
 from a2si_core.tf_tree import TransformTree
 from bags.records import FrameRecord, frame_record, map_from_cloud
 from bags.replay import (ROUGH_POSE_COVARIANCE, initial_prior, inspect_bag, read_frames,
@@ -106,8 +106,7 @@ def evaluate_offline(bag: str | Path, checkpoint: str | None = None, device: str
         if any(initial_pose_error):
             # a rough pose comes with its uncertainty, as RViz's 2D Pose Estimate sends one
             localizer.set_prior(invert_transform(T_map_from_cam), ROUGH_POSE_UNCERTAINTY,
-                                a2si_frames.base_from_camera(params["base_from_camera_xyz_rpy"],
-                                                             params["camera_height"]))
+                                base_from_camera(params))
         else:
             localizer.set_prior(invert_transform(T_map_from_cam))
     records, t0, map_points = [], None, None
