@@ -226,6 +226,17 @@ class ViewMatchConfig:
     # 0.2 registered 16 more of 560 pairs without a wrong pose, at ~1.7 s where it runs
     # (docs/experiments.md, 2026-12-25).
     ring_offset: float = 0.2
+    # A prior whose yaw and position are uncertain (an /initialpose's covariance, which widens
+    # the map crop) whose rendering gives no pose is rendered once more on a canvas widened
+    # by the crop's margin on each side (at most ``widen_max`` of the image width; the cost
+    # grows with the canvas's area), at the same focal length, so that a camera turned or
+    # moved sideways from it still finds what it sees in the rendering (``widen_vertical`` of
+    # the image height above and below: a planar pose's pitch and height are near right).
+    # On 11 rooms of earlier sets, from 66 starts 0.3-0.8 m and 15-25 deg off, the plain
+    # rendering gave a pose from 30, the widened one from 52, each within 4 cm
+    # (docs/experiments.md, 2026-12-25 fourteenth session). 0 = off.
+    widen_max: float = 0.8
+    widen_vertical: float = 0.15
 
     def __post_init__(self) -> None:
         if not 0 < self.scale <= 1:
@@ -235,6 +246,9 @@ class ViewMatchConfig:
                              f"{self.converged_m}, {self.converged_deg}")
         if not 0 <= self.ring_offset <= 1:
             raise ValueError(f"view.ring_offset must be in [0, 1], got {self.ring_offset}")
+        if not (0 <= self.widen_max <= 2 and 0 <= self.widen_vertical <= 1):
+            raise ValueError(f"view.widen_max must be in [0, 2] and view.widen_vertical in "
+                             f"[0, 1], got {self.widen_max}, {self.widen_vertical}")
         for name, least in (("max_keypoints", 1), ("rounds", 1), ("iterations", 1),
                             ("min_inliers", 4)):
             if getattr(self, name) < least:

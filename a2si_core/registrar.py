@@ -186,7 +186,8 @@ class Registrar:
                  global_hypothesis: bool | None = None,
                  image_cache: ImageCache | None = None,
                  view_match: bool | None = None, view_first: bool = False,
-                 view_spacing: float | None = None) -> RegistrationResult:
+                 view_spacing: float | None = None, view_widen: float = 0.0
+                 ) -> RegistrationResult:
         """Estimate ``T_cam_from_cloud`` for one image and one cloud.
 
         Args:
@@ -224,6 +225,11 @@ class Registrar:
             view_spacing: the cloud's point spacing (m) the view step renders at; None =
                 measured on ``points`` (~25 ms for a map crop: a map's caller measures it
                 once per map).
+            view_widen: with ``view_first`` and a prior: when the prior's rendering gives no
+                pose, it is rendered again on a canvas widened by this fraction of the image
+                width on each side (at most ``view.widen_max``; ``ViewMatcher.register``'s
+                ``widen``) before the network runs: a prior whose yaw is uncertain (an
+                /initialpose's crop margin, widened by its covariance). 0 = not.
 
         Returns:
             RegistrationResult; a degenerate but well-formed input (a cloud too small for the
@@ -266,6 +272,20 @@ class Registrar:
         if view_features is not None and view_first:
             first = self._view_step(image, K, points, colors, view_features, [np.eye(4)], {},
                                      view_spacing)
+            widen = min(view_widen, self.cfg.view.widen_max)
+            if not first.matched and widen > 0 and to_prior is not None:
+                wide = self._view_step(image, K, points, colors, view_features, [np.eye(4)],
+                                       {}, view_spacing, widen)
+                if not wide.matched:
+                    wide.reason = (f"{first.reason}; widened by {widen:.2f} of the width: "
+                                   f"{wide.reason}")
+                wide.ms += first.ms
+                first = wide
+                if wide.matched:
+                    res = _view_result(wide, to_prior, removed, num_far, t0)
+                    res.pnp_seeding = (f"the view step from the prior, its rendering widened "
+                                       f"by {widen:.2f} of the width (the network did not run)")
+                    return res
             if first.matched:
                 return _view_result(first, to_prior, removed, num_far, t0)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)
@@ -384,13 +404,15 @@ class Registrar:
 
     def _view_step(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                    colors: np.ndarray, view_features, viewpoints: list[np.ndarray],
-                   timings: dict[str, float], spacing: float | None = None) -> ViewMatch:
-        """The view step's ``ViewMatch`` from ``viewpoints`` (tried in order), with the image's
-        keypoints from the ``view_features`` future (the first rendering's are found while
-        it runs)."""
+                   timings: dict[str, float], spacing: float | None = None,
+                   widen: float = 0.0) -> ViewMatch:
+        """The view step's ``ViewMatch`` from ``viewpoints`` (tried in order; ``widen``:
+        ``ViewMatcher.register``'s), with the image's keypoints from the ``view_features``
+        future (the first rendering's are found while it runs)."""
         colors = colors if colors.dtype == np.uint8 else np.round(255 * colors).astype(np.uint8)
         view = self._view_matcher.register(image, K, points, colors, viewpoints,
-                                           spacing=spacing, features=view_features)
+                                           spacing=spacing, features=view_features,
+                                           widen=widen)
         timings["view"] = timings.get("view", 0.0) + view.ms
         return view
 

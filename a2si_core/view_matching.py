@@ -108,8 +108,9 @@ class ViewMatcher:
                 self._lightglue = load_lightglue("aliked").to(self.device)
         return self._lightglue
 
-    def _features(self, image: np.ndarray) -> _Features:
-        keypoints, descriptors, _ = self.keypoints().extract(image, self.cfg.max_keypoints)
+    def _features(self, image: np.ndarray, max_keypoints: int | None = None) -> _Features:
+        keypoints, descriptors, _ = self.keypoints().extract(
+            image, self.cfg.max_keypoints if max_keypoints is None else max_keypoints)
         return _Features(torch.as_tensor(keypoints, dtype=torch.float32, device=self.device),
                          torch.as_tensor(descriptors, dtype=torch.float32, device=self.device),
                          image.shape[:2])
@@ -132,8 +133,8 @@ class ViewMatcher:
 
     def register(self, image: np.ndarray, K: np.ndarray, points: np.ndarray,
                  colors: np.ndarray, viewpoints: list[np.ndarray],
-                 spacing: float | None = None, features: _Features | Future | None = None
-                 ) -> ViewMatch:
+                 spacing: float | None = None, features: _Features | Future | None = None,
+                 widen: float = 0.0) -> ViewMatch:
         """The pose of ``image`` against the coloured cloud, from renderings at ``viewpoints``.
 
         Args:
@@ -147,6 +148,11 @@ class ViewMatcher:
             features: ``image_features(image)`` when already computed (of this image), or a
                 Future of it being computed on another thread: the first rendering and its
                 keypoints are made meanwhile (two cores each run one ALIKED).
+            widen: > 0: each viewpoint's first rendering is drawn on a canvas widened by this
+                fraction of the image width on each side (``cfg.widen_vertical`` of its
+                height above and below), at the same focal length and with keypoints in
+                proportion, for a camera turned or moved sideways from the viewpoint; its
+                later rounds render the image's own canvas.
         Returns:
             the first viewpoint's ``ViewMatch`` that gives a pose (``all_viewpoints``: the one
             with the most PnP inliers), or an unmatched one whose reason names each
@@ -172,8 +178,10 @@ class ViewMatcher:
         for index, viewpoint in enumerate(viewpoints):
             T = np.asarray(viewpoint, np.float64)
             outcome = None
-            for _ in range(cfg.rounds):
-                step = self._round(features, K, K_small, size, T, cloud)
+            for round_index in range(cfg.rounds):
+                pad = _canvas_pad(size, widen if round_index == 0 else 0.0,
+                                  cfg.widen_vertical)
+                step = self._round(features, K, K_small, size, T, cloud, pad)
                 if isinstance(step, str):
                     break
                 if outcome is not None and step[3] < outcome[3]:
@@ -196,17 +204,26 @@ class ViewMatcher:
         return ViewMatch(True, T, count, pixels, world, "", _ms(t0), index)
 
     def _round(self, features: _Features | Future, K: np.ndarray, K_small: np.ndarray,
-               size: tuple[int, int], T: np.ndarray, cloud: ColoredCloud):
-        """One render -> match -> PnP round at ``T`` (``size``: the image's at cfg.scale):
-        (pose, (M, 2) inlier image pixels, (M, 3) their cloud points, M), or the reason it
-        failed (str)."""
+               size: tuple[int, int], T: np.ndarray, cloud: ColoredCloud,
+               pad: tuple[int, int] = (0, 0)):
+        """One render -> match -> PnP round at ``T`` (``size``: the image's at cfg.scale;
+        ``pad``: (rows, columns) the canvas grows by on each side, ``_canvas_pad``): (pose,
+        (M, 2) inlier image pixels, (M, 3) their cloud points, M), or the reason it failed
+        (str)."""
         cfg = self.cfg
         T_cloud_from_cam = invert_transform(T)
-        view = render_view(cloud, T_cloud_from_cam, K_small, size, RenderConfig())
+        rows, cols = pad
+        K_canvas = K_small.copy()
+        K_canvas[0, 2] += cols
+        K_canvas[1, 2] += rows
+        canvas = (size[0] + 2 * rows, size[1] + 2 * cols)
+        view = render_view(cloud, T_cloud_from_cam, K_canvas, canvas, RenderConfig())
         if view.coverage < cfg.min_coverage:
             return (f"the rendering covers {100 * view.coverage:.0f} % of the image "
                     f"(< {100 * cfg.min_coverage:.0f} %)")
-        rendered = self._features(view.image)
+        # as many keypoints per area as the image's: a wider canvas shows more of the map
+        budget = round(cfg.max_keypoints * canvas[0] * canvas[1] / (size[0] * size[1]))
+        rendered = self._features(view.image, budget)
         features = features.result() if isinstance(features, Future) else features
         if cfg.matcher == "lightglue":
             matches, _ = self._matcher().match(rendered.keypoints, rendered.descriptors,
@@ -225,7 +242,7 @@ class ViewMatcher:
         count = int(has_depth.sum())
         if count < cfg.min_inliers:
             return f"{count} of {len(matches)} matches with a rendered depth"
-        world = lift_pixels(at_render[has_depth], depth[has_depth], K_small, T_cloud_from_cam)
+        world = lift_pixels(at_render[has_depth], depth[has_depth], K_canvas, T_cloud_from_cam)
         # pixel centres stay aligned between the scales (as scaled_intrinsics keeps them)
         pixels = (at_image[has_depth] + 0.5) / cfg.scale - 0.5
         pnp = solve_pnp(pixels, world, K,
@@ -235,6 +252,14 @@ class ViewMatcher:
         if not pnp.registered:
             return f"PnP over {count} matches: {pnp.reason}"
         return pnp.T_cam_from_cloud, pixels[pnp.inliers], world[pnp.inliers], pnp.num_inliers
+
+
+def _canvas_pad(size: tuple[int, int], widen: float, vertical: float) -> tuple[int, int]:
+    """(rows, columns) a rendering of ``size`` (H, W) grows by on each side: ``widen`` of its
+    width and, when widened at all, ``vertical`` of its height."""
+    if widen <= 0:
+        return 0, 0
+    return int(round(vertical * size[0])), int(round(widen * size[1]))
 
 
 # The ring's directions in the cloud frame's x (right) and y (down), in the order tried.

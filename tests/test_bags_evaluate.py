@@ -130,7 +130,8 @@ class _Registrar:
         self.cfg = make_config("live", "M8")
 
     def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         self.priors.append(prior)
         return self.results.pop(0) if len(self.results) > 1 else self.results[0]
 
@@ -211,7 +212,8 @@ def test_offline_map_mode_follows_the_nodes_tracker(tiny_map_bag, monkeypatch):
         """Registers every image at its ground truth."""
 
         def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
-                     image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                     image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                     view_widen=0.0):
             self.priors.append(prior)
             return _result(50, T=truth[image.tobytes()])
 

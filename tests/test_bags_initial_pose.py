@@ -84,7 +84,8 @@ def test_offline_map_mode_starts_from_the_initial_pose(tiny_map_bag, monkeypatch
         cfg, tracking = make_config("live", "M8"), None
 
         def register(self, image, K, points, colors=None, prior=None, global_hypothesis=None,
-                     image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                     image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                     view_widen=0.0):
             calls.append((prior, image_cache))
             return SimpleNamespace(registered=False, reason="stand-in", num_inliers=0,
                                    inlier_ratio=0.0, T_cam_from_cloud=np.eye(4),

@@ -169,7 +169,8 @@ class _Registrar:
         self.poses, self.calls, self.tracking = list(poses), 0, None
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         self.calls += 1
         pts = np.asarray(points, np.float64)[::200]
         return SimpleNamespace(registered=True, reason="", T_cam_from_cloud=self.poses.pop(0),
@@ -320,7 +321,8 @@ class _Checks(_Registrar):
         self.truth, self.priors = truth, []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         self.priors.append(prior)
         if self.calls:
             self.poses.append(self.truth[0])

@@ -196,7 +196,8 @@ class _Weak(_Registrar):
         self.inliers = inliers
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         res = super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
         if res.T_cam_from_cloud is None:
             return SimpleNamespace(registered=False, reason="too few matches",
@@ -265,7 +266,8 @@ class _Always(_Registrar):
         self.T = T
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         self.poses.append(self.T)
         return super().register(image, K_, points, colors, prior, global_hypothesis, image_cache)
 

@@ -28,7 +28,8 @@ class Registrar:
         self.view_first, self.view_spacings = [], []
 
     def register(self, image, K_, points, colors=None, prior=None, global_hypothesis=None,
-                 image_cache=None, view_match=None, view_first=False, view_spacing=None):
+                 image_cache=None, view_match=None, view_first=False, view_spacing=None,
+                 view_widen=0.0):
         self.calls.append((np.asarray(points), prior))
         self.view_flags.append(view_match)
         self.view_first.append(view_first)

@@ -12,8 +12,8 @@ import torch
 
 from a2si_core.config import ModelConfig, ViewMatchConfig, apply_inference_overrides, make_config
 from a2si_core.registrar import Registrar
-from a2si_core.view_matching import (ViewMatch, ViewMatcher, _mutual_nearest, front_depth,
-                                      ring_viewpoints)
+from a2si_core.view_matching import (ViewMatch, ViewMatcher, _canvas_pad, _mutual_nearest,
+                                      front_depth, ring_viewpoints)
 from tests.test_flow_tracking import K, _errors, _pose, _texture, _view
 from tests.test_map_alignment import _colored_plane
 
@@ -51,6 +51,29 @@ def test_a_view_far_from_the_viewpoint_is_posed_by_the_matches(plane, matcher):
     uv = cam[:, :2] / cam[:, 2:] * K[0, 0] + K[:2, 2]
     assert np.median(np.linalg.norm(uv - out.pixels, axis=1)) < 2.0
     assert out.viewpoint == 0 and out.ms > 0
+
+
+@needs_wheel
+@pytest.mark.parametrize("turn", [54.0, -50.0])
+def test_a_camera_turned_beyond_the_viewpoints_view_is_found_on_a_widened_canvas(plane, turn):
+    """The camera at the identity, the viewpoint turned away from it (a rough start's yaw):
+    its rendering shares too little with the image, the widened one holds it."""
+    texture, points, colors = plane
+    image = _rgb(texture)
+    viewpoint = _pose(turn, [0.0, 0.0, 0.0])
+    matcher = ViewMatcher(ViewMatchConfig(enabled=True, max_keypoints=512))
+    plain = matcher.register(image, K, points, colors, [viewpoint], spacing=0.01)
+    assert not plain.matched, plain.num_inliers
+    wide = matcher.register(image, K, points, colors, [viewpoint], spacing=0.01, widen=0.8)
+    assert wide.matched, wide.reason
+    position, angle = _errors(wide.T_cam_from_cloud, np.eye(4))
+    assert position < 0.02 and angle < 0.5, (position, angle)
+
+
+def test_a_widened_canvas_grows_by_its_fractions_on_each_side():
+    assert _canvas_pad((240, 320), 0.0, 0.15) == (0, 0)
+    assert _canvas_pad((240, 320), 0.5, 0.15) == (36, 160)
+    assert _canvas_pad((120, 160), 0.8, 0.0) == (0, 128)
 
 
 @needs_wheel
@@ -161,7 +184,8 @@ def test_config_is_an_inference_section_and_old_checkpoints_load_without_it():
 
 @pytest.mark.parametrize("field, value", [("scale", 0.0), ("scale", 1.5), ("rounds", 0),
                                           ("min_inliers", 3), ("matcher", "sift"),
-                                          ("min_coverage", 2.0)])
+                                          ("min_coverage", 2.0), ("widen_max", 2.5),
+                                          ("widen_vertical", -0.1)])
 def test_config_refuses_bad_values(field, value):
     with pytest.raises(ValueError, match=f"view.{field}"):
         ViewMatchConfig(**{field: value})
@@ -172,16 +196,20 @@ class _FakeMatcher:
 
     def __init__(self, result: ViewMatch, cfg: ViewMatchConfig):
         self.result, self.cfg, self.viewpoints, self.calls = result, cfg, None, []
+        self.widths = []                 # each call's ``widen``
 
     def image_features(self, image):
         return "features of " + str(image.shape)
 
-    def register(self, image, K, points, colors, viewpoints, spacing=None, features=None):
+    def register(self, image, K, points, colors, viewpoints, spacing=None, features=None,
+                 widen=0.0):
         # the image's keypoints, as a Future of the Registrar's worker thread
         assert features.result() == "features of " + str(image.shape)
         self.viewpoints = [np.asarray(v) for v in viewpoints]
         self.calls.append(self.viewpoints)
-        return dataclasses.replace(self.result)
+        self.widths.append(widen)
+        result = self.result(widen) if callable(self.result) else self.result
+        return dataclasses.replace(result)
 
 
 def _registrar(enabled: bool) -> Registrar:
@@ -281,6 +309,34 @@ def test_view_first_falls_back_to_the_network_without_retrying_the_clouds_frame(
 
 
 
+def test_view_first_widens_the_priors_rendering_before_the_network(monkeypatch):
+    """A rough prior (``view_widen``): when its rendering gives no pose, the widened one is
+    tried before the network, and its pose is the result; without a prior, or with
+    ``view_widen`` 0, nothing is widened."""
+    rng = np.random.default_rng(5)
+    image, points, colors = _fragment(rng)
+    reg = _registrar(True)
+    T_view = _pose(15.0, [0.2, 0.0, 0.0])
+    pixels, cloud_points = rng.uniform(0, 200, (40, 2)), rng.uniform(-1, 1, (40, 3))
+    fake = _FakeMatcher(lambda widen: ViewMatch(True, T_view, 40, pixels, cloud_points, ms=9.0)
+                        if widen > 0 else ViewMatch(False, np.eye(4), reason="22 < 30", ms=3.0),
+                        reg.cfg.view)
+    monkeypatch.setattr(reg, "_view_matcher", fake)
+    monkeypatch.setattr(reg.model, "forward", lambda *a, **k: pytest.fail("the network ran"))
+    prior = _pose(0.0, [0.0, 0.0, 0.5])
+    res = reg.register(image, K, points, colors, prior=prior, view_first=True, view_widen=1.5)
+    assert res.registered and res.pose_source == "view"
+    assert np.allclose(res.T_cam_from_cloud, T_view @ prior)
+    # the prior's own canvas first, then widened, at most view.widen_max
+    assert fake.widths == [0.0, reg.cfg.view.widen_max]
+    assert "widened by 0.80" in res.pnp_seeding and res.timings_ms["view"] == 12.0
+    for kwargs in ({"prior": prior}, {"view_widen": 0.8}):
+        fake.widths = []
+        monkeypatch.setattr(reg.model, "forward", type(reg.model).forward.__get__(reg.model))
+        reg.register(image, K, points, colors, view_first=True, **{"view_widen": 0.0, **kwargs})
+        assert 0.8 not in fake.widths and all(w == 0.0 for w in fake.widths), kwargs
+
+
 def test_the_ring_looks_at_the_clouds_median_point_from_around_its_frame():
     rng = np.random.default_rng(4)
     points = np.column_stack([rng.uniform(-1, 1, (500, 2)), np.full(500, 2.0)])
@@ -346,7 +402,8 @@ def test_the_first_ring_viewpoint_that_gives_a_pose_is_the_result(monkeypatch):
     results = iter([ViewMatch(False, np.eye(4), reason="viewpoint 0: 2 matches", ms=5.0)] * 2)
 
     class Matcher(_FakeMatcher):
-        def register(self, image, K, points, colors, viewpoints, spacing=None, features=None):
+        def register(self, image, K, points, colors, viewpoints, spacing=None, features=None,
+                     widen=0.0):
             self.calls.append(list(viewpoints))
             if len(viewpoints) == 8:
                 return ViewMatch(True, T_ring, 60, ms=7.0, viewpoint=2)
