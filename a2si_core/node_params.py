@@ -250,9 +250,11 @@ PARAMETERS: dict[str, tuple] = {
                              "after an initial pose, a network registration around it that "
                              "the alignment to the map's colours does not confirm is refused "
                              "(as a recovery's or a search's is) and the map is searched by "
-                             "its views at once (from RViz's 0.5 m / 15 deg start, 4 of 32 "
-                             "unseen rooms otherwise followed a look-alike 0.6-1.8 m off; two "
-                             "rules did not make it the default, docs/experiments.md)",
+                             "its views at once (from RViz's 0.5 m / 15 deg start a look-alike "
+                             "0.6-1.8 m off was otherwise followed in 1 of 32 runs on 16 "
+                             "unseen rooms, 4 of 32 rooms before the view step's widened "
+                             "rendering; two rules did not make it the default, "
+                             "docs/experiments.md)",
                              None, False),
     "map_alignment_interval": (10, "map mode, map_alignment: one optical-flow pose in this many "
                                "is aligned; 0 = only the network's registrations",

@@ -272,11 +272,12 @@ register_node:
     # Maps with colours: until a pose is accepted after an initial pose, a network
     # registration around it that the alignment to the map's colours does not confirm is
     # refused (as a recovery's or a search's is), and the map is searched by its views at
-    # once. From RViz's rough start (0.5 m / 15 deg), 4 of 32 unseen rooms otherwise took a
-    # look-alike 0.6-1.8 m off as their first pose and followed it; with it, none of 24 did
-    # offline. Live on four of those rooms it put 8 images > 0.5 m off (the default 43).
-    # Off by default: two rules asked for more evidence (docs/experiments.md, 2026-12-25
-    # thirteenth session).
+    # once. From RViz's rough start (0.5 m / 15 deg), the default took a look-alike 0.6-1.8 m
+    # off as its first pose and followed it in 1 of 32 runs on 16 unseen rooms (4 of 32
+    # rooms before the view step's rendering was widened by the start's covariance); with
+    # it, none did offline (40 rooms). Live on four rooms it put 8 images > 0.5 m off (the
+    # default then 43). Off by default: two rules asked for more evidence
+    # (docs/experiments.md, 2026-12-25 thirteenth and fourteenth sessions).
     confirm_initial_pose: false
     # Maps with colours, map_alignment: the image after an initial pose (prior_pose_topic,
     # /initialpose) is first aligned to the map rendered at that pose. When the alignment
