@@ -38,7 +38,10 @@ cloud had, and the pose and points are mapped back to the cloud's frame. Then, f
 coloured cloud with ``cfg.view.enabled`` (or ``register(view_match=True)``), the view step
 (``a2si_core.view_matching``) renders the cloud from that frame, then from the network's
 pose, and its pose replaces the network's when it has ``view.min_inliers`` inliers
-(``res.pose_source``); the correspondences returned stay the network's.
+(``res.pose_source``); the correspondences returned stay the network's. With ``view_first``
+(the node) the prior's rendering comes before the network, and a prior widened by an
+/initialpose's covariance (``view_widen``) is rendered once more on a wider canvas before
+the network runs.
 
 Over 400 lines on purpose: one concept, the inference call; its docstrings are a quarter of
 it, and the view step's glue (~70 lines) belongs here because it works in the frames and the
@@ -276,16 +279,14 @@ class Registrar:
             if not first.matched and widen > 0 and to_prior is not None:
                 wide = self._view_step(image, K, points, colors, view_features, [np.eye(4)],
                                        {}, view_spacing, widen)
-                if not wide.matched:
-                    wide.reason = (f"{first.reason}; widened by {widen:.2f} of the width: "
-                                   f"{wide.reason}")
                 wide.ms += first.ms
-                first = wide
                 if wide.matched:
                     res = _view_result(wide, to_prior, removed, num_far, t0)
                     res.pnp_seeding = (f"the view step from the prior, its rendering widened "
                                        f"by {widen:.2f} of the width (the network did not run)")
                     return res
+                wide.reason = f"{first.reason}; widened by {widen:.2f} of the width: {wide.reason}"
+                first = wide
             if first.matched:
                 return _view_result(first, to_prior, removed, num_far, t0)
         future = self._pyramid_pool.submit(_timed_pyramid, points, self.cfg, colors)

@@ -15,7 +15,9 @@ Viewpoints (``ViewMatcher.register``'s ``viewpoints``): poses to render the clou
 for a scan or fused fragment is its sensor's camera (the frame every training cloud had),
 and with a prior (map mode) the predicted camera; then the network's pose, when it has one;
 then, for a cloud without a prior that neither registers, ``ring_viewpoints`` around its
-frame (``view.ring_offset``). From each, ``rounds`` render -> match -> PnP rounds (each renders at the previous round's
+frame (``view.ring_offset``); a map-mode prior widened by an /initialpose's covariance
+whose own rendering gives no pose is rendered once more on a wider canvas
+(``register``'s ``widen``; ``view.widen_max``). From each, ``rounds`` render -> match -> PnP rounds (each renders at the previous round's
 pose). The viewpoints are tried in order and the first that gives a pose is kept (with
 ``all_viewpoints``, all are tried and the pose with the most PnP inliers wins). A viewpoint
 whose rendering covers little of the image (the cloud behind it) is skipped. Nothing here
