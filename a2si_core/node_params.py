@@ -189,13 +189,14 @@ PARAMETERS: dict[str, tuple] = {
                       "next images by optical flow (a2si_core/flow_tracking.py; ~10 ms an image "
                       "instead of ~0.5 s); the network registers an image only when the flow "
                       "gives no pose", None, False),
-    "catch_up_images": (10, "map mode, optical flow: after the node was busy with one image "
+    "catch_up_images": (30, "map mode, optical flow: after the node was busy with one image "
                         "for more than 0.25 s (a registration, or catching up before it) "
                         "the flow follows up to this many of the images dropped meanwhile "
                         "(evenly spread; see publish_caught_up), so that the next image "
                         "is tracked from where the camera is now (on 16 live runs of unseen "
-                        "rooms at 10 Hz: 568 instead of 421 of 800 images within 10 cm, "
-                        "docs/experiments.md); 0 = off", (0, 1000), False),
+                        "rooms at 10 Hz: 10 posed 568 instead of 421 of 800 images within "
+                        "10 cm; on 24 more from rough starts, 30 posed 1,061 instead of 968 "
+                        "of 1,200, docs/experiments.md); 0 = off", (0, 1000), False),
     "publish_caught_up": (True, "map mode, with catch_up_images: also publish the pose of "
                           "each dropped image the flow follows, stamped with that image and "
                           "before the newest image's pose (stamp order kept); late, 0.1-1 s "

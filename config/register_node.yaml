@@ -224,9 +224,12 @@ register_node:
     # follows up to this many of the images dropped meanwhile (evenly spread; their poses:
     # publish_caught_up), so the next image is tracked from where the camera is. On 16 live
     # runs of unseen rooms at 10 Hz, 10 posed 568 instead of 421 of 800 images within 10 cm,
-    # and none > 0.5 m off instead of 7 (docs/experiments.md, 2026-12-25 tenth session).
-    # 0 = off.
-    catch_up_images: 10
+    # and none > 0.5 m off instead of 7 (docs/experiments.md, 2026-12-25 tenth session). On
+    # 24 live runs of 12 more rooms from rough starts, whose first registrations took up to
+    # 3 s (~30 images dropped), 30 posed 1,061 instead of 968 of 1,200 images within 10 cm
+    # and 33 instead of 67 > 0.5 m off: 10 kept them 0.3 s apart, too far for the flow
+    # (fourteenth session). 0 = off.
+    catch_up_images: 30
     # With catch_up_images, also publish the pose of each dropped image the flow follows,
     # stamped with that image and before the newest image's pose (stamps stay in order). It
     # comes late (0.1-1 s after the image, which got its "dropped" answer at once). On 16
