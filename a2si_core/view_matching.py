@@ -13,12 +13,12 @@ correspondences, and PnP over them is the pose.
 Viewpoints (``ViewMatcher.register``'s ``viewpoints``): poses to render the cloud from,
 ``T_cam_from_cloud``. The Registrar gives the identity first: the cloud's own frame, which
 for a scan or fused fragment is its sensor's camera (the frame every training cloud had),
-and with a prior (map mode) the predicted camera; then the network's pose, when it has one;
-then, for a cloud without a prior that neither registers, ``ring_viewpoints`` around its
-frame (``view.ring_offset``); a map-mode prior widened by an /initialpose's covariance
-whose own rendering gives no pose is rendered once more on a wider canvas
-(``register``'s ``widen``; ``view.widen_max``). From each, ``rounds`` render -> match -> PnP rounds (each renders at the previous round's
-pose). The viewpoints are tried in order and the first that gives a pose is kept (with
+and with a prior (map mode) the predicted camera, which, when an /initialpose's covariance
+widened its crop and its own rendering gives no pose, is rendered once more on a wider
+canvas (``register``'s ``widen``; ``view.widen_max``); then the network's pose, when it has
+one; then, for a cloud without a prior that neither registers, ``ring_viewpoints`` around
+its frame (``view.ring_offset``). From each, ``rounds`` render -> match -> PnP rounds (each
+renders at the previous round's pose). The viewpoints are tried in order and the first that gives a pose is kept (with
 ``all_viewpoints``, all are tried and the pose with the most PnP inliers wins). A viewpoint
 whose rendering covers little of the image (the cloud behind it) is skipped. Nothing here
 sees depth images or ground truth.
