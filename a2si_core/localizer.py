@@ -786,12 +786,12 @@ class Localizer:
         and seeding PnP, unless pnp_seeded_iterations is 0: the registrar's tracking config)."""
         p = self.p
         # a crop widened by an initial pose's uncertainty: its rendering is widened as much
-        widen = margin if margin > p["crop_margin"] else 0.0
+        wide = margin > p["crop_margin"]     # (the margin is never below crop_margin)
         res = self.registrar.register(image, K, pts[idx], None if colors is None else colors[idx],
                                       prior=prior, view_match=_SWITCH[p["view_matching"]],
                                       view_first=True, view_spacing=self.flow.spacing,
-                                      view_widen=widen)
-        widened = "" if margin == p["crop_margin"] else f", margin {margin:.2f}"
+                                      view_widen=margin if wide else 0.0)
+        widened = f", margin {margin:.2f}" if wide else ""
         return res, map_frame, (f" (prior from {source}, crop of {len(idx)} points{widened}; PnP "
                                 f"{res.pnp_iterations} iterations, {res.pnp_seeding})")
 

@@ -245,15 +245,15 @@ def _replay_through_node(bag: str | Path, info: BagInfo, env: dict, rate: float,
                                     stderr=subprocess.STDOUT, start_new_session=True)
         # Not waited for on /clock: the node's clock subscription is made before its inputs'
         # and /clock flows all along (and `-p use_sim_time:=false` has none).
+        # the node's parameters, read for map bags only: a fragment run may pass ROS's own,
+        # such as use_sim_time, which the node's table does not hold
+        params = node_parameters(node_args) if info.clouds == "map" else None
         # a node given map_file reads its map there and does not subscribe to the bag's
-        # (the parameters are read for map bags only: a fragment run may pass ROS's own, such
-        # as use_sim_time, which the node's table does not hold)
         inputs = [TOPIC_IMAGE, TOPIC_CAMERA_INFO] + \
-            ([] if info.clouds == "map" and node_parameters(node_args)["map_file"]
-             else [info.cloud_topic])
+            ([] if params is not None and params["map_file"] else [info.cloud_topic])
         _wait_for_node(proc, replayer, inputs, log_path)
-        if prior is not None:
-            _send_prior(node, prior, node_parameters(node_args), proc, log_path)
+        if prior is not None:          # a map bag's: initial_prior refuses the others
+            _send_prior(node, prior, params, proc, log_path)
         t_start = time.time()
         bar = tqdm(total=info.num_images, desc=f"live x{rate:g}", unit="img",
                    disable=not progress)

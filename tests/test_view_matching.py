@@ -330,9 +330,9 @@ def test_view_first_widens_the_priors_rendering_before_the_network(monkeypatch):
     # the prior's own canvas first, then widened, at most view.widen_max
     assert fake.widths == [0.0, reg.cfg.view.widen_max]
     assert "widened by 0.80" in res.pnp_seeding and res.timings_ms["view"] == 12.0
+    monkeypatch.delattr(reg.model, "forward")          # the network may run from here on
     for kwargs in ({"prior": prior}, {"view_widen": 0.8}):
         fake.widths = []
-        monkeypatch.setattr(reg.model, "forward", type(reg.model).forward.__get__(reg.model))
         reg.register(image, K, points, colors, view_first=True, **{"view_widen": 0.0, **kwargs})
         assert 0.8 not in fake.widths and all(w == 0.0 for w in fake.widths), kwargs
 
